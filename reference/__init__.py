@@ -1,0 +1,19 @@
+"""FlowNet3D++ reference implementation: readable NumPy/SciPy, float64, one paper equation per function.
+
+The ground truth the fast path (`fast/`) and any port (`pytest conformance/`) are checked against.
+Imports neither torch nor `fast`. Semantics: SPEC.md (and `conformance/PROTOCOL.md`).
+"""
+# --- foundation: neighbours, normals, losses, metrics
+from .neighbours import ball_query, farthest_point_sample, interpolate_three_nn, knn
+from .normals import estimate_normals
+from .losses import (
+    combined_loss, combined_loss_grad, cosine_loss, cosine_loss_grad, l2_loss, l2_loss_grad,
+    point_to_plane_loss, point_to_plane_loss_grad, squared_l2_loss, squared_l2_loss_grad,
+)
+from .metrics import scene_flow_metrics
+
+# --- model (issue 3): add `from .flownet3d import ...` below this line
+
+# --- reconstruction core (issue 4): add imports below this line
+
+__version__ = "0.1.0"
