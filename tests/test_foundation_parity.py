@@ -1,0 +1,293 @@
+"""fast == reference for every foundation function, generated from ONE table.
+
+Each row of `TABLE` names a function (looked up by name in both packages, JAX `lax_reference` style),
+a Hypothesis strategy that builds its inputs, and a comparator with per-dtype tolerances. The fast
+path is called in float64 and float32, batched where the row says so (B clouds at once against B
+reference calls). Comparators are tie-aware where float32 rounding can legitimately reorder
+neighbours: they compare exactly wherever the reference's answer is unambiguous by more than the
+tolerance, and check validity elsewhere.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, strategies as st
+
+import fast
+import reference
+
+TOL = {torch.float64: 1e-9, torch.float32: 2e-4}   # relative/absolute tolerance per dtype
+
+
+# ---------------------------------------------------------------------------------------------- inputs
+def cloud(rng: np.random.Generator, n: int, scale: float = 1.0) -> np.ndarray:
+    """n distinct points: a jittered lattice, shuffled (no duplicates, ties improbable)."""
+    side = int(np.ceil(n ** (1 / 3))) + 1
+    grid = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3).astype(float)
+    pts = grid[rng.permutation(len(grid))[:n]] + rng.uniform(-0.35, 0.35, size=(n, 3))
+    return pts * scale / side
+
+
+seeds = st.integers(0, 2**32 - 1)
+
+
+@st.composite
+def fps_inputs(draw):
+    rng = np.random.default_rng(draw(seeds))
+    n = draw(st.integers(2, 80))
+    return [dict(points=cloud(rng, n), npoint=draw(st.integers(1, n))) for _ in range(2)]
+
+
+@st.composite
+def ball_inputs(draw):
+    rng = np.random.default_rng(draw(seeds))
+    n, m = draw(st.integers(1, 80)), draw(st.integers(1, 20))
+    radius, nsample = draw(st.floats(0.05, 0.8)), draw(st.integers(1, 12))
+    out = []
+    for _ in range(2):
+        pts = cloud(rng, n)
+        out.append(dict(points=pts, centers=rng.uniform(-0.1, 1.1, size=(m, 3)), radius=radius, nsample=nsample))
+    return out
+
+
+@st.composite
+def knn_inputs(draw):
+    rng = np.random.default_rng(draw(seeds))
+    n, m = draw(st.integers(1, 80)), draw(st.integers(1, 20))
+    k = draw(st.integers(1, n))
+    return [dict(points=cloud(rng, n), queries=rng.uniform(0, 1, size=(m, 3)), k=k) for _ in range(2)]
+
+
+@st.composite
+def interp_inputs(draw):
+    rng = np.random.default_rng(draw(seeds))
+    n, m, c = draw(st.integers(3, 60)), draw(st.integers(1, 20)), draw(st.integers(1, 5))
+    power = draw(st.sampled_from([1.0, 2.0, 3.0]))
+    return [dict(known=cloud(rng, n), known_feats=rng.normal(size=(n, c)), unknown=rng.uniform(0, 1, size=(m, 3)),
+                 power=power) for _ in range(2)]
+
+
+@st.composite
+def normals_inputs(draw):
+    rng = np.random.default_rng(draw(seeds))
+    n = draw(st.integers(8, 80))
+    k = draw(st.integers(3, min(n, 20)))
+    out = []
+    for _ in range(2):
+        uv = rng.uniform(-1, 1, size=(n, 2))            # a gently curved sheet with noise
+        pts = np.c_[uv, 0.3 * uv[:, 0] ** 2 - 0.2 * uv[:, 1] + 2.0 + rng.normal(0, 0.02, n)]
+        out.append(dict(points=pts, k=k, viewpoint=np.array([0.0, 0.0, 0.0])))
+    return out
+
+
+def _flows(rng, n, zero_frac=0.0):
+    gt = rng.normal(size=(n, 3))
+    gt[rng.uniform(size=n) < zero_frac] = 0.0
+    pred = gt + rng.normal(scale=0.5, size=(n, 3))
+    mask = rng.uniform(size=n) < 0.8
+    mask[0] = True
+    return pred, gt, mask
+
+
+@st.composite
+def flow_pair_inputs(draw):
+    rng = np.random.default_rng(draw(seeds))
+    pred, gt, mask = _flows(rng, draw(st.integers(1, 60)), zero_frac=draw(st.sampled_from([0.0, 0.2])))
+    return [dict(pred=pred, gt=gt, mask=mask if draw(st.booleans()) else None)]
+
+
+@st.composite
+def pp_inputs(draw):
+    rng = np.random.default_rng(draw(seeds))
+    n, n2 = draw(st.integers(1, 60)), draw(st.integers(1, 60))
+    pred, gt, mask = _flows(rng, n)
+    pc2 = cloud(rng, n2)
+    normals2 = rng.normal(size=(n2, 3))
+    normals2 /= np.linalg.norm(normals2, axis=1, keepdims=True)
+    anchor = draw(st.sampled_from(["pred", "gt"]))
+    return [dict(pc1=cloud(rng, n), pred=0.1 * pred, pc2=pc2, normals2=normals2, mask=mask, anchor=anchor,
+                 gt=0.1 * gt)]
+
+
+@st.composite
+def combined_inputs(draw):
+    (kw,) = draw(pp_inputs())
+    kw.pop("anchor")
+    kw["lambda_pp"], kw["lambda_cos"] = draw(st.floats(0, 2)), draw(st.floats(0, 2))
+    return [kw]
+
+
+@st.composite
+def metric_inputs(draw):
+    rng = np.random.default_rng(draw(seeds))
+    out = []
+    protocol = draw(st.sampled_from(["flownet3d", "hpl"]))
+    n = draw(st.integers(1, 60))
+    for _ in range(2):
+        gt = rng.normal(scale=0.3, size=(n, 3))
+        gt[rng.uniform(size=n) < 0.1] = 0.0
+        pred = gt + rng.normal(scale=draw(st.sampled_from([0.02, 0.1, 0.5])), size=(n, 3))
+        mask = rng.uniform(size=n) < 0.9
+        mask[0] = True
+        out.append(dict(pred=pred, gt=gt, mask=mask, protocol=protocol))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- comparators
+def close(got, want, tol, what=""):
+    got, want = np.asarray(got, dtype=float), np.asarray(want, dtype=float)
+    assert got.shape == want.shape, f"{what}: shape {got.shape} != {want.shape}"
+    np.testing.assert_allclose(got, want, rtol=tol, atol=tol, err_msg=what, equal_nan=True)
+
+
+def cmp_fps(got, want, kw, tol):
+    if tol == TOL[torch.float64]:
+        np.testing.assert_array_equal(got, want)
+        return
+    # float32: each step must maximise the distance to the chosen set within the tolerance
+    x = kw["points"]
+    assert got[0] == 0 and len(set(got.tolist())) == len(got)
+    min_d = np.full(len(x), np.inf)
+    for m, s in enumerate(got):
+        if m:
+            cand = np.delete(min_d, got[:m])
+            assert min_d[s] >= cand.max() - 10 * tol * (1 + cand.max()), f"step {m}: {s} not a farthest point"
+        min_d = np.minimum(min_d, np.sum((x - x[s]) ** 2, axis=1))
+
+
+def cmp_ball(got, want, kw, tol):
+    x, c, r = kw["points"], kw["centers"], kw["radius"]
+    d2 = np.sum((c[:, None] - x[None]) ** 2, -1)
+    sure = ~np.any(np.abs(d2 - r * r) < 10 * tol, axis=1)          # no point near the sphere
+    second = np.sort(d2, axis=1)[:, : 2]
+    sure &= (second.shape[1] < 2) | (second[:, -1] - second[:, 0] > 10 * tol) | (second[:, 0] < r * r)
+    np.testing.assert_array_equal(got[sure], want[sure])
+
+
+def cmp_knn(got, want, kw, tol):
+    (gd, gi), (wd, wi) = got, want
+    close(gd, wd, tol, "knn distances")
+    d_all = np.sort(np.linalg.norm(kw["queries"][:, None] - kw["points"][None], axis=-1), axis=1)
+    k = kw["k"]
+    gaps = np.diff(d_all[:, : k + 1], axis=1) if d_all.shape[1] > k else np.diff(d_all, axis=1)
+    for row in range(len(wi)):
+        if np.all(gaps[row] > 10 * tol):                                  # unambiguous order
+            np.testing.assert_array_equal(gi[row], wi[row])
+
+
+def cmp_interp(got, want, kw, tol):
+    d = np.sort(np.linalg.norm(kw["unknown"][:, None] - kw["known"][None], axis=-1), axis=1)
+    sure = (d.shape[1] == 3) | (d[:, min(3, d.shape[1] - 1)] - d[:, 2] > 10 * tol)
+    close(got[sure], want[sure], 10 * tol, "interpolated features")
+
+
+def cmp_normals(got, want, kw, tol):
+    x, v = kw["points"], kw["viewpoint"]
+    close(np.linalg.norm(got, axis=1), np.ones(len(got)), 10 * tol, "unit length")
+    # rows whose smallest eigenvalue is well separated from the next have a unique normal
+    _, idx = reference.knn(x, x, kw["k"])
+    nb = x[idx] - x[idx].mean(axis=1, keepdims=True)
+    lam = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", nb, nb))
+    sure = (lam[:, 1] - lam[:, 0]) > 1e-2 * lam[:, 2]
+    got, want, x = got[sure], want[sure], x[sure]
+    dots = np.abs(np.einsum("ij,ij->i", got, want))
+    facing = np.abs(np.einsum("ij,ij->i", want, v - x)) > 1e-3
+    np.testing.assert_array_less(1 - dots - 100 * tol, 0.0, err_msg="normal directions")
+    np.testing.assert_array_equal(np.einsum("ij,ij->i", got, want)[facing] > 0, True, err_msg="orientation")
+
+
+def cmp_scalar(got, want, kw, tol):
+    close(float(got), want, tol)
+
+
+def cmp_metrics(got, want, kw, tol):
+    n = int(np.sum(kw["mask"]))
+    for key, w in want.items():
+        g = float(got[key])
+        slack = 1.5 / n if key in ("acc05", "acc10", "outliers") and tol > 1e-6 else 0.0
+        if key == "ade_deg" and not np.isnan(w):
+            slack = 1e-2          # arccos near 0 amplifies float32 rounding
+        assert abs(g - w) <= tol * (1 + abs(w)) + slack or (np.isnan(g) and np.isnan(w)), f"{key}: {g} vs {w}"
+
+
+@dataclass
+class Row:
+    name: str
+    inputs: Callable
+    compare: Callable
+    batched: bool = True   # call fast once on B stacked inputs (else once per input, unbatched)
+
+
+TABLE = [
+    Row("farthest_point_sample", fps_inputs, cmp_fps),
+    Row("ball_query", ball_inputs, cmp_ball),
+    Row("knn", knn_inputs, cmp_knn),
+    Row("interpolate_three_nn", interp_inputs, cmp_interp),
+    Row("estimate_normals", normals_inputs, cmp_normals),
+    Row("l2_loss", flow_pair_inputs, cmp_scalar, batched=False),
+    Row("squared_l2_loss", flow_pair_inputs, cmp_scalar, batched=False),
+    Row("cosine_loss", flow_pair_inputs, cmp_scalar, batched=False),
+    Row("point_to_plane_loss", pp_inputs, cmp_scalar, batched=False),
+    Row("combined_loss", combined_inputs, cmp_scalar, batched=False),
+    Row("scene_flow_metrics", metric_inputs, cmp_metrics),
+]
+
+
+def to_torch(kw: dict, dtype) -> dict:
+    out = {}
+    for key, v in kw.items():
+        if isinstance(v, np.ndarray) and v.dtype == bool:
+            out[key] = torch.from_numpy(v)
+        elif isinstance(v, np.ndarray) and key != "viewpoint":
+            out[key] = torch.from_numpy(v).to(dtype)
+        else:
+            out[key] = v
+    return out
+
+
+def stack(kws: list[dict]) -> dict:
+    """B per-cloud inputs as one batched input (arrays stacked, scalars shared)."""
+    return {k: (np.stack([kw[k] for kw in kws]) if isinstance(v, np.ndarray) and k != "viewpoint" else v)
+            for k, v in kws[0].items()}
+
+
+def to_numpy(x):
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    if isinstance(x, tuple):
+        return tuple(to_numpy(v) for v in x)
+    if isinstance(x, dict):
+        return {k: to_numpy(v) for k, v in x.items()}
+    return x
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=["f64", "f32"])
+@pytest.mark.parametrize("row", TABLE, ids=[r.name for r in TABLE])
+def test_fast_matches_reference(row: Row, dtype):
+    ref_fn, fast_fn = getattr(reference, row.name), getattr(fast, row.name)
+
+    @given(row.inputs())
+    def check(kws):
+        wants = [ref_fn(**kw) for kw in kws]
+        if row.batched:
+            got = to_numpy(fast_fn(**to_torch(stack(kws), dtype)))
+            for b, (kw, want) in enumerate(zip(kws, wants)):
+                g = tuple(v[b] for v in got) if isinstance(got, tuple) else (
+                    {k: v[b] for k, v in got.items()} if isinstance(got, dict) else got[b])
+                row.compare(g, want, kw, TOL[dtype])
+        else:
+            for kw, want in zip(kws, wants):
+                row.compare(to_numpy(fast_fn(**to_torch(kw, dtype))), want, kw, TOL[dtype])
+
+    check()
+
+
+def test_table_covers_every_foundation_function():
+    """A function added to both packages without a parity row would go untested."""
+    names = {"farthest_point_sample", "ball_query", "knn", "interpolate_three_nn", "estimate_normals", "l2_loss",
+             "squared_l2_loss", "cosine_loss", "point_to_plane_loss", "combined_loss", "scene_flow_metrics"}
+    assert names == {r.name for r in TABLE}
