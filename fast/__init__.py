@@ -9,6 +9,7 @@ from .losses import combined_loss, cosine_loss, l2_loss, point_to_plane_loss, sq
 from .metrics import scene_flow_metrics
 
 # --- model (issue 3): add imports below this line
+from .model import FlowNet3D, FlowNet3DConfig, flownet3d_forward
 
 # --- reconstruction core (issue 4): add imports below this line
 

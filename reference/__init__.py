@@ -13,6 +13,11 @@ from .losses import (
 from .metrics import scene_flow_metrics
 
 # --- model (issue 3): add `from .flownet3d import ...` below this line
+from .flownet3d_config import FlowNet3DConfig, parameter_shapes
+from .flownet3d import (
+    batch_norm, conv1x1, feature_propagation, flow_embedding, flow_head, flownet3d_forward, set_abstraction,
+    set_upconv, shared_mlp,
+)
 
 # --- reconstruction core (issue 4): add imports below this line
 

@@ -1,0 +1,367 @@
+r"""FlowNet3D (Liu, Qi & Guibas, CVPR 2019) in PyTorch, layer for layer the TF `model_concat_upsa`.
+
+The network FlowNet3D++ trains (SPEC.md, "FlowNet3D"); its numbers live in `FlowNet3DConfig`
+(`reference/flownet3d_config.py`, a torch-free table both sides read). Given two clouds it returns
+the flow of every point of the first:
+
+    pc1, pc2 --sa1, sa2 (shared weights)--> level-2 points and features of each frame
+             --flow embedding (frame 2 around frame 1)--> sa3 --> sa4
+             --set-upconv x3 (with skips)--> feature propagation to all points --> head --> flow
+
+Features are channels-last, `(B, N, C)` per point and `(B, M, K, C)` per neighbour, and a "1x1
+convolution" is a Linear on the last axis, the same map TF's `conv2d(kernel [1, 1])` computes. Every
+concatenation keeps TF's channel order, so TF FlowNet3D weights port by transposing each kernel.
+Neighbour search (`fast.neighbours`) selects indices and carries no gradient; the gathered
+coordinates and features do.
+
+Weights travel as a NumPy `.npz` of the state dict (`save_npz` / `load_npz`), which
+`reference.flownet3d.load_npz` reads without torch.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+# the plain layer table and its weights-file format (torch-free, no forward computation)
+from reference.flownet3d_config import CONFIG_KEY, FlowNet3DConfig, read_weights_npz
+
+from ._checks import as_batched, same_batch
+from .neighbours import ball_query, farthest_point_sample, interpolate_three_nn, knn
+
+__all__ = ["FlowNet3D", "FlowNet3DConfig", "SetAbstraction", "FlowEmbedding", "SetUpConv",
+           "FeaturePropagation", "FlowHead", "SharedMLP", "flownet3d_forward", "load_params",
+           "save_npz", "load_npz", "bn_momentum_at"]
+
+
+def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``x[b, idx[b, ...]]`` for every batch element: (B, N, C) and (B, *S) int64 -> (B, *S, C)."""
+    b, c = x.shape[0], x.shape[-1]
+    flat = idx.reshape(b, -1, 1).expand(-1, -1, c)                   # (B, prod(S), C)
+    return x.gather(1, flat).reshape(*idx.shape, c)
+
+
+class Conv1x1(nn.Linear):
+    """A 1x1 convolution on channels-last features, ``y = x W^T + b``; Glorot-uniform weights and
+    zero bias, as TF's ``xavier_initializer`` (fan-in C_in, fan-out C_out for a 1x1 kernel)."""
+
+    def reset_parameters(self) -> None:
+        nn.init.xavier_uniform_(self.weight)
+        nn.init.zeros_(self.bias)
+
+
+class ConvBNReLU(nn.Module):
+    """``relu(BN(x W^T + b))``, TF's ``tf_util.conv2d(..., bn=True)``."""
+
+    def __init__(self, c_in: int, c_out: int, eps: float, momentum: float):
+        super().__init__()
+        self.conv = Conv1x1(c_in, c_out)
+        self.bn = nn.BatchNorm1d(c_out, eps=eps, momentum=momentum)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:             # (M, C_in) -> (M, C_out)
+        return torch.relu(self.bn(self.conv(x)))
+
+
+class SharedMLP(nn.Sequential):
+    """The same MLP applied to every point (and every neighbour), layers of `ConvBNReLU`.
+
+    BatchNorm statistics pool every point and neighbour of every sample, as TF's
+    ``batch_norm_for_conv2d`` (moments over batch, points and neighbours). No layers: the identity.
+    """
+
+    def __init__(self, c_in: int, widths: tuple, eps: float, momentum: float):
+        layers = []
+        for c_out in widths:
+            layers.append(ConvBNReLU(c_in, c_out, eps, momentum))
+            c_in = c_out
+        super().__init__(*layers)
+        self.out_channels = c_in
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:             # (..., C_in) -> (..., C_out)
+        lead = x.shape[:-1]
+        x = x.reshape(-1, x.shape[-1])                               # (M, C_in), one BN sample a row
+        for layer in self:
+            x = layer(x)
+        return x.reshape(*lead, x.shape[-1])
+
+
+class SetAbstraction(nn.Module):
+    r"""PointNet++ set abstraction (TF ``pointnet_sa_module``, ``use_xyz=True``, max-pool).
+
+    :math:`f'_i = \max_{j \in B(x_i)} h([x_j - x_i, f_j])` at the farthest-point-sampled centres
+    :math:`x_i`, :math:`B` the ball query; without features :math:`h` sees :math:`x_j - x_i` alone.
+    """
+
+    def __init__(self, npoint: int, radius: float, nsample: int, c_in: int, mlp: tuple,
+                 eps: float, momentum: float):
+        super().__init__()
+        self.npoint, self.radius, self.nsample = npoint, radius, nsample
+        self.mlp = SharedMLP(3 + c_in, mlp, eps, momentum)
+        self.out_channels = self.mlp.out_channels
+
+    def forward(self, xyz: torch.Tensor, features: torch.Tensor | None):
+        # xyz (B, N, 3), features (B, N, C) or None
+        new_xyz = gather(xyz, farthest_point_sample(xyz, self.npoint))   # (B, M, 3)   x_i
+        idx = ball_query(xyz, new_xyz, self.radius, self.nsample)         # (B, M, K)   j in B(x_i)
+        x = gather(xyz, idx) - new_xyz.unsqueeze(2)                       # (B, M, K, 3) x_j - x_i
+        if features is not None:
+            x = torch.cat([x, gather(features, idx)], dim=-1)             # (B, M, K, 3 + C), xyz first
+        return new_xyz, self.mlp(x).amax(dim=2)                           # (B, M, 3), (B, M, C')
+
+
+class FlowEmbedding(nn.Module):
+    r"""FlowNet3D's flow embedding (TF ``flow_embedding_module``, ``knn=True``, ``corr_func='concat'``).
+
+    :math:`e_i = \max_{j \in \mathcal N_k(x^1_i)} h([f^2_j, f^1_i, x^2_j - x^1_i])`, the :math:`k`
+    nearest frame-2 points of each frame-1 point.
+    """
+
+    def __init__(self, k: int, c_in: int, mlp: tuple, eps: float, momentum: float):
+        super().__init__()
+        self.k = k
+        self.mlp = SharedMLP(2 * c_in + 3, mlp, eps, momentum)
+        self.out_channels = self.mlp.out_channels
+
+    def forward(self, xyz1, xyz2, feat1, feat2) -> torch.Tensor:
+        # xyz1 (B, N1, 3), xyz2 (B, N2, 3), feat1 (B, N1, C), feat2 (B, N2, C)
+        _, idx = knn(xyz2, xyz1, self.k)                                  # (B, N1, K)
+        f1 = feat1.unsqueeze(2).expand(-1, -1, self.k, -1)                # (B, N1, K, C)  f1_i tiled
+        x = torch.cat([gather(feat2, idx), f1, gather(xyz2, idx) - xyz1.unsqueeze(2)], dim=-1)
+        return self.mlp(x).amax(dim=2)                                    # (B, N1, C')
+
+
+class SetUpConv(nn.Module):
+    r"""FlowNet3D's set-upconv (TF ``set_upconv_module``, ``knn=True``): sparse -> dense level.
+
+    :math:`g_i = h_2([\max_{j \in \mathcal N_k(x^1_i)} h_1([f^2_j, x^2_j - x^1_i]),\ f^1_i])`, the
+    :math:`k` nearest sparse points of each dense point; :math:`h_1` may be empty (the identity).
+    """
+
+    def __init__(self, k: int, c_in: int, c_skip: int, mlp: tuple, mlp2: tuple,
+                 eps: float, momentum: float):
+        super().__init__()
+        self.k = k
+        self.mlp = SharedMLP(c_in + 3, mlp, eps, momentum)
+        self.mlp2 = SharedMLP(self.mlp.out_channels + c_skip, mlp2, eps, momentum)
+        self.out_channels = self.mlp2.out_channels
+
+    def forward(self, xyz1, xyz2, feat1, feat2) -> torch.Tensor:
+        # xyz1 (B, N1, 3) dense, xyz2 (B, N2, 3) sparse, feat1 (B, N1, C1) skip, feat2 (B, N2, C2)
+        _, idx = knn(xyz2, xyz1, self.k)                                  # (B, N1, K)
+        x = torch.cat([gather(feat2, idx), gather(xyz2, idx) - xyz1.unsqueeze(2)], dim=-1)
+        x = self.mlp(x).amax(dim=2)                                       # (B, N1, C')
+        return self.mlp2(torch.cat([x, feat1], dim=-1))                   # (B, N1, C'')
+
+
+class FeaturePropagation(nn.Module):
+    r"""PointNet++ feature propagation (TF ``pointnet_fp_module``) to the dense points.
+
+    :math:`g_i = h([\sum_j w_{ij} f^2_j / \sum_j w_{ij},\ f^1_i])` over the three nearest sparse
+    points, :math:`w_{ij} = 1 / \max(\|x^2_j - x^1_i\|, 10^{-10})^2`; no :math:`f^1`: nothing is
+    concatenated.
+    """
+
+    def __init__(self, c_in: int, mlp: tuple, eps: float, momentum: float):
+        super().__init__()
+        self.mlp = SharedMLP(c_in, mlp, eps, momentum)
+        self.out_channels = self.mlp.out_channels
+
+    def forward(self, xyz1, xyz2, feat1, feat2) -> torch.Tensor:
+        # xyz1 (B, N1, 3) dense, xyz2 (B, N2, 3) sparse, feat1 (B, N1, C1) or None, feat2 (B, N2, C2)
+        x = interpolate_three_nn(xyz2, feat2, xyz1, power=2.0)            # (B, N1, C2)
+        if feat1 is not None:
+            x = torch.cat([x, feat1], dim=-1)                             # (B, N1, C2 + C1)
+        return self.mlp(x)                                                # (B, N1, C')
+
+
+class FlowHead(nn.Module):
+    """The per-point regressor: `SharedMLP` (128) then a plain 1x1 conv to 3 (bias, no BN, no ReLU)."""
+
+    def __init__(self, c_in: int, mlp: tuple, eps: float, momentum: float):
+        super().__init__()
+        self.mlp = SharedMLP(c_in, mlp, eps, momentum)
+        self.conv = Conv1x1(self.mlp.out_channels, 3)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:              # (B, N, C) -> (B, N, 3)
+        return self.conv(self.mlp(x))
+
+
+class FlowNet3D(nn.Module):
+    """FlowNet3D; ``forward(pc1, pc2, feat1=None, feat2=None)`` returns the flow of ``pc1``'s points.
+
+    Clouds are ``(B, N, 3)`` (or unbatched ``(N, 3)``; the output follows), each frame with at least
+    ``config.sa_npoints[0]`` points, the two frames' counts free. The ``rgb`` variant needs colours
+    ``feat1`` ``(B, N1, 3)`` and ``feat2`` ``(B, N2, 3)``; ``xyz`` takes none. Inputs must have the
+    parameters' dtype and device (``model.double()``, ``model.to(device)``).
+    """
+
+    def __init__(self, config: FlowNet3DConfig | None = None):
+        super().__init__()
+        if config is None:
+            config = FlowNet3DConfig()
+        if not isinstance(config, FlowNet3DConfig):
+            raise ValueError(f"config must be a FlowNet3DConfig, got {type(config).__name__}")
+        self.config = c = config
+        bn = dict(eps=c.bn_eps, momentum=c.bn_momentum)
+
+        def sa(level: int, c_in: int) -> SetAbstraction:
+            return SetAbstraction(c.sa_npoints[level], c.sa_radii[level], c.sa_nsamples[level], c_in,
+                                  c.sa_mlps[level], **bn)
+
+        self.sa1 = sa(0, c.in_channels)                                   # shared by both frames
+        self.sa2 = sa(1, self.sa1.out_channels)                           # shared by both frames
+        self.embedding = FlowEmbedding(c.embedding_k, self.sa2.out_channels, c.embedding_mlp, **bn)
+        self.sa3 = sa(2, self.embedding.out_channels)
+        self.sa4 = sa(3, self.sa3.out_channels)
+        k, mlps, mlp2s = c.upconv_k, c.upconv_mlps, c.upconv_mlp2s
+        self.up1 = SetUpConv(k, self.sa4.out_channels, self.sa3.out_channels, mlps[0], mlp2s[0], **bn)
+        self.up2 = SetUpConv(k, self.up1.out_channels, self.sa2.out_channels + self.embedding.out_channels,
+                             mlps[1], mlp2s[1], **bn)
+        self.up3 = SetUpConv(k, self.up2.out_channels, self.sa1.out_channels, mlps[2], mlp2s[2], **bn)
+        self.fp = FeaturePropagation(self.up3.out_channels + c.in_channels, c.fp_mlp, **bn)
+        self.head = FlowHead(self.fp.out_channels, c.head_mlp, **bn)
+
+    def forward(self, pc1, pc2, feat1=None, feat2=None) -> torch.Tensor:
+        pc1, pc2, feat1, feat2, unbatched = self._check_inputs(pc1, pc2, feat1, feat2)
+        l1_xyz1, l1_f1 = self.sa1(pc1, feat1)                             # (B, 1024, 3), (B, 1024, 64)
+        l2_xyz1, l2_f1 = self.sa2(l1_xyz1, l1_f1)                         # (B, 256, 3), (B, 256, 128)
+        l1_xyz2, l1_f2 = self.sa1(pc2, feat2)                             # frame 2, same weights
+        l2_xyz2, l2_f2 = self.sa2(l1_xyz2, l1_f2)                         # (B, 256, 3), (B, 256, 128)
+        emb = self.embedding(l2_xyz1, l2_xyz2, l2_f1, l2_f2)              # (B, 256, 128)
+        l3_xyz, l3_f = self.sa3(l2_xyz1, emb)                             # (B, 64, 3), (B, 64, 256)
+        l4_xyz, l4_f = self.sa4(l3_xyz, l3_f)                             # (B, 16, 3), (B, 16, 512)
+        up = self.up1(l3_xyz, l4_xyz, l3_f, l4_f)                         # (B, 64, 256)
+        up = self.up2(l2_xyz1, l3_xyz, torch.cat([l2_f1, emb], dim=-1), up)  # (B, 256, 256)
+        up = self.up3(l1_xyz1, l2_xyz1, l1_f1, up)                        # (B, 1024, 256)
+        x = self.fp(pc1, l1_xyz1, feat1, up)                              # (B, N, 256)
+        flow = self.head(x)                                               # (B, N, 3)
+        return flow[0] if unbatched else flow
+
+    def _check_inputs(self, pc1, pc2, feat1, feat2):
+        ref = next(self.parameters())
+        pc1, unbatched1 = as_batched(pc1, "pc1")
+        pc2, unbatched2 = as_batched(pc2, "pc2")
+        if unbatched1 != unbatched2:
+            raise ValueError(f"pc1 and pc2 must both be batched (B, N, 3) or both (N, 3), got "
+                             f"{'un' if unbatched1 else ''}batched pc1 and {'un' if unbatched2 else ''}batched pc2")
+        same_batch(pc1, pc2, "pc1", "pc2")
+        feats = {"feat1": feat1, "feat2": feat2}
+        if self.config.in_channels == 0:
+            given = [name for name, f in feats.items() if f is not None]
+            if given:
+                raise ValueError(f"{', '.join(given)} given, but this is the 'xyz' variant, which takes no "
+                                 f"input features (build FlowNet3DConfig(features='rgb') to use colours)")
+        else:
+            for (name, f), pc, pc_name in zip(feats.items(), (pc1, pc2), ("pc1", "pc2")):
+                if f is None:
+                    raise ValueError(f"{name} is required: the '{self.config.features}' variant takes "
+                                     f"{self.config.in_channels} feature channels per point")
+                f, unbatched_f = as_batched(f, name, dim=self.config.in_channels)
+                if unbatched_f != unbatched1 or f.shape[:2] != pc.shape[:2]:
+                    raise ValueError(f"{name} must have shape {tuple(pc.shape[:2]) + (self.config.in_channels,)} "
+                                     f"to match {pc_name} (unbatched: without the batch axis), got "
+                                     f"{tuple(f.shape[1:]) if unbatched_f else tuple(f.shape)}")
+                feats[name] = f
+        tensors = {"pc1": pc1, "pc2": pc2, **{k: v for k, v in feats.items() if v is not None}}
+        for name, t in tensors.items():
+            if t.dtype != ref.dtype:
+                raise ValueError(f"{name} has dtype {t.dtype} but the model's parameters are {ref.dtype}; "
+                                 f"cast the input or the model (model.double() / model.float())")
+            if t.device != ref.device:
+                raise ValueError(f"{name} is on {t.device} but the model is on {ref.device}")
+        need = self.config.min_points
+        for name, t in (("pc1", pc1), ("pc2", pc2)):
+            if t.shape[1] < need:
+                raise ValueError(f"{name} has {t.shape[1]} points but sa1 samples {need}; each frame needs "
+                                 f"at least {need} points (config.sa_npoints[0])")
+        return pc1, pc2, feats["feat1"], feats["feat2"], unbatched1
+
+    def set_bn_momentum(self, momentum: float) -> None:
+        """Set every BatchNorm's momentum (PyTorch convention: 1 - TF's ``bn_decay``)."""
+        if not 0.0 <= float(momentum) <= 1.0:
+            raise ValueError(f"momentum must be in [0, 1], got {momentum}")
+        for m in self.modules():
+            if isinstance(m, nn.BatchNorm1d):
+                m.momentum = float(momentum)
+
+
+def bn_momentum_at(samples_seen: int, initial: float = 0.5, rate: float = 0.5,
+                   every: int = 200_000, floor: float = 0.01) -> float:
+    """TF FlowNet3D's BatchNorm schedule in PyTorch's convention: ``max(floor, initial *
+    rate ** (samples_seen // every))`` (TF: ``bn_decay = min(0.99, 1 - momentum)``, staircase)."""
+    if isinstance(samples_seen, bool) or not isinstance(samples_seen, (int, np.integer)) or samples_seen < 0:
+        raise ValueError(f"samples_seen must be a non-negative integer, got {samples_seen!r}")
+    return max(floor, initial * rate ** (int(samples_seen) // every))
+
+
+def load_params(model: FlowNet3D, params: dict) -> FlowNet3D:
+    """Load a name -> array mapping into ``model``, strictly: missing, unexpected or misshapen
+    entries raise one `ValueError` listing all of them (never a silently half-loaded model).
+    ``bn.num_batches_tracked`` counters may be absent (they do not change the forward pass)."""
+    if not isinstance(params, dict):
+        raise ValueError(f"params must be a dict of name -> array, got {type(params).__name__}")
+    state = model.state_dict()
+    optional = {k for k in state if k.endswith(".num_batches_tracked")}
+    missing = sorted(set(state) - set(params) - optional)
+    unexpected = sorted(set(params) - set(state))
+    misshapen = sorted(f"{k}: {tuple(np.shape(params[k]))} (want {tuple(state[k].shape)})"
+                       for k in set(state) & set(params) if tuple(np.shape(params[k])) != tuple(state[k].shape))
+    problems = [f"{what} {items}" for what, items in
+                (("missing", missing), ("unexpected", unexpected), ("misshapen", misshapen)) if items]
+    if problems:
+        raise ValueError("params do not match the FlowNet3D configuration: " + "; ".join(problems))
+    with torch.no_grad():
+        for k, v in params.items():
+            v = torch.as_tensor(np.asarray(v) if not isinstance(v, torch.Tensor) else v)
+            if state[k].is_floating_point() and not bool(torch.isfinite(v).all()):
+                raise ValueError(f"params[{k!r}] has a non-finite value (NaN or inf)")
+            state[k].copy_(v)
+    return model
+
+
+def flownet3d_forward(params: dict, pc1, pc2, feat1=None, feat2=None,
+                      config: FlowNet3DConfig | None = None) -> torch.Tensor:
+    """The reference's functional form (`reference.flownet3d.flownet3d_forward`): eval-mode flow
+    ``(N, 3)`` (or ``(B, N, 3)``) of ``pc1`` for the weights ``params`` (state-dict names).
+
+    ``config`` defaults to the paper's, with the variant read off the call (``rgb`` if ``feat1``
+    is given, else ``xyz``). Computes in the dtype of ``pc1`` on its device.
+    """
+    if config is None:
+        config = FlowNet3DConfig(features="rgb" if feat1 is not None else "xyz")
+    pc1_t, _ = as_batched(pc1, "pc1")
+    model = load_params(FlowNet3D(config), params).to(device=pc1_t.device, dtype=pc1_t.dtype).eval()
+    with torch.no_grad():
+        return model(pc1, pc2, feat1, feat2)
+
+
+def save_npz(model: FlowNet3D, path) -> Path:
+    """Write ``model``'s state dict as NumPy arrays (names as in ``state_dict()``) plus its
+    configuration as JSON under ``"__config__"``, to ``path`` (atomically). Read it back with
+    `load_npz`, or without torch with ``reference.flownet3d.load_npz``."""
+    path = Path(path)
+    arrays = {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}
+    arrays[CONFIG_KEY] = np.array(model.config.to_json())
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_npz(path, map_location="cpu") -> FlowNet3D:
+    """The `FlowNet3D` saved by `save_npz`, strictly loaded (see `load_params`), on ``map_location``."""
+    params, config = read_weights_npz(path)
+    try:
+        model = load_params(FlowNet3D(config), params)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    return model.to(map_location)
