@@ -1,0 +1,366 @@
+"""`python -m fast.evaluate CHECKPOINT --data DIR`: scene-flow metrics of a trained FlowNet3D.
+
+Reads a checkpoint written by `python -m fast.train` (strictly: every weight of the model must be in
+it and nothing else), runs it over a folder of FlowNet3D's FlyingThings3D or KITTI `.npz` files and
+prints EPE, ACC(0.05), ACC(0.10), ADE and the outlier rate under both metric protocols of SPEC.md
+(`flownet3d`: FlowNet3D's evaluation; `hpl`: HPLFlowNet and later papers), beside the zero-flow
+baseline on the same pairs. Each figure is the mean over samples of a per-sample mean, as in
+FlowNet3D's `evaluate.py`.
+
+Two options reproduce what FlowNet3D and FlowNet3D++ did at test time:
+
+* `--reorderings R` averages the predictions over R random re-orderings of both input clouds
+  (FlowNet3D's test-time averaging, R = 10): farthest point sampling starts at index 0 and ball query
+  takes the first points in index order, so the network's output depends on the order of its input.
+  R = 1 (the default) evaluates the points in the order the loader gives them.
+* `--scale sx sy sz` multiplies both clouds per axis before the network and divides the predicted
+  flow by the same factors after it, for data at another scale than FlyingThings3D (FlowNet3D++
+  resizes KITTI to FlyingThings3D's extent, x in [-15, 15] m, y in [-8, 8] m, z in [0, 35] m).
+  Metrics are computed in the data's own units.
+
+Examples::
+
+    python -m fast.evaluate runs/synthetic-xyz-l2+pp+cos-s0/best.pt --data ~/data/flyingthings3d
+    python -m fast.evaluate best.pt --data ~/data/kitti --format kitti --reorderings 10 --json kitti.json
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+import torch
+
+from ._checks import as_batched, as_int, as_positive, same_batch
+from .metrics import scene_flow_metrics
+
+PROTOCOLS = ("flownet3d", "hpl")
+METRICS = ("epe", "acc05", "acc10", "ade_deg", "outliers")  # the per-sample figures a table shows
+# header, scale factor and format of each metric in a printed table (ACC and outliers in percent)
+_COLUMNS = {"epe": ("EPE", 1.0, "{:.4f}"), "acc05": ("ACC05 %", 100.0, "{:.2f}"),
+            "acc10": ("ACC10 %", 100.0, "{:.2f}"), "ade_deg": ("ADE deg", 1.0, "{:.2f}"),
+            "outliers": ("outliers %", 100.0, "{:.2f}")}
+CHECKPOINT_KEYS = ("model", "model_config")  # what a checkpoint must hold to be evaluated
+
+
+# --------------------------------------------------------------------------------------------------
+# prediction
+# --------------------------------------------------------------------------------------------------
+def _gather_points(x: torch.Tensor | None, order: torch.Tensor) -> torch.Tensor | None:
+    """`x[b, order[b]]` for a `(B, N, C)` tensor and a `(B, N)` permutation."""
+    if x is None:
+        return None
+    return torch.gather(x, 1, order.unsqueeze(-1).expand(-1, -1, x.shape[-1]))  # (B, N, C)
+
+
+def predict_flow(model: torch.nn.Module, pc1, pc2, feat1=None, feat2=None, reorderings: int = 1,
+                 scale=None, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Flow `(B, N, 3)` predicted by `model` for frame 1 `pc1 (B, N, 3)` towards frame 2 `pc2 (B, M, 3)`.
+
+    `scale` (3 floats, or None for 1, 1, 1) multiplies the coordinates of both clouds per axis before
+    the network; the predicted flow is divided by it, so the result is in the input's units.
+    `reorderings` > 1 averages the predictions over that many independent random permutations of
+    both clouds (drawn from `generator`), each mapped back to the input order before averaging
+    (FlowNet3D's test-time averaging); 1 uses the input order. The model is called as it is (set
+    `model.eval()` for running BatchNorm statistics) under the caller's grad mode.
+    """
+    pc1, _ = as_batched(pc1, "pc1")
+    pc2, _ = as_batched(pc2, "pc2")
+    same_batch(pc1, pc2, "pc1", "pc2")
+    if feat1 is not None or feat2 is not None:
+        if feat1 is None or feat2 is None:
+            raise ValueError("feat1 and feat2 must be given together (or both None)")
+        feat1, _ = as_batched(feat1, "feat1", dim=None)
+        feat2, _ = as_batched(feat2, "feat2", dim=None)
+        if feat1.shape[:2] != pc1.shape[:2] or feat2.shape[:2] != pc2.shape[:2]:
+            raise ValueError(f"feat1 {tuple(feat1.shape)} / feat2 {tuple(feat2.shape)} must have one row "
+                             f"per point of pc1 {tuple(pc1.shape)} / pc2 {tuple(pc2.shape)}")
+    reorderings = as_int(reorderings, "reorderings", low=1)
+    s = torch.ones(3, dtype=pc1.dtype, device=pc1.device)
+    if scale is not None:
+        scale = [as_positive(v, "scale") for v in scale]
+        if len(scale) != 3:
+            raise ValueError(f"scale must have 3 factors (x, y, z), got {len(scale)}")
+        s = torch.tensor(scale, dtype=pc1.dtype, device=pc1.device)  # (3,)
+    pc1, pc2 = pc1 * s, pc2 * s
+    if reorderings == 1:
+        return model(pc1, pc2, feat1, feat2) / s  # (B, N, 3)
+    b, n, m = pc1.shape[0], pc1.shape[1], pc2.shape[1]
+    total = torch.zeros_like(pc1)  # (B, N, 3)
+    for _ in range(reorderings):
+        order1 = torch.argsort(torch.rand(b, n, generator=generator), dim=1).to(pc1.device)  # (B, N)
+        order2 = torch.argsort(torch.rand(b, m, generator=generator), dim=1).to(pc1.device)  # (B, M)
+        flow = model(_gather_points(pc1, order1), _gather_points(pc2, order2),
+                     _gather_points(feat1, order1), _gather_points(feat2, order2))  # (B, N, 3), permuted
+        total.scatter_add_(1, order1.unsqueeze(-1).expand(-1, -1, 3), flow)  # back to the input order
+    return total / reorderings / s
+
+
+def _features(batch: dict, model: torch.nn.Module, device) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """Frame colours for an `rgb` model, None for an `xyz` one."""
+    if model.config.in_channels == 0:
+        return None, None
+    return batch["feat1"].to(device), batch["feat2"].to(device)
+
+
+@torch.no_grad()
+def evaluate_model(model: torch.nn.Module, loader: Iterable[dict], device=None,
+                   protocols: Iterable[str] = PROTOCOLS, reorderings: int = 1, scale=None, seed: int = 0,
+                   max_batches: int | None = None, progress: bool = False) -> dict[str, dict[str, dict[str, np.ndarray]]]:
+    """Per-sample metrics of `model` and of the zero-flow baseline over the batches of `loader`.
+
+    Returns `{"model": {protocol: {metric: (S,) array}}, "zero": {...}}` for the S samples seen, the
+    metrics being those of `fast.scene_flow_metrics` (epe, acc05, acc10, ade_deg, outliers, n_points,
+    n_moving). The model is put in eval mode (BatchNorm running statistics) and restored afterwards.
+    `max_batches` stops early (used by `--dry-run`). Re-orderings are drawn from a generator seeded
+    with `seed`, so an evaluation is repeatable.
+    """
+    protocols = tuple(protocols)
+    for p in protocols:
+        if p not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {PROTOCOLS}, got {p!r}")
+    if device is None:
+        device = next(model.parameters()).device
+    generator = torch.Generator().manual_seed(as_int(seed, "seed"))
+    dtype = next(model.parameters()).dtype
+    was_training = model.training
+    model.eval()
+    out = {who: {p: {} for p in protocols} for who in ("model", "zero")}
+    try:
+        batches = loader
+        if progress:
+            from tqdm import tqdm
+            batches = tqdm(loader, desc="evaluate", unit="batch", leave=False)
+        for i, batch in enumerate(batches):
+            if max_batches is not None and i >= max_batches:
+                break
+            pc1, pc2 = batch["pc1"].to(device, dtype), batch["pc2"].to(device, dtype)  # (B, N, 3)
+            gt, mask = batch["flow"].to(device, dtype), batch["mask"].to(device)  # (B, N, 3), (B, N)
+            feat1, feat2 = _features(batch, model, device)
+            if feat1 is not None:
+                feat1, feat2 = feat1.to(dtype), feat2.to(dtype)
+            pred = predict_flow(model, pc1, pc2, feat1, feat2, reorderings, scale, generator)  # (B, N, 3)
+            for who, flow in (("model", pred), ("zero", torch.zeros_like(gt))):
+                for p in protocols:
+                    for key, value in scene_flow_metrics(flow, gt, mask, protocol=p).items():
+                        out[who][p].setdefault(key, []).append(value.detach().double().cpu().numpy())
+    finally:
+        model.train(was_training)
+    if not out["model"][protocols[0]]:
+        raise ValueError("loader yielded no batch to evaluate")
+    return {who: {p: {k: np.concatenate(v) for k, v in d.items()} for p, d in by_p.items()}
+            for who, by_p in out.items()}
+
+
+def summarise(per_sample: dict[str, np.ndarray]) -> dict[str, float]:
+    """A data set's figures: the mean over samples of each per-sample metric (FlowNet3D's convention).
+
+    Samples where a metric is undefined (ADE of a sample without moving points is NaN) are left out of
+    that metric's mean; a metric undefined on every sample stays NaN and prints as `n/a`.
+    """
+    summary = {}
+    for key in METRICS:
+        v = np.asarray(per_sample[key], dtype=np.float64)
+        ok = np.isfinite(v)
+        summary[key] = float(v[ok].mean()) if ok.any() else math.nan
+    summary["samples"] = int(len(per_sample["epe"]))
+    return summary
+
+
+def format_table(rows: list[tuple[str, dict[str, float]]]) -> str:
+    """A plain-text table with one row per `(label, summary)` and the columns of `METRICS`."""
+    header = ["", *(_COLUMNS[k][0] for k in METRICS), "samples"]
+    body = [[label, *("n/a" if math.isnan(s[k]) else _COLUMNS[k][2].format(s[k] * _COLUMNS[k][1])
+                      for k in METRICS), str(s["samples"])] for label, s in rows]
+    widths = [max(len(r[c]) for r in [header, *body]) for c in range(len(header))]
+    line = lambda r: "  ".join(x.ljust(w) if c == 0 else x.rjust(w) for c, (x, w) in enumerate(zip(r, widths)))
+    return "\n".join([line(header), "  ".join("-" * w for w in widths), *map(line, body)])
+
+
+def summary_rows(results: dict, model_label: str = "FlowNet3D") -> list[tuple[str, dict[str, float]]]:
+    """`(label, summary)` rows of an `evaluate_model` result: the model and zero flow, per protocol."""
+    rows = []
+    for p in results["model"]:
+        rows.append((f"{model_label} [{p}]", summarise(results["model"][p])))
+        rows.append((f"zero flow [{p}]", summarise(results["zero"][p])))
+    return rows
+
+
+# --------------------------------------------------------------------------------------------------
+# checkpoints and data
+# --------------------------------------------------------------------------------------------------
+def load_checkpoint(path, map_location="cpu") -> dict:
+    """The dictionary saved by `fast.train` at `path`, checked to hold a model and its configuration."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"checkpoint {path} does not exist or is not a file")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # a truncated or foreign file: say which one
+        raise ValueError(f"checkpoint {path} cannot be read by torch.load: {e}") from e
+    if not isinstance(ckpt, dict) or any(k not in ckpt for k in CHECKPOINT_KEYS):
+        got = sorted(ckpt) if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise ValueError(f"checkpoint {path} must be a dict with keys {CHECKPOINT_KEYS} as written by "
+                         f"`python -m fast.train`, got {got}")
+    return ckpt
+
+
+def load_state_strict(model: torch.nn.Module, state: dict, source: str = "checkpoint") -> None:
+    """`model.load_state_dict(state)` that fails with a `ValueError` listing every missing or unexpected
+    key and every shape mismatch (pretrained weights that silently miss layers are a known trap)."""
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shapes = sorted(f"{k}: {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+                    for k in set(own) & set(state) if tuple(state[k].shape) != tuple(own[k].shape))
+    if missing or unexpected or shapes:
+        raise ValueError(f"{source} does not match the model: missing keys {missing}, unexpected keys "
+                         f"{unexpected}, shape mismatches {shapes}")
+    model.load_state_dict(state, strict=True)
+
+
+def model_from_checkpoint(ckpt: dict, source: str = "checkpoint", device="cpu") -> torch.nn.Module:
+    """The FlowNet3D described by `ckpt["model_config"]` with the weights `ckpt["model"]`, strictly."""
+    from .model import FlowNet3D, FlowNet3DConfig
+
+    cfg = ckpt["model_config"]
+    try:
+        model = FlowNet3D(FlowNet3DConfig(**cfg))
+    except TypeError as e:
+        raise ValueError(f"{source}: model_config {cfg} is not a FlowNet3DConfig: {e}") from e
+    load_state_strict(model, ckpt["model"], source)
+    return model.to(device)
+
+
+def detect_format(root) -> str:
+    """`"ft3d"` or `"kitti"` from the keys of the first `.npz` under `root` (FT3D: `points1`, KITTI: `pos1`)."""
+    root = Path(root)
+    first = next(iter(sorted(root.rglob("*.npz"))), None)
+    if first is None:
+        raise ValueError(f"data folder {root} holds no .npz file")
+    try:
+        with np.load(first) as f:
+            keys = set(f.files)
+    except Exception as e:
+        raise ValueError(f"data file {first} cannot be read as .npz: {e}") from e
+    if "points1" in keys:
+        return "ft3d"
+    if "pos1" in keys:
+        return "kitti"
+    raise ValueError(f"data file {first} is neither FlyingThings3D (points1, points2, ...) nor KITTI "
+                     f"(pos1, pos2, gt) .npz: keys {sorted(keys)}")
+
+
+def open_dataset(root, fmt: str = "auto", npoints: int = 2048, seed: int = 0, train: bool = False):
+    """The `fast.data` Dataset of a FlowNet3D data folder (FT3D: its `train/` or `test/` split)."""
+    from .data import KITTI, FlyingThings3D
+
+    root = Path(root)
+    if not root.is_dir():
+        raise ValueError(f"data folder {root} does not exist")
+    if fmt not in ("auto", "ft3d", "kitti"):
+        raise ValueError(f"format must be 'auto', 'ft3d' or 'kitti', got {fmt!r}")
+    if fmt == "auto":
+        fmt = detect_format(root)
+    if fmt == "kitti":
+        return KITTI(root, npoints=npoints, seed=seed)
+    return FlyingThings3D(root, npoints=npoints, train=train, seed=seed)
+
+
+# --------------------------------------------------------------------------------------------------
+# command line
+# --------------------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m fast.evaluate", description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("checkpoint", help="a checkpoint written by `python -m fast.train` (last.pt or best.pt)")
+    parser.add_argument("--data", required=True,
+                        help="folder of FlowNet3D .npz files: FlyingThings3D (points1, points2, color1, color2, "
+                             "flow, valid_mask1; its test/ split is used) or KITTI (pos1, pos2, gt)")
+    parser.add_argument("--format", choices=("auto", "ft3d", "kitti"), default="auto",
+                        help="data format; auto reads the keys of the first file")
+    parser.add_argument("--protocol", choices=("both", *PROTOCOLS), default="both",
+                        help="metric protocol: flownet3d (<= thresholds, FlowNet3D), hpl (< thresholds, "
+                             "relative error over |gt| + 1e-4, HPLFlowNet and later), or both")
+    parser.add_argument("--npoints", type=int, default=None,
+                        help="points per frame drawn from each file (default: the checkpoint's training npoints)")
+    parser.add_argument("--reorderings", type=int, default=1,
+                        help="average predictions over this many random re-orderings of the input "
+                             "(FlowNet3D used 10); 1 = the loader's order")
+    parser.add_argument("--scale", type=float, nargs=3, metavar=("SX", "SY", "SZ"), default=None,
+                        help="per-axis factors applied to the input clouds (and undone on the predicted flow) "
+                             "for data at another scale than FlyingThings3D")
+    parser.add_argument("--batch-size", type=int, default=8, help="pairs per forward pass")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the point sampling and the re-orderings")
+    parser.add_argument("--device", default="auto", help="torch device; auto = cuda if available, else cpu")
+    parser.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    parser.add_argument("--csv", type=Path, default=None, help="also write the table (one row per model/protocol) as CSV")
+    parser.add_argument("--json", type=Path, default=None, help="also write the figures and the options as JSON")
+    return parser
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        return torch.device(name)
+    except RuntimeError as e:
+        raise ValueError(f"--device: {e}") from e
+
+
+def write_csv(path: Path, rows: list[tuple[str, dict[str, float]]]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["row", *METRICS, "samples"])
+        for label, s in rows:
+            w.writerow([label, *(s[k] for k in METRICS), s["samples"]])
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Command-line entry point; returns `{"options": ..., "results": {row label: summary}}`."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        as_int(args.batch_size, "--batch-size", low=1)
+        as_int(args.workers, "--workers", low=0)
+        as_int(args.reorderings, "--reorderings", low=1)
+        if args.npoints is not None:
+            as_int(args.npoints, "--npoints", low=1)
+        if args.scale is not None:
+            for v in args.scale:
+                as_positive(v, "--scale")
+        device = resolve_device(args.device)
+        ckpt = load_checkpoint(args.checkpoint)
+        model = model_from_checkpoint(ckpt, f"checkpoint {args.checkpoint}", device)
+        npoints = args.npoints or int(ckpt.get("config", {}).get("npoints", 2048))
+        dataset = open_dataset(args.data, args.format, npoints=npoints, seed=args.seed, train=False)
+    except ValueError as e:
+        parser.error(str(e))
+    loader = torch.utils.data.DataLoader(dataset, batch_size=args.batch_size, shuffle=False,
+                                         num_workers=args.workers)
+    protocols = PROTOCOLS if args.protocol == "both" else (args.protocol,)
+    results = evaluate_model(model, loader, device, protocols, args.reorderings, args.scale, args.seed,
+                             progress=sys.stderr.isatty())
+    rows = summary_rows(results)
+    print(f"{args.checkpoint} on {args.data} ({len(dataset)} pairs, {npoints} points, "
+          f"{args.reorderings} ordering(s), scale {args.scale or [1.0, 1.0, 1.0]})")
+    print(format_table(rows))
+    report = {"options": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+              "results": dict(rows)}
+    if args.csv is not None:
+        write_csv(args.csv, rows)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2, allow_nan=True) + "\n")
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,678 @@
+"""`python -m fast.train`: train FlowNet3D with the FlowNet3D++ losses.
+
+With no arguments it trains a scaled-down FlowNet3D on the built-in procedural data set
+(`fast.synthetic`, generated and cached on first use) in a few minutes on 2 CPU cores and ends with a
+table of held-out metrics beside the zero-flow baseline. With `--data DIR` (FlowNet3D's processed
+FlyingThings3D, or any folder of that format with `train/` and `test/`) the defaults are FlowNet3D's
+training recipe, which FlowNet3D++ keeps:
+
+* Adam, learning rate 1e-3, staircase decay x0.7 every 10 epochs (FlowNet3D: every 200k samples,
+  about 10 epochs of its 20k pairs), floored at 1e-5; batch 16; 2048 points per frame drawn at random
+  from the file's 8192, afresh every epoch; 151 epochs; no weight decay, no augmentation.
+* BatchNorm momentum following TensorFlow's `bn_decay` schedule, 0.5 -> 0.99 in TF's terms
+  (PyTorch momentum 0.5, halved with every learning-rate step, floored at 0.01).
+* Xavier-initialised weights (in `fast.model`).
+
+The loss is selectable: `l2` (the paper's L2, the mean norm of the error), `sql2` (FlowNet3D's original
+`mean ||error||^2 / 2`), each optionally plus `pp` (point-to-plane, Eq. 2, weight 1.3) and `cos` (cosine
+distance, weight 0.9): `l2+pp+cos` is FlowNet3D++.
+
+Each run writes `runs/<name>/` (the name made of the data, the input, the loss, the sizes and the seed):
+`config.json`, `metrics.csv` (one row per epoch: training loss terms, validation EPE / ACC05 / ACC10 /
+ADE / outliers, learning rate, time), TensorBoard scalars (`tensorboard --logdir runs`), and the
+checkpoints `last.pt` (every epoch) and `best.pt` (lowest validation EPE) with model, optimiser,
+scheduler, step, epoch, configuration and RNG states, each written atomically. `--resume RUN_DIR`
+continues a run to the same weights an uninterrupted run reaches. Under `torchrun --nproc_per_node=N`
+the same command trains with DistributedDataParallel (gloo on CPU, nccl on GPU); `--batch-size` stays
+the global batch, split over the processes.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, DistributedSampler, Subset
+
+from .evaluate import PROTOCOLS, evaluate_model, format_table, summarise, summary_rows
+from .losses import cosine_loss, l2_loss, point_to_plane_loss, squared_l2_loss
+
+LOSSES = ("l2", "l2+pp", "l2+cos", "l2+pp+cos", "sql2", "sql2+pp", "sql2+cos", "sql2+pp+cos")
+CHECKPOINT_VERSION = 1
+
+
+def _opt(default, help: str, **meta):
+    """A config field with its `--help` text (and optional argparse `choices`/`nargs`)."""
+    return field(default=default, metadata={"help": help, **meta})
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on; the defaults are FlowNet3D's recipe (module docstring).
+
+    `QUICK` (below) overrides the sizes for the few-minute run on the built-in data. Bad values raise
+    `ValueError` naming the option; `from_dict` refuses unknown keys.
+    """
+
+    # --- data
+    data: str | None = _opt(None, "FlyingThings3D-format folder (train/ and test/, or FlowNet3D's TRAIN_*/TEST_* "
+                                  "files); none = the built-in procedural data set")
+    synthetic_train: int = _opt(2000, "built-in data set only: training pairs to generate (cached)")
+    synthetic_test: int = _opt(200, "built-in data set only: held-out pairs to generate (cached)")
+    npoints: int = _opt(2048, "points per frame, drawn at random from each file (FlowNet3D: 2048 of 8192)")
+    input: str = _opt("rgb", "network input: rgb = colours as point features (FlowNet3D's model_concat_upsa), "
+                             "xyz = coordinates only", choices=("rgb", "xyz"))
+    # --- model (the layer widths are always the paper's; these scale the point counts down)
+    sa_npoints: tuple = _opt((1024, 256, 64, 16), "points kept by farthest point sampling at sa1..sa4 "
+                                                   "(FlowNet3D: 1024 256 64 16 for 2048 input points)", nargs=4)
+    embedding_k: int = _opt(64, "frame-2 neighbours per frame-1 point in the flow embedding (FlowNet3D: 64)")
+    # --- loss
+    loss: str = _opt("l2+pp+cos", "training loss: l2 (mean error norm, the paper's), sql2 (FlowNet3D's "
+                                  "mean squared error / 2), +pp point-to-plane, +cos cosine distance; "
+                                  "l2+pp+cos is FlowNet3D++", choices=LOSSES)
+    lambda_pp: float = _opt(1.3, "weight of the point-to-plane term (the paper's best)")
+    lambda_cos: float = _opt(0.9, "weight of the cosine-distance term (the paper's best)")
+    # --- optimisation
+    epochs: int = _opt(151, "training epochs (FlowNet3D: 151; FlowNet3D++'s best rows: 200)")
+    batch_size: int = _opt(16, "pairs per optimiser step, over all processes (FlowNet3D: 16)")
+    lr: float = _opt(1e-3, "Adam learning rate at the start (FlowNet3D: 1e-3)")
+    lr_decay: float = _opt(0.7, "staircase learning-rate factor (FlowNet3D: 0.7)")
+    lr_decay_epochs: int = _opt(10, "epochs between learning-rate (and BatchNorm momentum) steps "
+                                    "(FlowNet3D: 200k samples, about 10 epochs)")
+    lr_min: float = _opt(1e-5, "floor of the learning rate (FlowNet3D: 1e-5)")
+    bn_momentum: float = _opt(0.5, "initial BatchNorm momentum, PyTorch's convention = 1 - TF decay "
+                                   "(FlowNet3D: TF bn_decay 0.5)")
+    bn_momentum_decay: float = _opt(0.5, "BatchNorm momentum factor at each step (FlowNet3D: 0.5)")
+    bn_momentum_min: float = _opt(0.01, "floor of the BatchNorm momentum (FlowNet3D: TF decay capped at 0.99)")
+    # --- run
+    seed: int = _opt(0, "seed of the weights, the point sampling and the data order")
+    val_samples: int = _opt(0, "held-out pairs evaluated each epoch (0 = all)")
+    workers: int = _opt(2, "DataLoader worker processes per training process")
+    threads: int = _opt(0, "torch CPU threads per process (0 = the usable cores / local processes)")
+    device: str = _opt("auto", "torch device (auto = the local GPU if there is one, else cpu)")
+    deterministic: bool = _opt(False, "torch.use_deterministic_algorithms (bit-exact reruns on GPU, slower)")
+    runs_dir: str = _opt("runs", "parent folder of the run folders")
+    name: str = _opt("", "run folder name (empty = made from the data, input, loss, sizes and seed)")
+
+    def __post_init__(self):
+        from ._checks import as_int, as_positive
+
+        def flag(name):
+            return "--" + name.replace("_", "-")
+
+        for name, low in (("synthetic_train", 1), ("synthetic_test", 1), ("npoints", 1), ("embedding_k", 1),
+                          ("epochs", 1), ("batch_size", 1), ("lr_decay_epochs", 1), ("seed", 0),
+                          ("val_samples", 0), ("workers", 0), ("threads", 0)):
+            setattr(self, name, as_int(getattr(self, name), flag(name), low=low))
+        for name, allow_zero in (("lambda_pp", True), ("lambda_cos", True), ("lr", False), ("lr_min", True),
+                                 ("lr_decay", False), ("bn_momentum", False), ("bn_momentum_decay", False),
+                                 ("bn_momentum_min", True)):
+            setattr(self, name, as_positive(getattr(self, name), flag(name), allow_zero=allow_zero))
+        for name in ("lr_decay", "bn_momentum", "bn_momentum_decay", "bn_momentum_min"):
+            if getattr(self, name) > 1:
+                raise ValueError(f"{flag(name)} must be <= 1, got {getattr(self, name)}")
+        if self.lr_min > self.lr:
+            raise ValueError(f"--lr-min ({self.lr_min}) must not exceed --lr ({self.lr})")
+        for name in ("input", "loss"):
+            choices = TrainConfig.__dataclass_fields__[name].metadata["choices"]
+            if getattr(self, name) not in choices:
+                raise ValueError(f"{flag(name)} must be one of {', '.join(choices)}; got {getattr(self, name)!r}")
+        try:
+            self.sa_npoints = tuple(as_int(v, "--sa-npoints", low=1) for v in self.sa_npoints)
+        except TypeError:
+            raise ValueError(f"--sa-npoints must be 4 integers, got {self.sa_npoints!r}") from None
+        if len(self.sa_npoints) != 4:
+            raise ValueError(f"--sa-npoints must be 4 integers (sa1..sa4), got {self.sa_npoints!r}")
+        if self.sa_npoints[0] > self.npoints:
+            raise ValueError(f"--sa-npoints: sa1 keeps {self.sa_npoints[0]} points, more than --npoints "
+                             f"{self.npoints} per frame")
+        if self.data is not None and not isinstance(self.data, str):
+            self.data = str(self.data)
+        for name in ("device", "runs_dir", "name"):
+            if not isinstance(getattr(self, name), str):
+                raise ValueError(f"{flag(name)} must be a string, got {getattr(self, name)!r}")
+        if "/" in self.name or self.name in (".", ".."):
+            raise ValueError(f"--name must be a plain folder name, got {self.name!r}")
+        if not isinstance(self.deterministic, bool):
+            raise ValueError(f"--deterministic must be true or false, got {self.deterministic!r}")
+        self.model_config()  # the network must accept the sizes (its own checks name the field)
+
+    def model_config(self):
+        """The `fast.model.FlowNet3DConfig` of this run: the paper's widths, these point counts."""
+        from .model import FlowNet3DConfig
+
+        try:
+            return FlowNet3DConfig(features=self.input, sa_npoints=self.sa_npoints, embedding_k=self.embedding_k,
+                                   bn_momentum=self.bn_momentum)
+        except ValueError as e:
+            raise ValueError(f"--sa-npoints / --embedding-k: {e}") from None
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        """Inverse of `to_dict`; unknown keys are an error, missing ones take the defaults."""
+        if not isinstance(d, dict):
+            raise ValueError(f"a training config must be a dict, got {type(d).__name__}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown training config keys {unknown}; known keys: {sorted(known)}")
+        d = dict(d)
+        if "sa_npoints" in d and isinstance(d["sa_npoints"], list):
+            d["sa_npoints"] = tuple(d["sa_npoints"])
+        return cls(**d)
+
+    def run_name(self) -> str:
+        """The run folder's name: `<data>-<input>-<loss>-n<points>-b<batch>-e<epochs>-s<seed>`."""
+        if self.name:
+            return self.name
+        data = Path(self.data).name if self.data else f"synthetic{self.synthetic_train}"
+        return f"{data}-{self.input}-{self.loss}-n{self.npoints}-b{self.batch_size}-e{self.epochs}-s{self.seed}"
+
+
+#: The built-in quick run (`python -m fast.train` with neither --data nor --preset): FlowNet3D's
+#: recipe with smaller clouds, a 4x thinner point hierarchy (the same layer widths), fewer pairs and
+#: epochs, and the learning-rate steps compressed to match, so it finishes in minutes on 2 CPU cores.
+QUICK = dict(synthetic_train=320, synthetic_test=64, npoints=512, sa_npoints=(256, 64, 16, 8), embedding_k=32,
+             epochs=12, batch_size=16, lr_decay_epochs=4, workers=0)
+PRESETS = {"flownet3d": {}, "quick": QUICK}
+
+
+# --------------------------------------------------------------------------------------------------
+# schedules
+# --------------------------------------------------------------------------------------------------
+def lr_factor(cfg: TrainConfig, epoch: int) -> float:
+    r"""Learning-rate multiplier at `epoch` (0-based): FlowNet3D's staircase with a floor,
+    $\max(\gamma^{\lfloor e / E_d \rfloor}, \mathrm{lr}_{min} / \mathrm{lr})$."""
+    return max(cfg.lr_decay ** (epoch // cfg.lr_decay_epochs), cfg.lr_min / cfg.lr)
+
+
+def bn_momentum(cfg: TrainConfig, epoch: int) -> float:
+    r"""BatchNorm momentum at `epoch` (PyTorch's convention): TF FlowNet3D's staircase
+    `bn_decay = min(0.99, 1 - 0.5 \cdot 0.5^{\lfloor s / S_d \rfloor})` as `1 - bn_decay`, its steps
+    counted in epochs like the learning rate's (`fast.model.bn_momentum_at` with epochs for samples)."""
+    from .model import bn_momentum_at
+
+    return bn_momentum_at(epoch, cfg.bn_momentum, cfg.bn_momentum_decay, every=cfg.lr_decay_epochs,
+                          floor=cfg.bn_momentum_min)
+
+
+# --------------------------------------------------------------------------------------------------
+# processes, devices, RNG
+# --------------------------------------------------------------------------------------------------
+@dataclass
+class Dist:
+    """This process's place in a (possibly single-process) run."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    local_world: int = 1
+    device: torch.device = torch.device("cpu")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(cfg: TrainConfig) -> Dist:
+    """Join the torchrun process group if there is one (`WORLD_SIZE` > 1) and pick the device."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank, local_rank = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
+    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", str(world)))
+    if cfg.device == "auto":
+        device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    else:
+        try:
+            device = torch.device(cfg.device)
+        except RuntimeError as e:
+            raise ValueError(f"--device: {e}") from None
+        if device.type == "cuda" and world > 1 and device.index is None:
+            device = torch.device(f"cuda:{local_rank}")
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {cfg.device}: CUDA is not available")
+        torch.cuda.set_device(device)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    if world > 1 and cfg.batch_size % world:
+        raise ValueError(f"--batch-size {cfg.batch_size} must be divisible by the {world} processes")
+    return Dist(rank, world, local_rank, local_world, device)
+
+
+def set_threads(cfg: TrainConfig, ctx: Dist) -> int:
+    """CPU threads: --threads, else the cores this process may use, shared by the local processes."""
+    if cfg.threads:
+        n = cfg.threads
+    else:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        n = max(1, cores // ctx.local_world)
+    torch.set_num_threads(n)
+    return n
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _worker_init(worker_id: int) -> None:
+    """Seed Python's and NumPy's global RNGs in a DataLoader worker from its torch seed (which the
+    loader derives from its generator, itself seeded per epoch), so augmentations stay repeatable."""
+    s = torch.initial_seed() % 2**32
+    random.seed(s)
+    np.random.seed(s)
+
+
+def rng_state() -> dict:
+    """Python, NumPy, torch (and CUDA) RNG states in a form `torch.load(weights_only=True)` accepts."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    state = {"python": random.getstate(), "torch": torch.get_rng_state(),
+             "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                       "has_gauss": int(has_gauss), "cached_gaussian": float(cached)}}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    random.setstate(_tuples(state["python"]))
+    n = state["numpy"]
+    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available() and len(state["cuda"]) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _tuples(x):
+    return tuple(_tuples(v) for v in x) if isinstance(x, (list, tuple)) else x
+
+
+# --------------------------------------------------------------------------------------------------
+# files
+# --------------------------------------------------------------------------------------------------
+def atomic_save(obj, path: Path) -> None:
+    """`torch.save` to a temporary file beside `path`, then rename: a crash never leaves half a file."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+class MetricsCSV:
+    """`metrics.csv`: one row per epoch; on resume, rows after the checkpoint's epoch are dropped."""
+
+    def __init__(self, path: Path, columns: list[str], keep_epochs: int | None = None):
+        self.path, self.columns = path, columns
+        rows = []
+        if keep_epochs is not None and path.exists():
+            with open(path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["epoch"]) <= keep_epochs]
+        with open(path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=columns)
+            w.writeheader()
+            w.writerows({k: r.get(k, "") for k in columns} for r in rows)
+
+    def append(self, row: dict) -> None:
+        with open(self.path, "a", newline="") as f:
+            csv.DictWriter(f, fieldnames=self.columns).writerow({k: row.get(k, "") for k in self.columns})
+
+
+# --------------------------------------------------------------------------------------------------
+# data
+# --------------------------------------------------------------------------------------------------
+def data_root(cfg: TrainConfig, ctx: Dist) -> Path:
+    """The data folder: --data, or the built-in set (generated by rank 0 once, then cached)."""
+    if cfg.data is not None:
+        root = Path(cfg.data).expanduser()
+        if not root.is_dir():
+            raise ValueError(f"--data {cfg.data}: not a folder")
+        return root
+    from .synthetic import builtin_dataset
+
+    if ctx.main:
+        root = builtin_dataset(n_train=cfg.synthetic_train, n_test=cfg.synthetic_test, seed=0)
+    if ctx.world > 1:
+        dist.barrier()
+    if not ctx.main:
+        root = builtin_dataset(n_train=cfg.synthetic_train, n_test=cfg.synthetic_test, seed=0)
+    return Path(root)
+
+
+def build_datasets(cfg: TrainConfig, ctx: Dist):
+    from .data import FlyingThings3D
+
+    root = data_root(cfg, ctx)
+    train_set = FlyingThings3D(root, npoints=cfg.npoints, train=True, seed=cfg.seed)
+    val_set = FlyingThings3D(root, npoints=cfg.npoints, train=False, seed=cfg.seed)
+    if cfg.val_samples:
+        val_set = Subset(val_set, range(min(cfg.val_samples, len(val_set))))
+    if len(train_set) < cfg.batch_size:
+        raise ValueError(f"--batch-size {cfg.batch_size} exceeds the {len(train_set)} training pairs in {root}")
+    return root, train_set, val_set
+
+
+# --------------------------------------------------------------------------------------------------
+# the loop
+# --------------------------------------------------------------------------------------------------
+def loss_terms(cfg: TrainConfig, batch: dict, pred: torch.Tensor) -> dict[str, torch.Tensor]:
+    r"""The loss and its terms: `{"loss": total, "l2" | "sql2": ..., "pp": ..., "cos": ...}`,
+    $\mathcal{L} = \mathcal{L}_2 + \lambda_{pp} \mathcal{L}_{pp} + \lambda_{\cos} \mathcal{L}_{\cos}$ (the paper's Eq. 4)."""
+    gt, mask = batch["flow"], batch["mask"]  # (B, N, 3), (B, N)
+    base, *extra = cfg.loss.split("+")
+    terms = {base: (l2_loss if base == "l2" else squared_l2_loss)(pred, gt, mask)}
+    if "pp" in extra:
+        terms["pp"] = point_to_plane_loss(batch["pc1"], pred, batch["pc2"], batch["normals2"], mask)
+    if "cos" in extra:
+        terms["cos"] = cosine_loss(pred, gt, mask)
+    total = terms[base] + cfg.lambda_pp * terms.get("pp", 0.0) + cfg.lambda_cos * terms.get("cos", 0.0)
+    return {"loss": total, **terms}
+
+
+def _to(batch: dict, device, dtype) -> dict:
+    return {k: (v.to(device, dtype) if v.is_floating_point() else v.to(device)) if torch.is_tensor(v) else v
+            for k, v in batch.items()}
+
+
+def _mean_over_processes(values: dict[str, float], ctx: Dist) -> dict[str, float]:
+    if ctx.world == 1:
+        return values
+    keys = sorted(values)
+    t = torch.tensor([values[k] for k in keys], dtype=torch.float64, device=ctx.device)
+    dist.all_reduce(t)
+    return {k: float(v) / ctx.world for k, v in zip(keys, t.tolist())}
+
+
+def sync_buffers(model: torch.nn.Module, ctx: Dist) -> None:
+    """Copy rank 0's BatchNorm statistics to every process. DDP broadcasts buffers at the start of each
+    forward, but that forward then updates them with each process's own batch; without this the
+    processes would end every epoch (and validate, and save) with slightly different statistics."""
+    if ctx.world > 1:
+        for b in model.buffers():
+            dist.broadcast(b, 0)
+
+
+def validate(model, val_set, cfg: TrainConfig, ctx: Dist, max_batches=None) -> dict:
+    """Per-sample metrics (model and zero flow, both protocols) over the held-out pairs, each process
+    evaluating every `world`-th pair and all of them receiving the union."""
+    shard = Subset(val_set, range(ctx.rank, len(val_set), ctx.world)) if ctx.world > 1 else val_set
+    loader = DataLoader(shard, batch_size=max(1, cfg.batch_size // ctx.world), shuffle=False,
+                        num_workers=cfg.workers)
+    results = evaluate_model(model, loader, ctx.device, PROTOCOLS, max_batches=max_batches)
+    if ctx.world > 1:
+        parts = [None] * ctx.world
+        dist.all_gather_object(parts, results)
+        results = {who: {p: {k: np.concatenate([r[who][p][k] for r in parts]) for k in d}
+                         for p, d in by_p.items()} for who, by_p in parts[0].items()}
+    return results
+
+
+@dataclass
+class TrainResult:
+    """What `train` returns: the run folder, the trained model (unwrapped, on its device), one dict per
+    epoch as in metrics.csv, and the final held-out summaries `(label, figures)`."""
+
+    run_dir: Path
+    model: torch.nn.Module
+    history: list = field(default_factory=list)
+    summary: list = field(default_factory=list)
+
+
+def _summary_of(results: dict) -> dict[str, float]:
+    s = summarise(results["model"]["flownet3d"])
+    return {"val_epe": s["epe"], "val_acc05": s["acc05"], "val_acc10": s["acc10"], "val_ade": s["ade_deg"],
+            "val_outliers": s["outliers"], "val_epe_zero": summarise(results["zero"]["flownet3d"])["epe"]}
+
+
+def train(cfg: TrainConfig, resume: str | os.PathLike | None = None, dry_run: bool = False,
+          progress: bool | None = None) -> TrainResult:
+    """Train FlowNet3D as `cfg` says (continuing the run folder `resume` if given; see the module
+    docstring). `dry_run` takes one batch through everything (data, forward, loss, backward, step,
+    validation, checkpoint, logs) into `<name>-dry-run/`. `progress` (default: stderr is a terminal)
+    shows a tqdm bar with the loss. Works in a single process and under torchrun (DDP)."""
+    from torch.nn.parallel import DistributedDataParallel
+    from tqdm import tqdm
+
+    from .model import FlowNet3D
+
+    ctx = init_distributed(cfg)
+    threads = set_threads(cfg, ctx)
+    if cfg.deterministic:
+        torch.use_deterministic_algorithms(True)
+        torch.backends.cudnn.benchmark = False
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    progress = sys.stderr.isatty() if progress is None else progress
+    run_dir = Path(resume) if resume is not None else Path(cfg.runs_dir) / (cfg.run_name() + ("-dry-run" if dry_run else ""))
+    if resume is None and not dry_run and (run_dir / "last.pt").exists():
+        raise ValueError(f"run folder {run_dir} already holds a checkpoint: continue it with --resume {run_dir}, "
+                         f"or pick another --name")
+
+    root, train_set, val_set = build_datasets(cfg, ctx)
+    seed_everything(cfg.seed)
+    model = FlowNet3D(cfg.model_config()).to(ctx.device)  # same initial weights in every process
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda e: lr_factor(cfg, e))
+    start_epoch, step, best_epe = 0, 0, math.inf
+    if resume is not None:
+        from .evaluate import load_checkpoint, load_state_strict
+
+        ckpt = load_checkpoint(run_dir / "last.pt", map_location=ctx.device)
+        load_state_strict(model, ckpt["model"], f"checkpoint {run_dir / 'last.pt'}")
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        start_epoch, step, best_epe = ckpt["epoch"], ckpt["step"], ckpt["best_epe"]
+        rngs = ckpt["rng"]
+        set_rng_state(rngs[ctx.rank] if len(rngs) == ctx.world else rngs[0])
+    net = model
+    if ctx.world > 1:
+        net = DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None,
+                                      broadcast_buffers=True)
+
+    sampler = DistributedSampler(train_set, num_replicas=ctx.world, rank=ctx.rank, shuffle=True, seed=cfg.seed,
+                                 drop_last=True)
+    loader_gen = torch.Generator()
+    loader = DataLoader(train_set, batch_size=cfg.batch_size // ctx.world, sampler=sampler, drop_last=True,
+                        num_workers=cfg.workers, worker_init_fn=_worker_init, generator=loader_gen,
+                        pin_memory=ctx.device.type == "cuda")
+    terms = ["loss", *cfg.loss.split("+")]
+    columns = ["epoch", "step", "lr", "bn_momentum", *(f"train_{t}" for t in terms),
+               "val_epe", "val_acc05", "val_acc10", "val_ade", "val_outliers", "val_epe_zero",
+               "train_samples_per_s", "epoch_time_s"]
+    writer = csv_log = None
+    if ctx.main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
+        csv_log = MetricsCSV(run_dir / "metrics.csv", columns, keep_epochs=start_epoch if resume else None)
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(log_dir=str(run_dir / "tensorboard"), purge_step=step if resume else None)
+        print(f"run {run_dir}: {len(train_set)} training / {len(val_set)} held-out pairs from {root}, "
+              f"{ctx.world} process(es) on {ctx.device}, {threads} thread(s) each", flush=True)
+
+    dtype = next(model.parameters()).dtype
+    history, results = [], None
+    epochs = range(start_epoch, start_epoch + 1) if dry_run else range(start_epoch, cfg.epochs)
+    for epoch in epochs:
+        t0 = time.perf_counter()
+        lr, momentum = optimizer.param_groups[0]["lr"], bn_momentum(cfg, epoch)
+        model.set_bn_momentum(momentum)
+        sampler.set_epoch(epoch)
+        train_set.set_epoch(epoch)  # fresh point subsets (fast.data draws them from (seed, epoch, index))
+        loader_gen.manual_seed(cfg.seed * 100_003 + epoch * 101 + ctx.rank)  # worker seeds of this epoch
+        net.train()
+        sums, n_batches = {t: 0.0 for t in terms}, 0
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch", leave=False,
+                   disable=not (progress and ctx.main), dynamic_ncols=True)
+        for batch in bar:
+            batch = _to(batch, ctx.device, dtype)
+            feats = (batch["feat1"], batch["feat2"]) if cfg.input == "rgb" else (None, None)
+            pred = net(batch["pc1"], batch["pc2"], *feats)  # (B, N, 3)
+            losses = loss_terms(cfg, batch, pred)
+            optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            optimizer.step()
+            step += 1
+            values = {t: float(losses[t].detach()) for t in terms}
+            if not math.isfinite(values["loss"]):
+                raise FloatingPointError(f"training loss is {values['loss']} at epoch {epoch + 1}, step {step}")
+            for t in terms:
+                sums[t] += values[t]
+            n_batches += 1
+            bar.set_postfix(loss=f"{values['loss']:.4f}")
+            if writer is not None:
+                for t in terms:
+                    writer.add_scalar(f"train/{t}", values[t], step)
+            if dry_run:
+                break
+        bar.close()
+        train_time = time.perf_counter() - t0
+        scheduler.step()
+        sync_buffers(model, ctx)
+        train_means = _mean_over_processes({t: sums[t] / max(n_batches, 1) for t in terms}, ctx)
+        results = validate(model, val_set, cfg, ctx, max_batches=1 if dry_run else None)
+        row = {"epoch": epoch + 1, "step": step, "lr": lr, "bn_momentum": momentum,
+               **{f"train_{t}": v for t, v in train_means.items()}, **_summary_of(results),
+               "train_samples_per_s": n_batches * cfg.batch_size / train_time,
+               "epoch_time_s": time.perf_counter() - t0}
+        history.append(row)
+        improved = row["val_epe"] < best_epe
+        best_epe = min(best_epe, row["val_epe"])
+        rngs = [rng_state()]
+        if ctx.world > 1:
+            rngs = [None] * ctx.world
+            dist.all_gather_object(rngs, rng_state())
+        if ctx.main:
+            csv_log.append(row)
+            for k, v in row.items():
+                if k not in ("epoch", "step"):
+                    writer.add_scalar(k.replace("_", "/", 1) if k.startswith(("train_", "val_")) else f"opt/{k}",
+                                      v, step)
+            writer.flush()
+            ckpt = {"version": CHECKPOINT_VERSION, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                    "scheduler": scheduler.state_dict(), "epoch": epoch + 1, "step": step, "best_epe": best_epe,
+                    "config": cfg.to_dict(), "model_config": cfg.model_config().to_dict(), "rng": rngs,
+                    "metrics": row}
+            atomic_save(ckpt, run_dir / "last.pt")
+            if improved:
+                atomic_save(ckpt, run_dir / "best.pt")
+            print(f"epoch {epoch + 1}/{cfg.epochs}: loss {row['train_loss']:.4f}  val EPE {row['val_epe']:.4f} "
+                  f"(zero flow {row['val_epe_zero']:.4f})  ACC05 {100 * row['val_acc05']:.1f} %  "
+                  f"{row['train_samples_per_s']:.1f} samples/s", flush=True)
+    if results is None:  # resumed a finished run: report its final weights
+        sync_buffers(model, ctx)
+        results = validate(model, val_set, cfg, ctx)
+    rows = summary_rows(results, model_label=f"FlowNet3D ({cfg.loss})")
+    if ctx.main:
+        writer.close()
+        print(f"\nheld-out pairs ({len(val_set)}), final weights of {run_dir}:")
+        print(format_table(rows), flush=True)
+    if ctx.world > 1:
+        dist.barrier()
+    return TrainResult(run_dir, model, history, rows)
+
+
+# --------------------------------------------------------------------------------------------------
+# command line
+# --------------------------------------------------------------------------------------------------
+RESUME_OVERRIDES = ("epochs", "workers", "threads", "device", "val_samples")  # may change on --resume
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m fast.train", description=__doc__.split("\n\n")[0] + "\n\n" + __doc__.split("\n\n")[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Defaults are FlowNet3D's recipe; [quick: ...] is what the no-argument run on the built-in "
+               "data uses instead (--preset quick; --preset flownet3d = the recipe on the built-in data).")
+    parser.add_argument("--preset", choices=("quick", "flownet3d"), default=argparse.SUPPRESS,
+                        help="starting values: quick (default without --data: a few minutes on 2 CPU cores) or "
+                             "flownet3d (default with --data: FlowNet3D's recipe); explicit options override it")
+    parser.add_argument("--resume", metavar="RUN_DIR", default=None,
+                        help=f"continue the run in RUN_DIR from its last.pt with its config.json (only "
+                             f"{', '.join('--' + k.replace('_', '-') for k in RESUME_OVERRIDES)} may change)")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="one batch through everything (data, forward, loss, backward, step, validation, "
+                             "checkpoint, logs), written to <run name>-dry-run/")
+    parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    for f in dataclasses.fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default
+        quick = f" [quick: {_show(QUICK[f.name])}]" if f.name in QUICK else ""
+        help_text = f"{f.metadata['help']} (default: {_show(default)}){quick}"
+        kw = dict(default=argparse.SUPPRESS, help=help_text)
+        if isinstance(default, bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
+            continue
+        if "choices" in f.metadata:
+            kw["choices"] = f.metadata["choices"]
+        if "nargs" in f.metadata:
+            kw["nargs"], kw["metavar"] = f.metadata["nargs"], "N"
+            kw["type"] = int
+        elif isinstance(default, (int, float)):
+            kw["type"] = type(default)
+        parser.add_argument(flag, **kw)
+    return parser
+
+
+def _show(v) -> str:
+    if v is None:
+        return "none"
+    if isinstance(v, tuple):
+        return " ".join(map(str, v))
+    return repr(v) if isinstance(v, str) else str(v)
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The TrainConfig of parsed arguments: preset values, then the options given."""
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if hasattr(args, f.name)}
+    if "sa_npoints" in given:
+        given["sa_npoints"] = tuple(given["sa_npoints"])
+    if args.resume is not None:
+        cfg_path = Path(args.resume) / "config.json"
+        if not cfg_path.is_file():
+            raise ValueError(f"--resume {args.resume}: no config.json there (not a run folder)")
+        if hasattr(args, "preset"):
+            raise ValueError("--preset cannot be combined with --resume (the run folder has its config)")
+        fixed = sorted(k for k in given if k not in RESUME_OVERRIDES)
+        if fixed:
+            raise ValueError(f"--resume keeps the run's config; these options cannot change: "
+                             f"{', '.join('--' + k.replace('_', '-') for k in fixed)}")
+        return TrainConfig.from_dict({**json.loads(cfg_path.read_text()), **given})
+    preset = getattr(args, "preset", "flownet3d" if "data" in given else "quick")
+    return TrainConfig(**{**PRESETS[preset], **given})
+
+
+def main(argv: list[str] | None = None) -> TrainResult:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+        return train(cfg, resume=args.resume, dry_run=args.dry_run, progress=False if args.no_progress else None)
+    except ValueError as e:
+        parser.error(str(e))
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main()
