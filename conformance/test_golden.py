@@ -1,0 +1,28 @@
+"""Golden cases: the port on the stored inputs against the reference's stored outputs.
+
+One test per case of ``conformance/cases/<function>.npz`` (`python -m conformance.generate` writes
+them); the comparison and its tolerance are the function's entries in `compare.COMPARATORS` and
+`tolerances.TOLERANCE`. A function the port lacks skips as missing; one that raises fails.
+"""
+from __future__ import annotations
+
+import pytest
+
+from . import port
+from .compare import compare
+from .store import load_all
+from .tolerances import tolerance
+
+CASES = load_all()
+
+
+@pytest.mark.parametrize("case", [pytest.param(c, id=f"{c.function}-{c.name}", marks=pytest.mark.port_function(c.function))
+                                  for c in CASES])
+def test_golden(case):
+    got = port.call(case.function, case.name, case.kwargs)
+    compare(case.function, case.name, got, case.output, case.kwargs, tolerance(case.function))
+
+
+def test_cases_exist():
+    """The suite is not vacuous: the stored cases are there (a broken checkout would pass nothing)."""
+    assert len(CASES) >= 100, f"only {len(CASES)} golden cases found; run python -m conformance.generate"
