@@ -1,0 +1,292 @@
+r"""Depth-frame folders: the input of `python -m fast.reconstruct` (README, "Depth-frame folders").
+
+Two layouts are read, found automatically:
+
+* **folder** (what `fast.sequences` writes; DeepDeform's layout)::
+
+      DATA/depth/NNNNNN.png    16-bit depth in millimetres, 0 = no measurement   (required)
+      DATA/mask/NNNNNN.png     object mask, 8 or 16 bit, > half range = object    (optional)
+      DATA/color/NNNNNN.jpg|png colour image                                      (optional)
+      DATA/flow/NNNNNN.npz     ``flow`` (H, W, 3) metres, live -> canonical        (optional; the oracle)
+      DATA/<intrinsics file>   see below                                          (required)
+      DATA/gt_mesh.ply         canonical ground-truth surface, metres             (optional)
+
+* **KillingFusion** (the Snoopy/Duck release, ``../shared/data/snoopy``): ``<name>_depth_NNNNNN.png``,
+  ``<name>_omask_NNNNNN.png`` and ``<name>_calib.txt`` side by side in one folder.
+
+Frame ids are the numbers in the file names (``NNNNNN``; any number of digits), not positions: gaps
+are allowed (DeepDeform's sample holds frames 300 and 600). The intrinsics file is the first of
+``calib.txt``, ``*_calib.txt``, ``intrinsics.txt``, ``camera-intrinsics.txt`` and may be
+
+* InfiniTAM's calibration (KillingFusion): lines ``width height``, ``fx fy``, ``cx cy`` for the
+  colour camera, then the same three for the depth camera (the depth block is used when present);
+* a 3x3 or 4x4 matrix whose top-left 3x3 is K (DeepDeform's ``intrinsics.txt``, 7-Scenes').
+
+Every depth image must be 16-bit and have the calibration's size, each mask (if the layout has
+masks) and flow file its depth frame's size; a missing or mismatched frame is a `ValueError` that
+names the file. Depth is converted to metres (``value / 1000``, ``depth_scale`` to change).
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+INTRINSICS_FILES = ("calib.txt", "*_calib.txt", "intrinsics.txt", "camera-intrinsics.txt")
+COLOR_SUFFIXES = (".png", ".jpg", ".jpeg")
+_ID = re.compile(r"(\d+)$")
+
+
+# ----------------------------------------------------------------------------------------------
+# single files
+
+
+def read_depth_png(path, depth_scale: float = 1000.0) -> np.ndarray:
+    """A 16-bit depth PNG as `(H, W)` float64 metres (`value / depth_scale`; 0 stays 0 = no measurement)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"depth file {path} does not exist")
+    with Image.open(path) as im:
+        if im.mode not in ("I;16", "I;16B", "I;16L", "I"):
+            raise ValueError(f"depth file {path} must be a 16-bit greyscale PNG (millimetres), got mode {im.mode!r}")
+        raw = np.array(im)
+    if raw.ndim != 2:
+        raise ValueError(f"depth file {path} must be single-channel, got shape {raw.shape}")
+    if raw.min() < 0 or raw.max() > 65535:
+        raise ValueError(f"depth file {path} holds values outside the 16-bit range [{raw.min()}, {raw.max()}]")
+    return raw.astype(np.float64) / depth_scale
+
+
+def write_depth_png(path, depth_m) -> None:
+    """Write `(H, W)` metres as a 16-bit PNG in millimetres (rounded; 0 = no measurement)."""
+    d = np.asarray(depth_m, dtype=np.float64)
+    if d.ndim != 2 or not np.all(np.isfinite(d)) or d.min() < 0 or d.max() > 65.535:
+        raise ValueError(f"depth_m must be a finite (H, W) array in [0, 65.535] m, got shape {d.shape}")
+    Image.fromarray(np.round(d * 1000.0).astype(np.uint16)).save(path)
+
+
+def read_mask_png(path) -> np.ndarray:
+    """An object mask image as `(H, W)` bool: True where the (first) channel is above half its range."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"mask file {path} does not exist")
+    with Image.open(path) as im:
+        arr = np.array(im)
+        full = 65535 if im.mode.startswith("I") else (1 if im.mode == "1" else 255)
+    if arr.ndim == 3:
+        arr = arr[..., 0]
+    return arr.astype(np.float64) > full / 2
+
+
+def write_mask_png(path, mask) -> None:
+    m = np.asarray(mask)
+    if m.dtype != bool or m.ndim != 2:
+        raise ValueError(f"mask must be an (H, W) bool array, got dtype {m.dtype}, shape {m.shape}")
+    Image.fromarray(m.astype(np.uint8) * 255).save(path)
+
+
+def read_intrinsics(path) -> tuple[np.ndarray, tuple[int, int] | None]:
+    """`(K (3, 3), (width, height) or None)` from an InfiniTAM calibration or a 3x3 / 4x4 matrix file."""
+    path = Path(path)
+    rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
+    try:
+        rows = [[float(v) for v in r] for r in rows]
+    except ValueError:
+        raise ValueError(f"intrinsics file {path} holds non-numbers") from None
+    if rows and len(rows[0]) == 2:                                    # InfiniTAM: size, focal, centre (x2)
+        if len(rows) < 3 or any(len(r) != 2 for r in rows[:3]):
+            raise ValueError(f"intrinsics file {path}: InfiniTAM format needs 'w h', 'fx fy', 'cx cy' lines")
+        block = rows[3:6] if len(rows) >= 6 and all(len(r) == 2 for r in rows[3:6]) else rows[:3]
+        (w, h), (fx, fy), (cx, cy) = block
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        size = (int(w), int(h))
+    elif len(rows) in (3, 4) and all(len(r) == len(rows) for r in rows):
+        K = np.array(rows)[:3, :3]
+        size = None
+    else:
+        raise ValueError(f"intrinsics file {path} is neither InfiniTAM's calibration nor a 3x3/4x4 matrix")
+    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or np.any(K[2] != (0, 0, 1)) or K[1, 0] != 0:
+        raise ValueError(f"intrinsics file {path} does not hold a pinhole matrix: {K.tolist()}")
+    return K, size
+
+
+def parse_frame_range(spec: str | None) -> tuple[int | None, int | None, int]:
+    """``"a:b"`` or ``"a:b:s"`` (either end may be empty) as `(a, b, step)`: ids a <= id <= b, inclusive."""
+    if spec is None:
+        return None, None, 1
+    parts = spec.split(":")
+    if len(parts) not in (2, 3):
+        raise ValueError(f"frames must be 'a:b' or 'a:b:step' (frame ids, both inclusive), got {spec!r}")
+    try:
+        a = int(parts[0]) if parts[0] else None
+        b = int(parts[1]) if parts[1] else None
+        step = int(parts[2]) if len(parts) == 3 and parts[2] else 1
+    except ValueError:
+        raise ValueError(f"frames must hold integers, got {spec!r}") from None
+    if step < 1 or (a is not None and b is not None and b < a) or (a is not None and a < 0):
+        raise ValueError(f"frames {spec!r}: need 0 <= a <= b and step >= 1")
+    return a, b, step
+
+
+# ----------------------------------------------------------------------------------------------
+# a sequence
+
+
+def _ids(files, suffixes, strip: str = "") -> dict[int, Path]:
+    out = {}
+    for f in files:
+        if f.suffix.lower() not in suffixes:
+            continue
+        m = _ID.search(f.stem[len(strip):] if strip else f.stem)
+        if m and (not strip or f.stem.startswith(strip)):
+            i = int(m.group(1))
+            if i in out:
+                raise ValueError(f"frame id {i} appears twice: {out[i].name} and {f.name}")
+            out[i] = f
+    return out
+
+
+@dataclass
+class DepthFrames:
+    """A depth-frame folder, opened and checked (module docstring); frames are read on demand."""
+    root: Path
+    layout: str                         # "folder" or "killingfusion"
+    K: np.ndarray                       # (3, 3)
+    width: int
+    height: int
+    ids: list[int]                      # the selected frame ids, ascending
+    depth_files: dict[int, Path]
+    mask_files: dict[int, Path] | None
+    color_files: dict[int, Path] | None
+    flow_files: dict[int, Path] | None
+    gt_mesh_file: Path | None
+    depth_scale: float = 1000.0
+    intrinsics_file: Path | None = field(default=None)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    @property
+    def has_masks(self) -> bool:
+        return self.mask_files is not None
+
+    @property
+    def has_flow(self) -> bool:
+        return self.flow_files is not None
+
+    def depth(self, i: int) -> np.ndarray:
+        """Frame `i`'s depth, `(H, W)` float64 metres (0 = none)."""
+        d = read_depth_png(self._file(self.depth_files, i, "depth"), self.depth_scale)
+        self._check_size(d.shape, self.depth_files[i])
+        return d
+
+    def mask(self, i: int) -> np.ndarray | None:
+        if self.mask_files is None:
+            return None
+        m = read_mask_png(self._file(self.mask_files, i, "mask"))
+        self._check_size(m.shape, self.mask_files[i])
+        return m
+
+    def masked_depth(self, i: int) -> np.ndarray:
+        """Depth with the pixels outside the object mask set to 0 (the depth itself without a mask)."""
+        d = self.depth(i)
+        m = self.mask(i)
+        return d if m is None else np.where(m, d, 0.0)
+
+    def flow(self, i: int) -> np.ndarray | None:
+        """Ground-truth flow live -> canonical of frame `i`, `(H, W, 3)` float64 metres, or None."""
+        if self.flow_files is None:
+            return None
+        path = self._file(self.flow_files, i, "flow")
+        with np.load(path) as z:
+            if "flow" not in z:
+                raise ValueError(f"flow file {path} has no array 'flow' (has {sorted(z.files)})")
+            f = np.asarray(z["flow"], dtype=np.float64)
+        if f.shape != (self.height, self.width, 3):
+            raise ValueError(f"flow file {path} has shape {f.shape}, need {(self.height, self.width, 3)}")
+        if not np.all(np.isfinite(f)):
+            raise ValueError(f"flow file {path} holds NaN or inf")
+        return f
+
+    def color(self, i: int) -> np.ndarray | None:
+        if self.color_files is None or i not in self.color_files:
+            return None
+        with Image.open(self.color_files[i]) as im:
+            return np.array(im.convert("RGB"))
+
+    def gt_mesh(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """`(verts, faces)` of the canonical ground truth, or None."""
+        if self.gt_mesh_file is None:
+            return None
+        import trimesh
+
+        mesh = trimesh.load(self.gt_mesh_file, force="mesh", process=False)
+        if len(mesh.faces) == 0:
+            raise ValueError(f"ground-truth mesh {self.gt_mesh_file} has no faces")
+        return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+
+    def _file(self, files, i, what) -> Path:
+        if i not in files:
+            raise ValueError(f"{self.root}: frame {i} has no {what} file")
+        return files[i]
+
+    def _check_size(self, shape, path) -> None:
+        if tuple(shape[:2]) != (self.height, self.width):
+            raise ValueError(f"{path} is {shape[1]}x{shape[0]} but the calibration says {self.width}x{self.height}")
+
+
+def find_intrinsics(root: Path) -> Path:
+    for pattern in INTRINSICS_FILES:
+        found = sorted(root.glob(pattern))
+        if found:
+            return found[0]
+    raise ValueError(f"{root} has no intrinsics file (looked for {', '.join(INTRINSICS_FILES)})")
+
+
+def open_frames(root, frames: str | tuple | None = None, depth_scale: float = 1000.0) -> DepthFrames:
+    """Open and check the depth-frame folder `root`; `frames` selects ids (``"a:b[:step]"``, inclusive)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise ValueError(f"data folder {root} does not exist")
+    if (root / "depth").is_dir():
+        layout = "folder"
+        depth = _ids(sorted((root / "depth").iterdir()), (".png",))
+        mask = _ids(sorted((root / "mask").iterdir()), (".png",)) if (root / "mask").is_dir() else None
+        color = _ids(sorted((root / "color").iterdir()), COLOR_SUFFIXES) if (root / "color").is_dir() else None
+        flow = _ids(sorted((root / "flow").iterdir()), (".npz",)) if (root / "flow").is_dir() else None
+    else:
+        kf = sorted(root.glob("*_depth_*.png"))
+        if not kf:
+            raise ValueError(f"{root} has neither a depth/ folder nor KillingFusion '<name>_depth_NNNNNN.png' files")
+        layout = "killingfusion"
+        prefix = kf[0].name.split("_depth_")[0]
+        depth = {int(_ID.search(f.stem).group(1)): f for f in kf if f.name.startswith(prefix + "_depth_")}
+        masks = sorted(root.glob(f"{prefix}_omask_*.png")) or sorted(root.glob(f"{prefix}_mask_*.png"))
+        mask = {int(_ID.search(f.stem).group(1)): f for f in masks} if masks else None
+        color, flow = None, None
+    if not depth:
+        raise ValueError(f"{root}: no depth frames found")
+    a, b, step = frames if isinstance(frames, tuple) else parse_frame_range(frames)
+    ids = [i for i in sorted(depth) if (a is None or i >= a) and (b is None or i <= b)][::step]
+    if not ids:
+        raise ValueError(f"{root}: no depth frame has an id in {frames!r} (ids {min(depth)}..{max(depth)})")
+    for name, files in (("mask", mask), ("flow", flow)):
+        if files is not None:
+            missing = [i for i in ids if i not in files]
+            if missing:
+                raise ValueError(f"{root}: the layout has {name} files but frames {missing[:5]} have none; "
+                                 f"every depth frame needs one (or remove the {name} folder)")
+    calib = find_intrinsics(root)
+    K, size = read_intrinsics(calib)
+    with Image.open(depth[ids[0]]) as im:
+        w, h = im.size
+    if size is not None and size != (w, h):
+        raise ValueError(f"{depth[ids[0]]} is {w}x{h} but {calib.name} says {size[0]}x{size[1]}")
+    gt = root / "gt_mesh.ply"
+    return DepthFrames(root=root, layout=layout, K=K, width=w, height=h, ids=ids, depth_files=depth,
+                       mask_files=mask, color_files=color, flow_files=flow,
+                       gt_mesh_file=gt if gt.is_file() else None, depth_scale=float(depth_scale),
+                       intrinsics_file=calib)
