@@ -334,7 +334,8 @@ def flownet3d_forward(params: dict, pc1, pc2, feat1=None, feat2=None,
     if config is None:
         config = FlowNet3DConfig(features="rgb" if feat1 is not None else "xyz")
     pc1_t, _ = as_batched(pc1, "pc1")
-    model = load_params(FlowNet3D(config), params).to(device=pc1_t.device, dtype=pc1_t.dtype).eval()
+    model = FlowNet3D(config).to(device=pc1_t.device, dtype=pc1_t.dtype)
+    model = load_params(model, params).eval()
     with torch.no_grad():
         return model(pc1, pc2, feat1, feat2)
 
@@ -358,10 +359,13 @@ def save_npz(model: FlowNet3D, path) -> Path:
 
 
 def load_npz(path, map_location="cpu") -> FlowNet3D:
-    """The `FlowNet3D` saved by `save_npz`, strictly loaded (see `load_params`), on ``map_location``."""
+    """The `FlowNet3D` saved by `save_npz`, strictly loaded (see `load_params`), in the dtype it was
+    saved in, on ``map_location``."""
     params, config = read_weights_npz(path)
+    dtypes = {v.dtype for v in params.values() if np.issubdtype(v.dtype, np.floating)}
+    dtype = getattr(torch, np.result_type(*dtypes).name) if dtypes else torch.float32
     try:
-        model = load_params(FlowNet3D(config), params)
+        model = load_params(FlowNet3D(config).to(dtype), params)
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
     return model.to(map_location)
