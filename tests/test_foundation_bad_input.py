@@ -67,7 +67,7 @@ CASES = [
     ("point_to_plane_loss", dict(pc1=P, pred=F, pc2=P, normals2=N2), "pc2", nan_at(P), "pc2"),
     ("point_to_plane_loss", dict(pc1=P, pred=F, pc2=P, normals2=N2), "pc2", np.zeros((0, 3)), "pc2"),
     ("point_to_plane_loss", dict(pc1=P, pred=F, pc2=P, normals2=N2), "pred", F[:4], "pred"),
-    ("point_to_plane_loss", dict(pc1=P, pred=F, pc2=P, normals2=N2, anchor="gt"), "gt", None, "gt"),
+    ("point_to_plane_loss", dict(pc1=P, pred=F, pc2=P, normals2=N2, anchor="gt", gt=G), "gt", None, "gt"),
     ("point_to_plane_loss", dict(pc1=P, pred=F, pc2=P, normals2=N2), "anchor", "nearest", "anchor"),
     ("point_to_plane_loss", dict(pc1=P, pred=F, pc2=P, normals2=N2, mask=MASK), "mask", MASK[:-1], "mask"),
     ("combined_loss", dict(pc1=P, pred=F, gt=G, pc2=P, normals2=N2), "lambda_pp", -1.0, "lambda_pp"),

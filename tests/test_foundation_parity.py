@@ -39,7 +39,8 @@ seeds = st.integers(0, 2**32 - 1)
 def fps_inputs(draw):
     rng = np.random.default_rng(draw(seeds))
     n = draw(st.integers(2, 80))
-    return [dict(points=cloud(rng, n), npoint=draw(st.integers(1, n))) for _ in range(2)]
+    npoint = draw(st.integers(1, n))
+    return [dict(points=cloud(rng, n), npoint=npoint) for _ in range(2)]
 
 
 @st.composite
