@@ -67,7 +67,7 @@ SHAPES = ("box", "icosphere", "cylinder", "capsule", "cone", "torus")
 
 
 @dataclass
-class _Mesh:
+class Mesh:
     """A triangle mesh in its own (local) frame, with its pose at both frames and its texture."""
 
     vertices: np.ndarray      # (V, 3) local coordinates, centred on the bounding-box centre
@@ -96,7 +96,7 @@ class _Mesh:
 
 
 @dataclass
-class _Plane:
+class Plane:
     """A static background plane ``normal . x = offset`` (world frame) with a checker texture."""
 
     normal: np.ndarray
@@ -161,16 +161,16 @@ def random_scene(rng: np.random.Generator) -> Scene:
         r1 = Rotation.random(random_state=rng).as_matrix()
         r2 = _small_rotation(rng, 12.0) @ r1                             # rotation about the centre
         t2 = t1 + _unit(rng) * rng.uniform(0.05, 0.6)
-        meshes.append(_Mesh(
+        meshes.append(Mesh(
             vertices=np.asarray(mesh.vertices, dtype=np.float64), faces=np.asarray(mesh.faces),
             poses=((r1, t1), (r2, t2)), colours=rng.uniform(0.05, 1.0, (2, 3)),
             cell=float(rng.uniform(0.08, 0.5)),
         ))
-    floor = _Plane(np.array([0.0, 1.0, 0.0]), -float(rng.uniform(1.0, 3.0)), rng.uniform(0.05, 1.0, (2, 3)),
+    floor = Plane(np.array([0.0, 1.0, 0.0]), -float(rng.uniform(1.0, 3.0)), rng.uniform(0.05, 1.0, (2, 3)),
                    float(rng.uniform(0.5, 2.0)))
     yaw = np.radians(rng.uniform(-25, 25))
     wall_n = np.array([np.sin(yaw), 0.0, -np.cos(yaw)])                   # faces the camera
-    wall = _Plane(wall_n, -float(rng.uniform(16.0, 30.0)), rng.uniform(0.05, 1.0, (2, 3)),
+    wall = Plane(wall_n, -float(rng.uniform(16.0, 30.0)), rng.uniform(0.05, 1.0, (2, 3)),
                   float(rng.uniform(0.5, 2.0)))
     camera2 = (_small_rotation(rng, 2.0), _unit(rng) * rng.uniform(0.0, 0.3))
     light = _unit(rng) * np.array([1.0, 1.0, -1.0]) - np.array([0.0, 0.0, 0.5])  # from the camera side
@@ -297,10 +297,13 @@ def _render(scene: Scene, frame: int, n: int, rng: np.random.Generator) -> tuple
     return hits, _albedo_and_shade(scene, hits)
 
 
-def make_pair(rng: np.random.Generator, npoints: int = 8192) -> dict:
-    """One frame pair in FlyingThings3D's processed format (float64 arrays, see the module docstring)."""
+def make_pair(rng: np.random.Generator, npoints: int = 8192, scene: Scene | None = None) -> dict:
+    """One frame pair in FlyingThings3D's processed format (float64 arrays, see the module docstring).
+
+    `scene` defaults to ``random_scene(rng)``; `rng` then also draws the pixels of both frames.
+    """
     npoints = as_int(npoints, "npoints", low=1, high=WIDTH * HEIGHT)
-    scene = random_scene(rng)
+    scene = random_scene(rng) if scene is None else scene
     hits1, color1 = _render(scene, 1, npoints, rng)
     hits2, color2 = _render(scene, 2, npoints, rng)
     # Where each frame-1 surface point is at frame 2, in camera 2's coordinates.
