@@ -35,6 +35,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from . import io
+
 INTRINSICS_FILES = ("calib.txt", "*_calib.txt", "intrinsics.txt", "camera-intrinsics.txt")
 COLOR_SUFFIXES = (".png", ".jpg", ".jpeg")
 _ID = re.compile(r"(\d+)$")
@@ -45,43 +47,28 @@ _ID = re.compile(r"(\d+)$")
 
 
 def read_depth_png(path, depth_scale: float = 1000.0) -> np.ndarray:
-    """A 16-bit depth PNG as `(H, W)` float64 metres (`value / depth_scale`; 0 stays 0 = no measurement)."""
+    """A 16-bit depth PNG as `(H, W)` float64 metres (`fast.io.read_depth`: 0 = no measurement)."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"depth file {path} does not exist")
-    with Image.open(path) as im:
-        if im.mode not in ("I;16", "I;16B", "I;16L", "I"):
-            raise ValueError(f"depth file {path} must be a 16-bit greyscale PNG (millimetres), got mode {im.mode!r}")
-        raw = np.array(im)
-    if raw.ndim != 2:
-        raise ValueError(f"depth file {path} must be single-channel, got shape {raw.shape}")
-    if raw.min() < 0 or raw.max() > 65535:
-        raise ValueError(f"depth file {path} holds values outside the 16-bit range [{raw.min()}, {raw.max()}]")
-    return raw.astype(np.float64) / depth_scale
+    return io.read_depth(path, depth_scale=depth_scale)
 
 
 def write_depth_png(path, depth_m) -> None:
-    """Write `(H, W)` metres as a 16-bit PNG in millimetres (rounded; 0 = no measurement)."""
-    d = np.asarray(depth_m, dtype=np.float64)
-    if d.ndim != 2 or not np.all(np.isfinite(d)) or d.min() < 0 or d.max() > 65.535:
-        raise ValueError(f"depth_m must be a finite (H, W) array in [0, 65.535] m, got shape {d.shape}")
-    Image.fromarray(np.round(d * 1000.0).astype(np.uint16)).save(path)
+    """Write `(H, W)` metres as a 16-bit PNG in millimetres (`fast.io.write_depth`)."""
+    io.write_depth(path, depth_m)
 
 
 def read_mask_png(path) -> np.ndarray:
-    """An object mask image as `(H, W)` bool: True where the (first) channel is above half its range."""
+    """An object mask PNG as `(H, W)` bool (`fast.io.read_mask`: True where the first channel is nonzero)."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"mask file {path} does not exist")
-    with Image.open(path) as im:
-        arr = np.array(im)
-        full = 65535 if im.mode.startswith("I") else (1 if im.mode == "1" else 255)
-    if arr.ndim == 3:
-        arr = arr[..., 0]
-    return arr.astype(np.float64) > full / 2
+    return io.read_mask(path)
 
 
 def write_mask_png(path, mask) -> None:
+    """Write an `(H, W)` bool mask as an 8-bit PNG, 255 = object."""
     m = np.asarray(mask)
     if m.dtype != bool or m.ndim != 2:
         raise ValueError(f"mask must be an (H, W) bool array, got dtype {m.dtype}, shape {m.shape}")
@@ -89,27 +76,12 @@ def write_mask_png(path, mask) -> None:
 
 
 def read_intrinsics(path) -> tuple[np.ndarray, tuple[int, int] | None]:
-    """`(K (3, 3), (width, height) or None)` from an InfiniTAM calibration or a 3x3 / 4x4 matrix file."""
+    """`(K (3, 3), (width, height) or None)`: K by `fast.io.read_intrinsics` (InfiniTAM calibration or a
+    3x3 / 4x4 matrix), the image size where the file states it (InfiniTAM's first line)."""
     path = Path(path)
-    rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
-    try:
-        rows = [[float(v) for v in r] for r in rows]
-    except ValueError:
-        raise ValueError(f"intrinsics file {path} holds non-numbers") from None
-    if rows and len(rows[0]) == 2:                                    # InfiniTAM: size, focal, centre (x2)
-        if len(rows) < 3 or any(len(r) != 2 for r in rows[:3]):
-            raise ValueError(f"intrinsics file {path}: InfiniTAM format needs 'w h', 'fx fy', 'cx cy' lines")
-        block = rows[3:6] if len(rows) >= 6 and all(len(r) == 2 for r in rows[3:6]) else rows[:3]
-        (w, h), (fx, fy), (cx, cy) = block
-        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-        size = (int(w), int(h))
-    elif len(rows) in (3, 4) and all(len(r) == len(rows) for r in rows):
-        K = np.array(rows)[:3, :3]
-        size = None
-    else:
-        raise ValueError(f"intrinsics file {path} is neither InfiniTAM's calibration nor a 3x3/4x4 matrix")
-    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or np.any(K[2] != (0, 0, 1)) or K[1, 0] != 0:
-        raise ValueError(f"intrinsics file {path} does not hold a pinhole matrix: {K.tolist()}")
+    K = io.read_intrinsics(path)
+    first = path.read_text().split("\n", 1)[0].split()
+    size = (int(float(first[0])), int(float(first[1]))) if len(first) == 2 else None
     return K, size
 
 

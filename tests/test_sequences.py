@@ -110,7 +110,7 @@ def test_depth_png_round_trip_keeps_millimetres(tmp_path):
     d = np.random.default_rng(0).integers(0, 65535, (5, 7)) / 1000.0
     fr.write_depth_png(tmp_path / "d.png", d)
     np.testing.assert_array_equal(fr.read_depth_png(tmp_path / "d.png"), d)
-    with pytest.raises(ValueError, match="depth_m"):
+    with pytest.raises(ValueError, match="depth"):
         fr.write_depth_png(tmp_path / "e.png", np.full((2, 2), np.nan))
 
 
@@ -169,5 +169,5 @@ def test_reader_errors_name_the_missing_or_inconsistent_file(tmp_path, sequences
     with pytest.raises(ValueError, match="flow file .* has shape"):
         frames.flow(2)
     (data / "intrinsics.txt").write_text("1 2\n3 4 5\n")
-    with pytest.raises(ValueError, match="intrinsics file"):
+    with pytest.raises(ValueError, match="intrinsics.txt"):
         fr.open_frames(data, frames="2:2")
