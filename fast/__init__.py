@@ -12,5 +12,17 @@ from .metrics import scene_flow_metrics
 from .model import FlowNet3D, FlowNet3DConfig, flownet3d_forward
 
 # --- reconstruction core (issue 4): add imports below this line
+from .camera import check_depth, check_intrinsics, check_pose, depth_to_points, project_to_depth
+from .icp import point_to_plane_icp
+from .tsdf import (
+    empty_volume, extract_mesh, integrate_tsdf, mesh_error, raycast, sdf_gradient, trilinear_derivative,
+    trilinear_sample,
+)
+from .refine import band_mask, fuse, refine_energy, refine_energy_grad, refine_field, warp_volume
+from .baselines import (
+    data_energy, data_energy_grad, killing_energy, killing_energy_grad, killing_fusion, level_set_energy,
+    level_set_energy_grad, sobolev_fusion, sobolev_kernel,
+)
+from .io import read_depth, read_intrinsics, read_mask, read_pose, write_depth
 
 __version__ = "0.1.0"

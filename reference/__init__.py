@@ -20,5 +20,16 @@ from .flownet3d import (
 )
 
 # --- reconstruction core (issue 4): add imports below this line
+from .camera import check_depth, check_intrinsics, check_pose, depth_to_points, project_to_depth
+from .icp import point_to_plane_icp
+from .tsdf import (
+    empty_volume, extract_mesh, integrate_tsdf, mesh_error, raycast, sdf_gradient, trilinear_derivative,
+    trilinear_sample,
+)
+from .refine import band_mask, fuse, refine_energy, refine_energy_grad, refine_field, warp_volume
+from .baselines import (
+    data_energy, data_energy_grad, killing_energy, killing_energy_grad, killing_fusion, level_set_energy,
+    level_set_energy_grad, sobolev_fusion, sobolev_kernel,
+)
 
 __version__ = "0.1.0"

@@ -1,0 +1,81 @@
+"""Depth-frame I/O: 16-bit PNG depth in millimetres, masks, camera intrinsics and pose files.
+
+Readers return NumPy arrays (I/O is not computation; wrap them with `torch.from_numpy`). Depth comes
+out in metres as float64 with 0 for "no measurement", the convention every function here expects.
+PNGs are decoded with pypng, which keeps all 16 bits of every channel.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import png
+import torch
+
+from .camera import check_depth, check_intrinsics, check_pose
+
+
+def _read_png(path) -> np.ndarray:
+    width, height, rows, info = png.Reader(filename=str(path)).asDirect()
+    planes = info["planes"]
+    dtype = np.uint16 if info["bitdepth"] > 8 else np.uint8
+    image = np.vstack([np.asarray(row, dtype=dtype) for row in rows]).reshape(height, width, planes)
+    return image[..., 0] if planes == 1 else image
+
+
+def read_depth(path, depth_scale=1000.0, invalid=(65535,), max_depth=None) -> np.ndarray:
+    """A 16-bit depth PNG as `(H, W)` float64 metres: raw / `depth_scale`; 0 and `invalid` raw values
+    (65535 marks missing depth in 7-Scenes) become 0, and so do depths beyond `max_depth` metres."""
+    raw = _read_png(path)
+    if raw.ndim != 2 or raw.dtype != np.uint16:
+        raise ValueError(f"path {path} is not a single-channel 16-bit PNG (dtype {raw.dtype}, shape {raw.shape})")
+    if not depth_scale > 0:
+        raise ValueError(f"depth_scale must be > 0 (raw units per metre), got {depth_scale}")
+    depth = raw.astype(np.float64) / depth_scale
+    depth[np.isin(raw, np.asarray(invalid, dtype=np.int64))] = 0.0
+    if max_depth is not None:
+        depth[depth > max_depth] = 0.0
+    return depth
+
+
+def write_depth(path, depth, depth_scale=1000.0) -> None:
+    """Write `(H, W)` metres as a 16-bit PNG of round(depth * depth_scale); out of range is an error."""
+    depth = check_depth(torch.as_tensor(np.asarray(depth, dtype=np.float64))).numpy()
+    raw = np.round(depth * depth_scale)
+    if raw.max() > 65535:
+        raise ValueError(f"depth up to {depth.max():.4g} m does not fit 16 bits at depth_scale {depth_scale}")
+    height, width = raw.shape
+    with open(path, "wb") as f:
+        png.Writer(width, height, greyscale=True, bitdepth=16).write(f, raw.astype(np.uint16).tolist())
+
+
+def read_mask(path) -> np.ndarray:
+    """A mask PNG (e.g. 0 / 255) as an `(H, W)` bool array, True where the first channel is nonzero."""
+    image = _read_png(path)
+    return (image if image.ndim == 2 else image[..., 0]) > 0
+
+
+def read_intrinsics(path) -> np.ndarray:
+    """The 3x3 `K` from an intrinsics file, recognised by its numbers:
+
+    - a 3x3 matrix (7-Scenes `camera-intrinsics.txt`) or a 4x4 one whose top-left is K (DeepDeform);
+    - InfiniTAM's calibration (`snoopy_calib.txt`): blocks of "width height", "fx fy", "cx cy" for the
+      colour then the depth camera; the depth camera's block is used.
+    """
+    lines = [line.split() for line in Path(path).read_text().splitlines() if line.strip()]
+    rows = [[float(x) for x in line] for line in lines]
+    if len(rows) in (3, 4) and all(len(r) == len(rows) for r in rows):
+        K = np.asarray(rows)[:3, :3]
+    elif len(rows) >= 3 and all(len(r) == 2 for r in rows[:3]):
+        block = rows[3:6] if len(rows) >= 6 and all(len(r) == 2 for r in rows[3:6]) else rows[:3]
+        (fx, fy), (cx, cy) = block[1], block[2]
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    else:
+        raise ValueError(f"path {path}: not a 3x3 / 4x4 matrix or an InfiniTAM calibration file")
+    return check_intrinsics(torch.from_numpy(K), name=f"intrinsics in {path}").numpy()
+
+
+def read_pose(path) -> np.ndarray:
+    """A 4x4 camera-to-world pose from a text file (7-Scenes `frame-*.pose.txt`), validated as rigid."""
+    T = np.loadtxt(str(path), dtype=np.float64)
+    return check_pose(torch.from_numpy(np.atleast_2d(T)), name=f"pose in {path}").numpy()

@@ -1,0 +1,217 @@
+r"""The paper's variational baselines in 3D: KillingFusion (Slavcheva et al. 2017) and SobolevFusion (2018).
+
+Both evolve a vector field `u` (`(X, Y, Z, 3)`, voxel units) so that the live TSDF warped by it,
+:math:`\phi_l(\mathbf x + \mathbf u)`, matches the canonical one. Every energy term below has its exact gradient
+beside it (the derivative of the *discrete* energy, checked against central finite differences in
+the tests), so gradient descent provably descends.
+
+Units. KillingFusion's level-set term asks for :math:`|\nabla\phi| = 1`: a signed *distance*. The solvers
+therefore run on :math:`\psi = \text{trunc\_voxels} \cdot \phi` (distances in voxels, unit gradient in the
+band) with voxel-unit warps, so that step 0.1 and the stopping rule "largest update < 0.1 voxel" mean
+what they do in the papers. (On the normalised TSDF the same terms need the target
+:math:`1 / \text{trunc\_voxels}`; `level_set_energy` takes the target as an argument.)
+
+Discretisation. The warped volumes are trilinear interpolants; the Jacobian of `u` uses forward
+differences with a zero difference past the last voxel (Neumann border), whose adjoint is written out
+in `_forward_diff_adjoint`.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.ndimage
+
+from ._checks import as_int, as_positive
+from .refine import check_field, check_pair, refine_energy, voxel_grid
+from .tsdf import sdf_gradient, trilinear_derivative, trilinear_sample
+
+
+# --- data term --------------------------------------------------------------------------------------
+
+def data_energy(phi_live, phi_global, u) -> float:
+    r""":math:`E_{data} = \tfrac12 \sum_{\mathbf x} (\phi_l(\mathbf x + \mathbf u) - \phi_c(\mathbf x))^2` over every voxel."""
+    return refine_energy(phi_live, phi_global, u)
+
+
+def data_energy_grad(phi_live, phi_global, u) -> np.ndarray:
+    r""":math:`\partial E_{data} / \partial \mathbf u = (\phi_l(\mathbf x + \mathbf u) - \phi_c(\mathbf x))\, \nabla\tilde\phi_l(\mathbf x + \mathbf u)`,
+
+    with :math:`\nabla\tilde\phi_l` the exact gradient of the trilinear interpolant (`trilinear_derivative`).
+    """
+    phi_live, phi_global = check_pair(phi_live, phi_global)
+    u = check_field(u, phi_live.shape, "u")
+    x = (voxel_grid(phi_live.shape) + u).reshape(-1, 3)
+    residual = trilinear_sample(phi_live, x) - phi_global.reshape(-1)
+    return (residual[:, None] * trilinear_derivative(phi_live, x)).reshape(u.shape)
+
+
+# --- Killing term -----------------------------------------------------------------------------------
+
+def _forward_diff(f, axis: int) -> np.ndarray:
+    """(D f)[i] = f[i + 1] - f[i] along `axis`, and 0 at the last index (Neumann border)."""
+    f = np.moveaxis(f, axis, 0)
+    d = np.zeros_like(f)
+    d[:-1] = f[1:] - f[:-1]
+    return np.moveaxis(d, 0, axis)
+
+
+def _forward_diff_adjoint(g, axis: int) -> np.ndarray:
+    """(D^T g)[i] = g[i - 1] [i >= 1] - g[i] [i <= n - 2]: the adjoint of `_forward_diff`, a backward difference."""
+    g = np.moveaxis(g, axis, 0)
+    out = np.zeros_like(g)
+    out[1:] += g[:-1]
+    out[:-1] -= g[:-1]
+    return np.moveaxis(out, 0, axis)
+
+
+def jacobian(u) -> np.ndarray:
+    """`J[..., a, b] = D_b u_a`, `(X, Y, Z, 3, 3)`: forward differences of each component along each axis."""
+    return np.stack([np.stack([_forward_diff(u[..., a], b) for b in range(3)], axis=-1) for a in range(3)], axis=-2)
+
+
+def killing_energy(u, omega_k=0.5, gamma=0.1) -> float:
+    r"""KillingFusion's approximately-Killing regulariser:
+
+    .. math:: E_{Killing} = \omega_k \sum_{\mathbf x} \Big(\sum_{a,b} J_{ab}^2 + \gamma \sum_{a,b} J_{ab} J_{ba}\Big)
+              = \omega_k \sum_{\mathbf x} \big(\|J_u\|_F^2 + \gamma\, \mathrm{tr}(J_u J_u)\big)
+
+    (:math:`\gamma = 1` gives :math:`\tfrac12 \|J_u + J_u^\top\|_F^2`, an exact Killing field's energy 0).
+    """
+    J = jacobian(check_field(u, np.shape(u)[:3], "u"))
+    return float(omega_k * (np.sum(J ** 2) + gamma * np.sum(J * np.swapaxes(J, -1, -2))))
+
+
+def killing_energy_grad(u, omega_k=0.5, gamma=0.1) -> np.ndarray:
+    r"""Exact gradient of `killing_energy`:
+
+    .. math:: \frac{\partial E}{\partial u_a} = 2\omega_k \sum_b \big(D_b^\top D_b u_a + \gamma\, D_b^\top D_a u_b\big)
+              \;\approx\; -2\omega_k \big(\Delta \mathbf u + \gamma \nabla (\nabla\cdot\mathbf u)\big)_a
+
+    (:math:`D^\top` is minus a backward difference, so :math:`\sum_b D_b^\top D_b` is minus the 7-point Laplacian.)
+    """
+    u = check_field(u, np.shape(u)[:3], "u")
+    J = jacobian(u)
+    grad = np.zeros_like(u)
+    for a in range(3):
+        for b in range(3):
+            grad[..., a] += _forward_diff_adjoint(J[..., a, b] + gamma * J[..., b, a], b)  # D_b^T (D_b u_a + g D_a u_b)
+    return 2.0 * omega_k * grad
+
+
+# --- level-set term ---------------------------------------------------------------------------------
+
+def level_set_energy(phi_live, u, omega_s=0.2, target=1.0) -> float:
+    r""":math:`E_{level} = \tfrac{\omega_s}{2} \sum_{\mathbf x} \big(|\nabla\phi_l(\mathbf x + \mathbf u)| - t\big)^2`, t = `target`.
+
+    :math:`\nabla\phi_l` is the central-difference gradient (`sdf_gradient`) interpolated trilinearly.
+    """
+    G, x = _level_set_inputs(phi_live, u)
+    norm = np.linalg.norm(trilinear_sample(G, x), axis=1)
+    return float(0.5 * omega_s * np.sum((norm - target) ** 2))
+
+
+def level_set_energy_grad(phi_live, u, omega_s=0.2, target=1.0) -> np.ndarray:
+    r"""Exact gradient of `level_set_energy`:
+
+    .. math:: \frac{\partial E}{\partial \mathbf u} = \omega_s \big(|\mathbf g| - t\big)\, H^\top \frac{\mathbf g}{|\mathbf g|},
+              \quad \mathbf g = \nabla\phi_l(\mathbf x + \mathbf u),\ H = \partial \mathbf g / \partial \mathbf x
+
+    with H the exact derivative of the interpolated gradient field (a Hessian); 0 where g = 0.
+    """
+    G, x = _level_set_inputs(phi_live, u)
+    g = trilinear_sample(G, x)                      # (N, 3)
+    H = trilinear_derivative(G, x)                  # (N, 3 components, 3 axes)
+    norm = np.linalg.norm(g, axis=1)
+    scale = np.where(norm > 1e-12, omega_s * (norm - target) / np.maximum(norm, 1e-12), 0.0)
+    return (scale[:, None] * np.einsum("nca,nc->na", H, g)).reshape(np.shape(u))
+
+
+def _level_set_inputs(phi_live, u):
+    G = sdf_gradient(phi_live)
+    u = check_field(u, G.shape[:3], "u")
+    return G, (voxel_grid(G.shape[:3]) + u).reshape(-1, 3)
+
+
+# --- solvers ----------------------------------------------------------------------------------------
+
+def _start(phi_live, phi_global, v0, trunc_voxels, iterations, step, min_update):
+    phi_live, phi_global = check_pair(phi_live, phi_global)
+    u = np.zeros(phi_live.shape + (3,)) if v0 is None else check_field(v0, phi_live.shape, "v0").copy()
+    s = as_positive(trunc_voxels, "trunc_voxels")
+    return (s * phi_live, s * phi_global, u, as_int(iterations, "iterations", low=0),
+            as_positive(step, "step"), as_positive(min_update, "min_update", allow_zero=True))
+
+
+def _descend(u, gradient, iterations, step, min_update, return_info):
+    """u <- u - step * gradient(u) until the largest per-voxel update is under `min_update` voxels."""
+    it, largest = 0, float("inf")
+    for it in range(1, iterations + 1):
+        update = step * gradient(u)
+        u = u - update
+        largest = float(np.linalg.norm(update, axis=-1).max())
+        if largest < min_update:
+            break
+    return (u, {"iterations": it, "max_update": largest}) if return_info else u
+
+
+def killing_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omega_k=0.5, gamma=0.1,
+                   omega_s=0.2, trunc_voxels=4, min_update=0.1, return_info=False):
+    r"""KillingFusion: gradient descent on :math:`E_{data} + E_{Killing} + E_{level}` (NOTES.md parameters).
+
+    .. math:: \mathbf u \leftarrow \mathbf u - \alpha \big(\nabla E_{data} + \nabla E_{Killing} + \nabla E_{level}\big)
+
+    on the TSDFs scaled to voxel distances (module docstring), starting from `v0` (zeros by default);
+    stops when the largest update is under `min_update` voxels or after `iterations`. Returns `u`
+    (with `return_info`, also `{"iterations", "max_update"}`).
+    """
+    psi_l, psi_g, u, iterations, step, min_update = _start(phi_live, phi_global, v0, trunc_voxels,
+                                                           iterations, step, min_update)
+
+    def gradient(u):
+        return (data_energy_grad(psi_l, psi_g, u) + killing_energy_grad(u, omega_k, gamma)
+                + level_set_energy_grad(psi_l, u, omega_s, 1.0))
+
+    return _descend(u, gradient, iterations, step, min_update, return_info)
+
+
+def sobolev_kernel(lam=0.1, size=7) -> np.ndarray:
+    r"""SobolevFusion's kernel: the solution of :math:`(I - \lambda\Delta)\, s = \delta` on a `size`^3 grid.
+
+    7-point Laplacian, zero outside the grid (Dirichlet), normalised to sum 1 so that a constant
+    gradient passes unchanged (the untruncated solution sums to 1 exactly).
+    """
+    lam = as_positive(lam, "lam")
+    size = as_int(size, "size", low=1)
+    if size % 2 == 0:
+        raise ValueError(f"size must be odd (the kernel is centred), got {size}")
+    n = size ** 3
+    index = np.arange(n).reshape(size, size, size)
+    A = np.eye(n) * (1.0 + 6.0 * lam)  # I - lam * (sum of neighbours - 6 * centre)
+    for axis in range(3):
+        for shift in (-1, 1):
+            a = np.moveaxis(index, axis, 0)
+            here, there = (a[1:], a[:-1]) if shift == -1 else (a[:-1], a[1:])
+            A[here.ravel(), there.ravel()] -= lam
+    delta = np.zeros(n)
+    delta[n // 2] = 1.0
+    s = np.linalg.solve(A, delta).reshape(size, size, size)
+    return s / s.sum()
+
+
+def sobolev_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omega_s=0.2, lam=0.1,
+                   kernel_size=7, trunc_voxels=4, min_update=0.1, return_info=False):
+    r"""SobolevFusion: the Sobolev gradient flow of :math:`E_{data} + E_{level}` (weight 0.2, lambda 0.1).
+
+    .. math:: \mathbf u \leftarrow \mathbf u - \alpha\, S * \big(\nabla E_{data} + \nabla E_{level}\big),
+              \quad S = (I - \lambda\Delta)^{-1} \text{ as a } 7^3 \text{ kernel (`sobolev_kernel`)}
+
+    The convolution extends the border (nearest). Units, start and stopping as `killing_fusion`.
+    """
+    psi_l, psi_g, u, iterations, step, min_update = _start(phi_live, phi_global, v0, trunc_voxels,
+                                                           iterations, step, min_update)
+    S = sobolev_kernel(lam, kernel_size)
+
+    def gradient(u):
+        g = data_energy_grad(psi_l, psi_g, u) + level_set_energy_grad(psi_l, u, omega_s, 1.0)
+        return np.stack([scipy.ndimage.convolve(g[..., a], S, mode="nearest") for a in range(3)], axis=-1)
+
+    return _descend(u, gradient, iterations, step, min_update, return_info)
