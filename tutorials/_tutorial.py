@@ -1,0 +1,64 @@
+"""What every tutorial shares: the size switch, the figures folder and the shared real-data path.
+
+Each tutorial runs as a plain script (``python tutorials/01_neighbourhoods.py``), as a notebook
+(``jupytext --to notebook``), or from the tests (``runpy``). Environment:
+
+- ``TUTORIAL_SMALL=1``: the small sizes CI runs (seconds instead of a minute);
+- ``TUTORIAL_FIGURES=dir``: where the PNG figures go (default ``tutorials/figures``).
+"""
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import matplotlib
+
+if "ipykernel" not in sys.modules:          # a script or a test: no display, PNG files only
+    matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+SMALL = os.environ.get("TUTORIAL_SMALL", "").strip().lower() not in ("", "0", "false", "no")
+SHARED_DATA = HERE.parent.parent / "shared" / "data"
+
+
+def pick(full, small):
+    """``small`` under ``TUTORIAL_SMALL=1``, ``full`` otherwise."""
+    return small if SMALL else full
+
+
+def figures_dir() -> Path:
+    """The folder the figures are written to (created if missing)."""
+    out = Path(os.environ.get("TUTORIAL_FIGURES", HERE / "figures"))
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def save(fig, name: str) -> Path:
+    """Write ``fig`` as ``<figures>/<name>.png``; outside a notebook the figure is then closed."""
+    path = figures_dir() / f"{name}.png"
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    if "ipykernel" not in sys.modules:
+        plt.close(fig)
+    return path
+
+
+def shared_data(*parts: str) -> Path:
+    """A path under ``../shared/data`` (the real sensor samples next to the project). When it is
+    absent (a clone without them) the tutorial says so and stops cleanly."""
+    path = SHARED_DATA.joinpath(*parts)
+    if not path.exists():
+        print(f"This tutorial reads the real sample {path}, which is not here; nothing to show.")
+        raise SystemExit(0)
+    return path
+
+
+def table(rows: list[tuple], header: tuple) -> str:
+    """A small fixed-width text table (what the tutorials print instead of a DataFrame)."""
+    cells = [tuple(str(c) for c in header)] + [tuple(f"{c:.4g}" if isinstance(c, float) else str(c)
+                                                     for c in r) for r in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in cells]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
