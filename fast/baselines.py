@@ -126,7 +126,7 @@ def _descend(u, gradient, iterations, step, min_update, return_info):
 
 
 def killing_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omega_k=0.5, gamma=0.1,
-                   omega_s=0.2, trunc_voxels=4, min_update=0.1, return_info=False):
+                   omega_s=0.2, trunc_voxels=4, min_update=0.01, return_info=False):
     """Gradient descent on data + Killing + level-set energies; stops at max update < min_update voxels."""
     psi_l, psi_g, u, iterations, step, min_update = _start(phi_live, phi_global, v0, trunc_voxels,
                                                            iterations, step, min_update)
@@ -159,7 +159,7 @@ def sobolev_kernel(lam=0.1, size=7, dtype=torch.float64, device=None) -> torch.T
 
 
 def sobolev_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omega_s=0.2, lam=0.1,
-                   kernel_size=7, trunc_voxels=4, min_update=0.1, return_info=False):
+                   kernel_size=7, trunc_voxels=4, min_update=0.01, return_info=False):
     """Sobolev gradient flow: u <- u - step * S * (grad E_data + grad E_level), S the 7^3 kernel."""
     psi_l, psi_g, u, iterations, step, min_update = _start(phi_live, phi_global, v0, trunc_voxels,
                                                            iterations, step, min_update)

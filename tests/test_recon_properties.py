@@ -1,0 +1,314 @@
+"""Closed forms and invariants of the reconstruction core, on both paths.
+
+TSDF zero levels of analytic spheres and planes; ray-cast points on the input surface; integrate then
+ray-cast gives back the depth map; ICP recovers a known rigid motion to 1e-6; Eq. 6 falls under
+`refine_field`; every KillingFusion / SobolevFusion energy term's gradient equals central finite
+differences of its energy (each stencil, the Killing divergence part and the sign included).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+import fast
+import reference
+from recon_scenes import camera, plane_depth, pose, sphere_depth, sphere_tsdf, sphere_volume_setup
+
+PATHS = {
+    "reference": lambda f, *a, **k: getattr(reference, f)(*a, **k),
+    "fast": lambda f, *a, **k: _np(getattr(fast, f)(*_t(a), **{n: _t1(v) for n, v in k.items()})),
+}
+
+
+def _t1(x):
+    return torch.from_numpy(x) if isinstance(x, np.ndarray) and x.dtype.kind == "f" else x
+
+
+def _t(args):
+    return [_t1(a) for a in args]
+
+
+def _np(x):
+    if isinstance(x, tuple):
+        return tuple(_np(y) for y in x)
+    return x.numpy() if isinstance(x, torch.Tensor) else x
+
+
+path = pytest.mark.parametrize("impl", list(PATHS))
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """These volumes are tiny: torch's thread pool costs more than it gives (20x on a loaded 2-core box)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+# --- camera ------------------------------------------------------------------------------------------
+
+@path
+def test_back_projection_then_projection_is_the_identity(impl):
+    call = PATHS[impl]
+    K = camera(24, 32)
+    T = pose((1, 2, 3), 0.3, (0.1, -0.2, 0.05))
+    depth = plane_depth(K, 24, 32, z=0.8, tilt=0.3)
+    depth[5:9, 3:7] = 0.0                                         # a hole stays a hole
+    pts = call("depth_to_points", depth, K, T)
+    assert pts.shape == ((depth > 0).sum(), 3)
+    np.testing.assert_allclose(call("project_to_depth", pts, K, T, 24, 32), depth, atol=1e-12)
+
+
+@path
+def test_zbuffer_keeps_the_nearest_point(impl):
+    K = camera(8, 8)
+    near = np.array([[0.0, 0.0, 1.0]])
+    far = np.array([[0.0, 0.0, 2.0]])
+    behind = np.array([[0.0, 0.0, -1.0]])
+    depth = PATHS[impl]("project_to_depth", np.concatenate([far, near, behind]), K, np.eye(4), 8, 8)
+    centre = (int(np.floor(K[1, 2] + 0.5)), int(np.floor(K[0, 2] + 0.5)))
+    assert depth[centre] == 1.0 and np.count_nonzero(depth) == 1
+
+
+# --- TSDF ----------------------------------------------------------------------------------------------
+
+@path
+def test_plane_tsdf_zero_level_and_values(impl):
+    """Fronto-parallel plane at z = 0.5: d = clip((0.5 - z) / mu) in front, untouched beyond -mu."""
+    call = PATHS[impl]
+    n, vs = 16, 0.01
+    K = camera(40, 40, f=20.0)
+    depth = plane_depth(K, 40, 40, z=0.5)
+    origin = np.array([-0.075, -0.075, 0.42])
+    F, W = reference.empty_volume((n, n, n))
+    F, W = call("integrate_tsdf", F, W, depth, K, np.eye(4), origin, vs)
+    z = origin[2] + np.arange(n) * vs
+    expect = np.clip((0.5 - z) / (4 * vs), -1, 1)
+    clear = np.abs((0.5 - z) + 4 * vs) > 1e-9                     # not on the eta = -mu cut itself
+    seen = (0.5 - z) > -4 * vs
+    np.testing.assert_allclose(F[n // 2, n // 2][seen & clear], expect[seen & clear], atol=1e-9)
+    assert np.all(W[n // 2, n // 2][seen & clear] == 1) and np.all(W[n // 2, n // 2][~seen & clear] == 0)
+    assert np.all(F[n // 2, n // 2][~seen & clear] == 1)           # unobserved convention
+    assert (~seen & clear).sum() >= 2
+
+
+@path
+def test_sphere_tsdf_zero_level_lies_on_the_sphere(impl):
+    call = PATHS[impl]
+    K, T, H, W, centre, radius, origin, vs = sphere_volume_setup(24)
+    depth = sphere_depth(K, T, H, W, centre, radius)
+    F, Wt = reference.empty_volume((24, 24, 24))
+    F, Wt = call("integrate_tsdf", F, Wt, depth, K, T, origin, vs)
+    verts, faces = call("extract_mesh", F, Wt, origin, vs)
+    assert len(faces) > 50
+    err = np.abs(np.linalg.norm(verts - centre, axis=1) - radius)
+    facing = (verts - centre)[:, 2] < -0.5 * radius               # the part the camera sees head-on
+    assert np.median(err) < 0.1 * vs and err[facing].max() < 0.25 * vs
+
+
+@path
+def test_raycast_points_lie_on_the_surface_and_give_back_the_depth(impl):
+    call = PATHS[impl]
+    K, T, H, W, centre, radius, origin, vs = sphere_volume_setup(24)
+    depth = sphere_depth(K, T, H, W, centre, radius)
+    F, Wt = reference.empty_volume((24, 24, 24))
+    F, Wt = call("integrate_tsdf", F, Wt, depth, K, T, origin, vs)
+    points, normals = call("raycast", F, Wt, K, T, H, W, origin, vs)
+    hit = np.isfinite(points[..., 0])
+    assert hit.sum() > 0.7 * (depth > 0).sum() and not (hit & (depth == 0)).any()
+    radial = np.linalg.norm(points[hit] - centre, axis=1) - radius
+    assert np.abs(radial).max() < 0.5 * vs                        # on the input surface, within half a voxel
+    assert np.abs(points[hit][:, 2] - depth[hit]).max() < vs      # the depth map comes back within a voxel
+    outward = (points[hit] - centre) / np.linalg.norm(points[hit] - centre, axis=1, keepdims=True)
+    assert np.einsum("ij,ij->i", normals[hit], outward).min() > 0.9
+
+
+@path
+def test_raycast_of_a_rotated_camera_gives_back_its_depth(impl):
+    """Integrate two views, ray-cast from each: each depth map within a voxel (pose conventions exercised)."""
+    call = PATHS[impl]
+    K, _, H, W, centre, radius, origin, vs = sphere_volume_setup(24)
+    views = [np.eye(4), pose((0, 1, 0), -0.2, (0.1, 0.0, 0.01))]   # both look at the sphere
+    F, Wt = reference.empty_volume((24, 24, 24))
+    depths = [sphere_depth(K, T, H, W, centre, radius) for T in views]
+    for depth, T in zip(depths, views):
+        F, Wt = call("integrate_tsdf", F, Wt, depth, K, T, origin, vs)
+    for depth, T in zip(depths, views):
+        points, _ = call("raycast", F, Wt, K, T, H, W, origin, vs)
+        hit = np.isfinite(points[..., 0]) & (depth > 0)
+        z = (points[hit] - T[:3, 3]) @ T[:3, :3][:, 2]
+        assert (depth > 0).sum() > 300 and hit.sum() > 0.6 * (depth > 0).sum() and np.abs(z - depth[hit]).max() < vs
+
+
+@path
+def test_fuse_and_max_weight(impl):
+    call = PATHS[impl]
+    a = np.full((2, 2, 2), 0.5)
+    b = np.full((2, 2, 2), -0.5)
+    wa, wb = np.full((2, 2, 2), 3.0), np.full((2, 2, 2), 1.0)
+    wa[0, 0, 0] = wb[0, 0, 0] = 0.0
+    phi, w = call("fuse", a, wa, b, wb, max_weight=3.5)
+    assert phi[0, 0, 0] == 1.0 and w[0, 0, 0] == 0.0
+    assert np.allclose(phi[1, 1, 1], 0.25) and w[1, 1, 1] == 3.5
+
+
+# --- ICP -----------------------------------------------------------------------------------------------
+
+def _icp_scene(seed: int):
+    """Points on three non-parallel planes (a corner: every motion constrained) with exact normals."""
+    rng = np.random.default_rng(seed)
+    parts, normals = [], []
+    for axis in range(3):
+        p = rng.uniform(0, 1, size=(400, 3))
+        p[:, axis] = 0.0
+        n = np.zeros((400, 3))
+        n[:, axis] = 1.0
+        parts.append(p)
+        normals.append(n)
+    p = np.concatenate(parts)
+    return p, np.concatenate(normals)
+
+
+@path
+@settings(max_examples=3)
+@given(seed=st.integers(0, 2**16), angle=st.floats(0.005, 0.05), shift=st.floats(0.002, 0.02))
+def test_icp_recovers_a_known_rigid_motion(impl, seed, angle, shift):
+    dst, normals = _icp_scene(seed)
+    rng = np.random.default_rng(seed + 1)
+    motion = pose(rng.normal(size=3), angle, rng.normal(size=3) * shift)   # dst = motion(src)
+    src = (dst - motion[:3, 3]) @ motion[:3, :3]                           # motion^-1 applied to dst
+    T = PATHS[impl]("point_to_plane_icp", src, dst, normals, iterations=50, max_distance=0.1)
+    assert np.abs(T - motion).max() < 1e-6
+
+
+@path
+def test_icp_with_too_few_matches_is_an_error(impl):
+    dst, normals = _icp_scene(0)
+    with pytest.raises(ValueError, match="max_distance"):
+        PATHS[impl]("point_to_plane_icp", dst + 5.0, dst, normals, max_distance=0.1)
+
+
+# --- refinement ------------------------------------------------------------------------------------------
+
+@path
+def test_eq6_energy_falls_under_refine_field(impl):
+    call = PATHS[impl]
+    shape = (16, 16, 16)
+    phi_global = sphere_tsdf(shape, (7.5, 7.5, 7.5), 4.0)
+    phi_live = sphere_tsdf(shape, (8.7, 7.5, 7.0), 4.0)           # shifted by (1.2, 0, -0.5) voxels
+    v0 = np.zeros(shape + (3,))
+    mask = reference.band_mask(phi_live, phi_global)
+    energies = [reference.refine_energy(phi_live, phi_global, v0, mask)]
+    v = v0
+    for _ in range(4):
+        v = call("refine_field", phi_live, phi_global, v, iterations=10)
+        energies.append(reference.refine_energy(phi_live, phi_global, v, mask))
+    assert all(b < a for a, b in zip(energies, energies[1:]))
+    assert energies[-1] < 0.75 * energies[0]
+    mean_v = v[mask].mean(axis=0)                                 # the field points along the shift (1.2, 0, -0.5)
+    assert mean_v[0] > 0.05 and -mean_v[2] > 0.02 and mean_v[0] > 2 * -mean_v[2] and abs(mean_v[1]) < 1e-9
+
+
+@path
+def test_warp_by_an_integer_shift_is_a_translation(impl):
+    phi = sphere_tsdf((12, 12, 12), (5.0, 6.0, 5.5), 3.0)
+    v = np.zeros((12, 12, 12, 3))
+    v[..., 0] = 1.0
+    warped = PATHS[impl]("warp_volume", phi, v)
+    np.testing.assert_allclose(warped[:-1], phi[1:], atol=1e-12)
+
+
+# --- KillingFusion / SobolevFusion energies: gradient == central finite differences ----------------------
+
+def _fd_check(energy, grad, u, rng, n_checks=12, h=1e-5, tol=1e-6):
+    g = grad(u)
+    idx = [tuple(rng.integers(0, s) for s in u.shape) for _ in range(n_checks)]
+    for i in idx:
+        up, um = u.copy(), u.copy()
+        up[i] += h
+        um[i] -= h
+        fd = (energy(up) - energy(um)) / (2 * h)
+        assert abs(fd - g[i]) < tol * max(1.0, abs(fd)), (i, fd, g[i])
+    return g
+
+
+def _fd_field(rng, shape):
+    """A smooth random field plus a little noise, away from integer coordinates (trilinear kinks)."""
+    u = 0.3 * np.sin(np.linspace(0, 3, shape[0]))[:, None, None, None] * rng.normal(size=(1, 1, 1, 3))
+    return np.broadcast_to(u, shape + (3,)).copy() + rng.uniform(0.15, 0.35, size=shape + (3,))
+
+
+@pytest.mark.parametrize("gamma", [0.0, 0.1, 1.0])
+@path
+def test_killing_gradient_matches_finite_differences(impl, gamma):
+    rng = np.random.default_rng(3)
+    u = rng.normal(size=(6, 5, 7, 3))                             # anisotropic: a swapped axis cannot pass
+    call = PATHS[impl]
+    _fd_check(lambda x: float(call("killing_energy", x, 0.5, gamma)),
+              lambda x: call("killing_energy_grad", x, 0.5, gamma), u, rng, n_checks=25)
+
+
+def test_killing_gradient_is_minus_twice_the_laplacian_plus_grad_div_inside():
+    """Sign and stencils: for a quadratic field the interior gradient is -2 w (Lap u + gamma grad div u)."""
+    shape = (9, 9, 9)
+    x, y, z = np.meshgrid(*(np.arange(9.0),) * 3, indexing="ij")
+    u = np.stack([x * y, y ** 2 + z * x, x * z + 0.5 * z ** 2], axis=-1)
+    div = np.gradient(u[..., 0], axis=0) + np.gradient(u[..., 1], axis=1) + np.gradient(u[..., 2], axis=2)
+    grad_div = np.stack(np.gradient(div), axis=-1)
+    lap = np.stack([sum(np.gradient(np.gradient(u[..., a], axis=b), axis=b) for b in range(3)) for a in range(3)], -1)
+    for impl, call in PATHS.items():
+        g = call("killing_energy_grad", u, 0.5, 0.1)
+        inner = (slice(2, -2),) * 3
+        np.testing.assert_allclose(g[inner], (-2 * 0.5 * (lap + 0.1 * grad_div))[inner], atol=1e-9, err_msg=impl)
+    assert shape == u.shape[:3]
+
+
+@path
+def test_data_gradient_matches_finite_differences(impl):
+    rng = np.random.default_rng(4)
+    shape = (7, 8, 6)
+    phi_l = sphere_tsdf(shape, (3.2, 3.9, 2.7), 2.5, 3.0)
+    phi_g = sphere_tsdf(shape, (3.0, 4.2, 2.5), 2.5, 3.0)
+    u = _fd_field(rng, shape)
+    call = PATHS[impl]
+    _fd_check(lambda x: float(call("data_energy", phi_l, phi_g, x)),
+              lambda x: call("data_energy_grad", phi_l, phi_g, x), u, rng, n_checks=25)
+
+
+@path
+def test_level_set_gradient_matches_finite_differences(impl):
+    rng = np.random.default_rng(5)
+    shape = (7, 8, 6)
+    psi = 3.0 * sphere_tsdf(shape, (3.2, 3.9, 2.7), 2.5, 3.0)
+    u = _fd_field(rng, shape)
+    call = PATHS[impl]
+    _fd_check(lambda x: float(call("level_set_energy", psi, x, 0.2, 1.0)),
+              lambda x: call("level_set_energy_grad", psi, x, 0.2, 1.0), u, rng, n_checks=25)
+
+
+def test_sobolev_kernel_inverts_the_operator():
+    for impl in ("reference", "fast"):
+        s = _np(getattr(__import__(impl), "sobolev_kernel")(0.1, 7))
+        lap = sum(np.roll(s, sh, axis=a) for a in range(3) for sh in (-1, 1)) - 6 * s
+        residual = s - 0.1 * lap
+        delta = np.zeros_like(s)
+        delta[3, 3, 3] = 1.0
+        assert abs(s.sum() - 1) < 1e-12 and np.allclose(s, s[::-1, ::-1, ::-1])
+        assert np.abs(residual / residual[3, 3, 3] - delta)[1:-1, 1:-1, 1:-1].max() < 1e-9  # (I - lam Lap) s ~ delta
+
+
+@pytest.mark.parametrize("solver", ["killing_fusion", "sobolev_fusion"])
+@path
+def test_baselines_reduce_the_misalignment(impl, solver):
+    shape = (14, 14, 14)
+    phi_global = sphere_tsdf(shape, (6.5, 6.5, 6.5), 3.5)
+    phi_live = sphere_tsdf(shape, (7.3, 6.5, 6.5), 3.5)           # live = canonical shifted by +0.8 voxel in x
+    u, info = PATHS[impl](solver, phi_live, phi_global, iterations=40, min_update=0.0, return_info=True)
+    before = reference.data_energy(phi_live, phi_global, np.zeros(shape + (3,)))
+    after = reference.data_energy(phi_live, phi_global, u)
+    assert info["iterations"] == 40 and after < 0.5 * before
+    near = np.abs(phi_global) < 0.5                               # within 2 voxels of the surface
+    assert u[near][:, 0].mean() > 0.2 and np.abs(u[near][:, 1:].mean(axis=0)).max() < 0.02
