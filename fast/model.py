@@ -11,6 +11,10 @@ the flow of every point of the first:
 Features are channels-last, `(B, N, C)` per point and `(B, M, K, C)` per neighbour, and a "1x1
 convolution" is a Linear on the last axis, the same map TF's `conv2d(kernel [1, 1])` computes. Every
 concatenation keeps TF's channel order, so TF FlowNet3D weights port by transposing each kernel.
+A first layer fed a concatenation of gathered neighbour features is computed block by block
+(`SharedMLP.forward_concat`: project the N source points, then gather), the same map with a third
+fewer FLOPs than projecting the gathered copies (10.9 instead of 16.2 GFLOP a training sample at
+2048 points); `reference/flownet3d.py` computes the plain concatenation, and the tests compare.
 Neighbour search (`fast.neighbours`) selects indices and carries no gradient; the gathered
 coordinates and features do.
 
@@ -22,6 +26,7 @@ from __future__ import annotations
 import os
 import tempfile
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -66,6 +71,14 @@ class ConvBNReLU(nn.Module):
         return torch.relu(self.bn(self.conv(x)))
 
 
+class Grouped(NamedTuple):
+    """The neighbourhood copy ``gather(feats, idx)`` of per-point features, ``(B, M, K, C)``, kept
+    as the pair ``feats (B, N, C)``, ``idx (B, M, K)`` until a `SharedMLP` has projected ``feats``."""
+
+    feats: torch.Tensor
+    idx: torch.Tensor
+
+
 class SharedMLP(nn.Sequential):
     """The same MLP applied to every point (and every neighbour), layers of `ConvBNReLU`.
 
@@ -82,11 +95,38 @@ class SharedMLP(nn.Sequential):
         self.out_channels = c_in
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:             # (..., C_in) -> (..., C_out)
-        lead = x.shape[:-1]
-        x = x.reshape(-1, x.shape[-1])                               # (M, C_in), one BN sample a row
-        for layer in self:
-            x = layer(x)
-        return x.reshape(*lead, x.shape[-1])
+        return self._after_first_conv(self[0].conv(x)) if len(self) else x
+
+    def forward_concat(self, pieces: list) -> torch.Tensor:
+        r"""``self(torch.cat(pieces, -1))``, the pieces in channel order, without the concatenation.
+
+        The first layer is linear in each block of its input, :math:`W [p_1, \dots, p_n] + b =
+        \sum_q W_q p_q + b`, so each column block :math:`W_q` multiplies its piece where the piece
+        is smallest: a `Grouped` piece on its N source points before the gather (K times fewer
+        products: the bulk of the flow embedding's and set-upconvs' cost), a ``(B, M, 1, C)`` piece
+        once per centre. Pieces broadcast to ``(B, M, K, C_q)``; without layers they are concatenated.
+        """
+        if not len(self):
+            full = [gather(p.feats, p.idx) if isinstance(p, Grouped) else p for p in pieces]
+            lead = torch.broadcast_shapes(*(f.shape[:-1] for f in full))
+            return torch.cat([f.expand(*lead, f.shape[-1]) for f in full], dim=-1)
+        conv = self[0].conv
+        y, start = conv.bias, 0                                      # (C_1,)
+        for p in pieces:
+            x = p.feats if isinstance(p, Grouped) else p
+            part = x @ conv.weight[:, start:start + x.shape[-1]].T  # W_q p_q, (..., C_1)
+            y = y + (gather(part, p.idx) if isinstance(p, Grouped) else part)   # (B, M, K, C_1)
+            start += x.shape[-1]
+        if start != conv.in_features:
+            raise ValueError(f"pieces hold {start} channels but the MLP takes {conv.in_features}")
+        return self._after_first_conv(y)
+
+    def _after_first_conv(self, y: torch.Tensor) -> torch.Tensor:  # (..., C_1) -> (..., C_out)
+        lead = y.shape[:-1]
+        y = torch.relu(self[0].bn(y.reshape(-1, y.shape[-1])))      # (M, C_1), one BN sample a row
+        for layer in list(self)[1:]:
+            y = layer(y)
+        return y.reshape(*lead, y.shape[-1])
 
 
 class SetAbstraction(nn.Module):
@@ -107,10 +147,9 @@ class SetAbstraction(nn.Module):
         # xyz (B, N, 3), features (B, N, C) or None
         new_xyz = gather(xyz, farthest_point_sample(xyz, self.npoint))   # (B, M, 3)   x_i
         idx = ball_query(xyz, new_xyz, self.radius, self.nsample)         # (B, M, K)   j in B(x_i)
-        x = gather(xyz, idx) - new_xyz.unsqueeze(2)                       # (B, M, K, 3) x_j - x_i
-        if features is not None:
-            x = torch.cat([x, gather(features, idx)], dim=-1)             # (B, M, K, 3 + C), xyz first
-        return new_xyz, self.mlp(x).amax(dim=2)                           # (B, M, 3), (B, M, C')
+        dx = gather(xyz, idx) - new_xyz.unsqueeze(2)                      # (B, M, K, 3) x_j - x_i
+        pieces = [dx] if features is None else [dx, Grouped(features, idx)]   # [x_j - x_i, f_j]
+        return new_xyz, self.mlp.forward_concat(pieces).amax(dim=2)       # (B, M, 3), (B, M, C')
 
 
 class FlowEmbedding(nn.Module):
@@ -129,9 +168,9 @@ class FlowEmbedding(nn.Module):
     def forward(self, xyz1, xyz2, feat1, feat2) -> torch.Tensor:
         # xyz1 (B, N1, 3), xyz2 (B, N2, 3), feat1 (B, N1, C), feat2 (B, N2, C)
         _, idx = knn(xyz2, xyz1, self.k)                                  # (B, N1, K)
-        f1 = feat1.unsqueeze(2).expand(-1, -1, self.k, -1)                # (B, N1, K, C)  f1_i tiled
-        x = torch.cat([gather(feat2, idx), f1, gather(xyz2, idx) - xyz1.unsqueeze(2)], dim=-1)
-        return self.mlp(x).amax(dim=2)                                    # (B, N1, C')
+        dx = gather(xyz2, idx) - xyz1.unsqueeze(2)                        # (B, N1, K, 3)  x2_j - x1_i
+        pieces = [Grouped(feat2, idx), feat1.unsqueeze(2), dx]            # [f2_j, f1_i (B, N1, 1, C), dx]
+        return self.mlp.forward_concat(pieces).amax(dim=2)                # (B, N1, C')
 
 
 class SetUpConv(nn.Module):
@@ -152,8 +191,8 @@ class SetUpConv(nn.Module):
     def forward(self, xyz1, xyz2, feat1, feat2) -> torch.Tensor:
         # xyz1 (B, N1, 3) dense, xyz2 (B, N2, 3) sparse, feat1 (B, N1, C1) skip, feat2 (B, N2, C2)
         _, idx = knn(xyz2, xyz1, self.k)                                  # (B, N1, K)
-        x = torch.cat([gather(feat2, idx), gather(xyz2, idx) - xyz1.unsqueeze(2)], dim=-1)
-        x = self.mlp(x).amax(dim=2)                                       # (B, N1, C')
+        dx = gather(xyz2, idx) - xyz1.unsqueeze(2)                        # (B, N1, K, 3)  x2_j - x1_i
+        x = self.mlp.forward_concat([Grouped(feat2, idx), dx]).amax(dim=2)   # (B, N1, C')
         return self.mlp2(torch.cat([x, feat1], dim=-1))                   # (B, N1, C'')
 
 
