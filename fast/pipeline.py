@@ -1,0 +1,247 @@
+r"""The scene-flow integrator in torch: FlowNet3D++'s per-frame pipeline (paper Sec. 3.2), CPU or CUDA.
+
+Same steps, names and decisions as `reference.pipeline` (its docstring is the contract: rigid ICP
+against the ray-cast model, flow live -> canonical, Eq. 5 warp, synthetic depth at the compensated
+pose, live volume, Eq. 6-8 refinement, fusion), on `fast`'s core. Volumes are `(X, Y, Z)` tensors in
+the reconstruction's dtype and device; clouds `(N, 3)`; poses 4x4 in the same dtype. The numbers
+live in `PipelineConfig`, a plain table `reference.pipeline` defines and both sides read (STYLE.md:
+plain tables are written once where the reference can read them without torch).
+
+Flow sources: `oracle_flow(targets)`, `flownet_flow(model, config, frame)` (a trained `FlowNet3D`,
+through `fast.evaluate.predict_flow` with the per-axis scale) or None (the KillingFusion /
+SobolevFusion baseline). Every step is timed (`time_*` in the returned figures); on CUDA the clock
+synchronises first, so the times are the GPU's.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from reference.pipeline import AUTO_EXTENT, PipelineConfig  # the shared table (no computation)
+
+from ._checks import as_int, as_tensor, check_finite
+from .baselines import killing_fusion, sobolev_fusion
+from .camera import check_depth, check_intrinsics, depth_to_points, project_to_depth
+from .evaluate import predict_flow
+from .icp import point_to_plane_icp
+from .neighbours import interpolate_three_nn
+from .refine import band_mask, fuse, refine_energy, refine_field, warp_volume
+from .tsdf import empty_volume, integrate_tsdf, raycast
+
+__all__ = ["PipelineConfig", "Reconstruction", "volume_origin", "downsample", "rigid_alignment", "oracle_flow",
+           "flyingthings_scale", "sample_indices", "flownet_flow", "warp_points", "synthetic_depth", "live_volume",
+           "refine", "fuse_live", "STEPS"]
+
+STEPS = ("raycast", "icp", "flow", "live_volume", "refine", "fuse")   # the timed steps, in order
+_FLIP_Y = (1.0, -1.0, 1.0)                                            # OpenCV y down -> FlyingThings3D y up
+
+
+def _points(x, name: str) -> torch.Tensor:
+    t = as_tensor(x, name)
+    if t.dim() != 2 or t.shape[1] != 3 or t.shape[0] == 0:
+        raise ValueError(f"{name} must have shape (N, 3) with N > 0, got {tuple(t.shape)}")
+    check_finite(t, name)
+    return t
+
+
+def volume_origin(points, volume: int, voxel_size: float) -> torch.Tensor:
+    """Voxel (0, 0, 0)'s world position centring the volume on the bounding box of `points` `(N, 3)`."""
+    points = _points(points, "points")
+    centre = 0.5 * (points.min(dim=0).values + points.max(dim=0).values)           # (3,)
+    return centre - 0.5 * (as_int(volume, "volume", low=2) - 1) * float(voxel_size)
+
+
+def downsample(depth, K, factor: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every `factor`-th pixel and the matching intrinsics (f / s, c / s)."""
+    depth = check_depth(depth)
+    K = check_intrinsics(K).clone()
+    factor = as_int(factor, "factor", low=1)
+    K[:2] /= factor
+    return depth[::factor, ::factor], K
+
+
+def rigid_alignment(live_cam, canonical_points, canonical_normals, init, config: PipelineConfig):
+    """Eq. 1: the live frame's camera-to-world pose by point-to-plane ICP against the ray-cast model."""
+    return point_to_plane_icp(live_cam, canonical_points, canonical_normals, init=init,
+                              iterations=config.icp_iterations, max_distance=config.icp_max_distance,
+                              return_info=True)
+
+
+def oracle_flow(canonical_targets):
+    """A flow source from ground truth: each live point's canonical position `(N, 3)`, world coordinates."""
+    targets = _points(canonical_targets, "canonical_targets")
+
+    def flow_fn(live_world, canonical_world, cam_to_world):
+        if live_world.shape[0] != targets.shape[0]:
+            raise ValueError(f"canonical_targets has {targets.shape[0]} rows but the live cloud {live_world.shape[0]}")
+        return targets.to(live_world) - live_world                                  # (N, 3)
+    return flow_fn
+
+
+def flyingthings_scale(live_cam) -> torch.Tensor:
+    """The automatic isotropic scale `AUTO_EXTENT / max(x span, y span)` (1st-99th percentile), `(3,)`."""
+    live_cam = _points(live_cam, "live_cam")
+    q = torch.quantile(live_cam[:, :2], torch.tensor([0.01, 0.99], dtype=live_cam.dtype, device=live_cam.device),
+                       dim=0)                                                       # (2, 2)
+    extent = float((q[1] - q[0]).max().clamp(min=1e-6))
+    return torch.full((3,), AUTO_EXTENT / extent, dtype=live_cam.dtype, device=live_cam.device)
+
+
+def sample_indices(n: int, npoints: int, rng: np.random.Generator) -> torch.Tensor:
+    """`npoints` indices into `n` points, uniform without replacement (with replacement if `n < npoints`);
+    drawn by NumPy's generator so the reference draws the same ones from the same seed."""
+    return torch.from_numpy(rng.choice(n, npoints, replace=n < npoints))
+
+
+def flownet_flow(model: torch.nn.Module, config: PipelineConfig, frame: int = 0):
+    r"""A flow source running a trained FlowNet3D in the FlyingThings3D frame (see reference.flownet_flow):
+    :math:`\mathbf q = S F (R^\top(\mathbf x - \mathbf t) - \mathbf c)`, :math:`\mathbf v = R F S^{-1} \mathbf v_{net}`."""
+    model.eval()
+
+    def flow_fn(live_world, canonical_world, cam_to_world):
+        rng = np.random.default_rng([config.seed, frame])
+        R, t = cam_to_world[:3, :3], cam_to_world[:3, 3]
+        live_cam = (live_world - t) @ R                                             # (N, 3) = R^T (x - t)
+        can_cam = (canonical_world - t) @ R                                         # (M, 3)
+        i1 = sample_indices(live_cam.shape[0], config.npoints, rng).to(live_cam.device)
+        i2 = sample_indices(can_cam.shape[0], config.npoints, rng).to(live_cam.device)
+        s = flyingthings_scale(live_cam) if config.scale is None else torch.tensor(config.scale)
+        flip = torch.tensor(_FLIP_Y, dtype=live_cam.dtype, device=live_cam.device)  # (3,)
+        c = live_cam[i1].mean(dim=0)                                                # (3,)
+        p = next(model.parameters())
+        q1 = ((live_cam[i1] - c) * flip).to(p)                                      # (npoints, 3), y up
+        q2 = ((can_cam[i2] - c) * flip).to(p)
+        with torch.no_grad():
+            v = predict_flow(model, q1[None], q2[None], scale=[float(x) for x in s])[0]  # (npoints, 3), / S
+        v_world = (v.to(live_cam) * flip) @ R.T                                     # R F S^-1 v_net
+        return interpolate_three_nn(live_world[i1], v_world, live_world)            # (N, 3)
+    return flow_fn
+
+
+def warp_points(points, flow) -> torch.Tensor:
+    """Eq. 5: x + v(x)."""
+    points, flow = _points(points, "points"), _points(flow, "flow")
+    if points.shape != flow.shape:
+        raise ValueError(f"flow has shape {tuple(flow.shape)} but points has {tuple(points.shape)}")
+    return points + flow
+
+
+def synthetic_depth(warped, K, cam_to_world, height, width) -> torch.Tensor:
+    """The warped cloud z-buffered at the compensated pose, `(H, W)`."""
+    return project_to_depth(warped, K, cam_to_world, height, width)
+
+
+def live_volume(depth, K, cam_to_world, origin, config: PipelineConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """phi_n: `depth` integrated into an empty volume of `depth`'s dtype and device."""
+    tsdf, weight = empty_volume(config.shape, dtype=depth.dtype, device=depth.device)  # (X, Y, Z) each
+    return integrate_tsdf(tsdf, weight, depth, K, cam_to_world, origin, config.voxel_size, config.trunc_voxels)
+
+
+def refine(phi_n, w_n, phi_g, w_g, config: PipelineConfig, baseline: str | None = None):
+    """Eq. 6-8 for `config.refine_iterations` steps from v = 0 (`baseline` None) or the KillingFusion /
+    SobolevFusion solver to its stopping rule; returns `(v (X, Y, Z, 3), info)` (see reference.refine)."""
+    zero = torch.zeros(phi_n.shape + (3,), dtype=phi_n.dtype, device=phi_n.device)  # (X, Y, Z, 3)
+    band = band_mask(phi_n, phi_g, w_n, w_g)                                        # (X, Y, Z) bool
+    before = float(refine_energy(phi_n, phi_g, zero, band))
+    if baseline is None:
+        v = refine_field(phi_n, phi_g, zero, config.refine_iterations, config.refine_step, w_n, w_g)
+        iterations = config.refine_iterations
+    else:
+        solver = {"killing": killing_fusion, "sobolev": sobolev_fusion}[baseline]
+        v, out = solver(phi_n, phi_g, iterations=config.baseline_iterations, trunc_voxels=config.trunc_voxels,
+                        return_info=True)
+        iterations = out["iterations"]
+    return v, {"energy_before": before, "energy_after": float(refine_energy(phi_n, phi_g, v, band)),
+               "refine_iterations": iterations, "band_voxels": int(band.sum())}
+
+
+def fuse_live(phi_g, w_g, phi_n, w_n, v, max_weight=float("inf")) -> tuple[torch.Tensor, torch.Tensor]:
+    """Step 6: phi_n(x + v) and W_n(x + v) averaged into the canonical volume (Curless and Levoy).
+
+    The average is clamped to [-1, 1]: a weighted mean of values in [-1, 1] can round past 1 by an ulp."""
+    phi, w = fuse(phi_g, w_g, warp_volume(phi_n, v), warp_volume(w_n, v), max_weight)
+    return phi.clamp(-1.0, 1.0), w
+
+
+class Reconstruction:
+    """The canonical model and the camera pose, updated frame by frame (`first_frame`, then `process_frame`)."""
+
+    def __init__(self, K, height: int, width: int, config: PipelineConfig | None = None,
+                 dtype=torch.float32, device=None):
+        self.config = PipelineConfig() if config is None else config
+        self.dtype, self.device = dtype, torch.device(device) if device is not None else torch.device("cpu")
+        self.K = check_intrinsics(torch.as_tensor(np.asarray(K, dtype=np.float64))).to(self.device, dtype)
+        self.height, self.width = as_int(height, "height", low=1), as_int(width, "width", low=1)
+        self.origin = None
+        self.tsdf = self.weight = None
+        self.pose = torch.eye(4, dtype=dtype, device=self.device)
+
+    def first_frame(self, depth) -> dict:
+        """Place the volume on frame 0's cloud and integrate it at the identity pose (world = this camera)."""
+        depth = self._depth(depth)
+        points = depth_to_points(depth, self.K, self.pose)                          # (N, 3)
+        if points.shape[0] == 0:
+            raise ValueError("depth of the first frame has no valid pixel")
+        self.origin = volume_origin(points, self.config.volume, self.config.voxel_size)
+        self.tsdf, self.weight = live_volume(depth, self.K, self.pose, self.origin, self.config)
+        return {"points": int(points.shape[0])}
+
+    def process_frame(self, depth, flow_fn=None) -> dict:
+        """Steps 1-6 for one live frame; returns per-step figures and times (s), as reference.process_frame."""
+        if self.tsdf is None:
+            raise ValueError("process_frame before first_frame: the canonical volume is empty")
+        cfg, times = self.config, {}
+        depth = self._depth(depth)
+        clock = _Clock(self.device)
+        live_cam = depth_to_points(depth, self.K, torch.eye(4, dtype=self.dtype, device=self.device))  # (N, 3)
+        points, normals = raycast(self.tsdf, self.weight, self.K, self.pose, self.height, self.width,
+                                  self.origin, cfg.voxel_size)                     # (H, W, 3) each
+        hit = torch.isfinite(points[..., 0])
+        canonical, canonical_normals = points[hit], normals[hit]                    # (M, 3) each
+        times["raycast"] = clock.lap()
+        if canonical.shape[0] == 0:
+            raise ValueError("the canonical model ray-casts to nothing at the current pose (object left the volume?)")
+        self.pose, icp = rigid_alignment(live_cam, canonical, canonical_normals, self.pose, cfg)
+        live_world = live_cam @ self.pose[:3, :3].T + self.pose[:3, 3]              # (N, 3)
+        times["icp"] = clock.lap()
+        flow = torch.zeros_like(live_world) if flow_fn is None else flow_fn(live_world, canonical, self.pose)
+        times["flow"] = clock.lap()
+        depth_n = synthetic_depth(warp_points(live_world, flow), self.K, self.pose, self.height, self.width)
+        phi_n, w_n = live_volume(depth_n, self.K, self.pose, self.origin, cfg)
+        times["live_volume"] = clock.lap()
+        v, info = refine(phi_n, w_n, self.tsdf, self.weight, cfg, baseline=cfg.baseline if flow_fn is None else None)
+        times["refine"] = clock.lap()
+        self.tsdf, self.weight = fuse_live(self.tsdf, self.weight, phi_n, w_n, v, cfg.max_weight)
+        times["fuse"] = clock.lap()
+        return {"icp_rmse": icp["rmse"], "icp_fitness": icp["fitness"], "icp_iterations": icp["iterations"],
+                "live_points": int(live_cam.shape[0]), "canonical_points": int(canonical.shape[0]),
+                "flow_mean": float(flow.norm(dim=1).mean()), **info,
+                **{f"time_{k}": t for k, t in times.items()}}
+
+    def _depth(self, depth) -> torch.Tensor:
+        if isinstance(depth, np.ndarray):
+            depth = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float64))
+        depth = check_depth(depth).to(self.device, self.dtype)
+        if tuple(depth.shape) != (self.height, self.width):
+            raise ValueError(f"depth has shape {tuple(depth.shape)} but the camera is {self.height}x{self.width}")
+        return depth
+
+
+class _Clock:
+    """Seconds since the last lap; synchronises CUDA first so GPU work is counted where it runs."""
+
+    def __init__(self, device: torch.device):
+        self.cuda = device.type == "cuda"
+        self.t = self._now()
+
+    def _now(self) -> float:
+        if self.cuda:
+            torch.cuda.synchronize()
+        return time.perf_counter()
+
+    def lap(self) -> float:
+        now = self._now()
+        dt, self.t = now - self.t, now
+        return dt
