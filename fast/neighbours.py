@@ -112,24 +112,21 @@ def farthest_point_sample(points, npoint):
     offset = torch.arange(b, device=dev) * n  # (B,)
     dist = torch.full((b, n_pad), float("inf"), dtype=dt, device=dev)  # (B, Np): to the chosen set
     dist[:, n:] = -float("inf")  # padding is never chosen
+    sq = torch.empty(b, 3, n_pad, dtype=dt, device=dev)  # (B, 3, Np): squared coordinate differences
     d = torch.empty(b, n_pad, dtype=dt, device=dev)  # (B, Np)
-    tmp = torch.empty(b, n_pad, dtype=dt, device=dev)  # (B, Np)
-    out = torch.empty(b, npoint, dtype=torch.int64, device=dev)  # (B, S)
     idx = torch.zeros(b, dtype=torch.int64, device=dev)  # (B,)
-    for i in range(npoint):
-        out[:, i] = idx
-        if i + 1 == npoint:
-            break
+    chosen = [idx]
+    for _ in range(npoint - 1):
         c = flat.index_select(0, idx + offset).unsqueeze(-1)  # (B, 3, 1): the newest centre
-        torch.sub(planes[:, 0], c[:, 0], out=d)  # (B, Np)
-        d.mul_(d)
-        for k in (1, 2):
-            torch.sub(planes[:, k], c[:, k], out=tmp)
-            tmp.mul_(tmp)
-            d.add_(tmp)
+        torch.sub(planes, c, out=sq)
+        sq.mul_(sq)
+        torch.add(sq[:, 0], sq[:, 1], out=d)  # (dx^2 + dy^2) + dz^2, NumPy's order
+        d.add_(sq[:, 2])
         torch.minimum(dist, d, out=dist)
         dist.scatter_(1, idx.unsqueeze(1), -1.0)  # exclude the chosen point itself
         idx = _first_argmax(dist, group)
+        chosen.append(idx)
+    out = torch.stack(chosen, dim=1)  # (B, S)
     return out[0] if unbatched else out
 
 
