@@ -16,6 +16,10 @@ from .tolerances import EXACT, THRESHOLD_SLACK, Tol
 
 
 def _fmt(x) -> str:
+    if isinstance(x, (bool, np.bool_)):
+        return str(bool(x))
+    if isinstance(x, (int, np.integer)):
+        return str(int(x))
     if isinstance(x, (float, np.floating)):
         return f"{float(x):.9g}"
     if isinstance(x, np.ndarray) and x.ndim == 0:

@@ -7,6 +7,8 @@
 - Hypothesis: the conformance tests carry their own settings (`LIVE`), derandomised under
   ``HYPOTHESIS_PROFILE=ci`` or ``CI=true``, so the suite is repeatable without the project's
   ``tests/conftest.py``; ``CONFORMANCE_EXAMPLES=n`` sets the examples per live test (default 10, 4 in CI).
+- ``CONFORMANCE_STRICT=1``: a missing function fails the run (exit status 1), for a port that claims
+  to be complete.
 """
 from __future__ import annotations
 
@@ -73,6 +75,12 @@ def pytest_runtest_logreport(report):
     _OUTCOMES[fn][status] += 1
 
 
+def pytest_sessionfinish(session, exitstatus):
+    strict = os.environ.get("CONFORMANCE_STRICT", "") not in ("", "0")
+    if strict and exitstatus == 0 and any(o["missing"] for o in _OUTCOMES.values()):
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
 def pytest_terminal_summary(terminalreporter):
     if not _OUTCOMES:
         return
@@ -91,4 +99,6 @@ def pytest_terminal_summary(terminalreporter):
     if verdicts["FAIL"]:
         tr.write_line("failing: " + ", ".join(verdicts["FAIL"]))
     if verdicts["missing"]:
-        tr.write_line("missing from the port: " + ", ".join(verdicts["missing"]))
+        tr.write_line("missing from the port: " + ", ".join(verdicts["missing"])
+                      + (" (CONFORMANCE_STRICT: the run fails)" if os.environ.get("CONFORMANCE_STRICT", "") not in ("", "0")
+                         else ""))

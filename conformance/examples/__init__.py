@@ -1,0 +1,1 @@
+"""Worked examples of ports (conformance/README.md)."""
