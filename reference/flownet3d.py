@@ -183,8 +183,9 @@ def check_params(params, config: FlowNet3DConfig) -> dict:
             for k, v in params.items() if k not in optional}
 
 
-def _mlp(p: dict, prefix: str) -> list:
-    """The `ConvBN` layers ``prefix.0``, ``prefix.1``, ... of a checked parameter dict."""
+def mlp_layers(p: dict, prefix: str) -> list:
+    """The `ConvBN` layers ``prefix.0``, ``prefix.1``, ... of a `check_params`-checked dict, for
+    calling one layer function by hand (``shared_mlp(x, mlp_layers(p, "fp.mlp"), eps)``)."""
     layers, i = [], 0
     while f"{prefix}.{i}.conv.weight" in p:
         q = f"{prefix}.{i}"
@@ -192,6 +193,9 @@ def _mlp(p: dict, prefix: str) -> list:
                              p[f"{q}.bn.bias"], p[f"{q}.bn.running_mean"], p[f"{q}.bn.running_var"]))
         i += 1
     return layers
+
+
+_mlp = mlp_layers  # the name tutorials/02_flownet3d_layers.py imports
 
 
 def flownet3d_forward(params, pc1, pc2, feat1=None, feat2=None, config: FlowNet3DConfig | None = None):
@@ -240,25 +244,25 @@ def flownet3d_forward(params, pc1, pc2, feat1=None, feat2=None, config: FlowNet3
 
     def sa(level, xyz, features):
         return set_abstraction(xyz, features, c.sa_npoints[level], c.sa_radii[level],
-                               c.sa_nsamples[level], _mlp(p, f"sa{level + 1}.mlp"), eps)
+                               c.sa_nsamples[level], mlp_layers(p, f"sa{level + 1}.mlp"), eps)
 
     l1_xyz1, l1_f1 = sa(0, pc1, feat1)                                # X^1_1, F^1_1
     l2_xyz1, l2_f1 = sa(1, l1_xyz1, l1_f1)                            # X^1_2, F^1_2
     l1_xyz2, l1_f2 = sa(0, pc2, feat2)                                # frame 2, the same weights
     l2_xyz2, l2_f2 = sa(1, l1_xyz2, l1_f2)
-    emb = flow_embedding(l2_xyz1, l2_xyz2, l2_f1, l2_f2, c.embedding_k, _mlp(p, "embedding.mlp"), eps)
+    emb = flow_embedding(l2_xyz1, l2_xyz2, l2_f1, l2_f2, c.embedding_k, mlp_layers(p, "embedding.mlp"), eps)
     l3_xyz, l3_f = sa(2, l2_xyz1, emb)                                # X_3, F_3
     l4_xyz, l4_f = sa(3, l3_xyz, l3_f)                                # X_4, F_4
 
     def up(i, xyz1, xyz2, skip, feats):
-        return set_upconv(xyz1, xyz2, skip, feats, c.upconv_k, _mlp(p, f"up{i}.mlp"),
-                          _mlp(p, f"up{i}.mlp2"), eps)
+        return set_upconv(xyz1, xyz2, skip, feats, c.upconv_k, mlp_layers(p, f"up{i}.mlp"),
+                          mlp_layers(p, f"up{i}.mlp2"), eps)
 
     u = up(1, l3_xyz, l4_xyz, l3_f, l4_f)                             # U_3
     u = up(2, l2_xyz1, l3_xyz, np.concatenate([l2_f1, emb], axis=-1), u)   # U_2
     u = up(3, l1_xyz1, l2_xyz1, l1_f1, u)                             # U_1
-    g = feature_propagation(pc1, l1_xyz1, feat1, u, _mlp(p, "fp.mlp"), eps)
-    return flow_head(g, _mlp(p, "head.mlp"), p["head.conv.weight"], p["head.conv.bias"], eps)
+    g = feature_propagation(pc1, l1_xyz1, feat1, u, mlp_layers(p, "fp.mlp"), eps)
+    return flow_head(g, mlp_layers(p, "head.mlp"), p["head.conv.weight"], p["head.conv.bias"], eps)
 
 
 def load_npz(path) -> tuple[dict, FlowNet3DConfig]:

@@ -15,11 +15,12 @@ import torch
 from hypothesis import given, settings, strategies as st
 
 import reference
+import reference.flownet3d as rf
 from fast.model import (
-    FlowNet3D, FlowNet3DConfig, bn_momentum_at, flownet3d_forward as fast_forward, load_npz, load_params,
-    save_npz,
+    FeaturePropagation, FlowEmbedding, FlowHead, FlowNet3D, FlowNet3DConfig, SetAbstraction, SetUpConv,
+    bn_momentum_at, flownet3d_forward as fast_forward, load_npz, load_params, save_npz,
 )
-from reference.flownet3d import check_params, flownet3d_forward, load_npz as reference_load_npz
+from reference.flownet3d import check_params, flownet3d_forward, load_npz as reference_load_npz, mlp_layers
 from reference.flownet3d_config import parameter_shapes
 
 N = 256            # points a frame in these tests
@@ -35,21 +36,27 @@ def clouds(seed: int, batch: int = 1, n1: int = N, n2: int = N):
     return pc1, pc2, rng.uniform(0.0, 1.0, (batch, n1, 3)), rng.uniform(0.0, 1.0, (batch, n2, 3))
 
 
-def random_model(features: str, seed: int = 0, dtype=torch.float64, **overrides) -> FlowNet3D:
-    """A small model with random weights and non-trivial BatchNorm: gamma, beta, running mean and
-    variance drawn at random (the defaults 1, 0, 0, 1 would hide a swapped or missing term)."""
+def randomise(model: torch.nn.Module, seed: int) -> torch.nn.Module:
+    """Random biases and non-trivial BatchNorm: gamma, beta, running mean and variance drawn at
+    random (the defaults 1, 0, 0, 1 would hide a swapped or missing term); float64, eval mode."""
     torch.manual_seed(seed)
-    model = FlowNet3D(FlowNet3DConfig.small(features, **overrides)).double()
+    model = model.double()
     with torch.no_grad():
         for m in model.modules():
-            if isinstance(m, torch.nn.BatchNorm1d):
+            if isinstance(m, torch.nn.Linear):
+                torch.nn.init.xavier_uniform_(m.weight)
+                m.bias.normal_(0.0, 0.1)
+            elif isinstance(m, torch.nn.BatchNorm1d):
                 m.weight.uniform_(0.5, 1.5)
                 m.bias.normal_(0.0, 0.2)
                 m.running_mean.normal_(0.0, 0.3)
                 m.running_var.uniform_(0.3, 2.0)
-            elif isinstance(m, torch.nn.Linear):
-                m.bias.normal_(0.0, 0.1)
-    return model.to(dtype).eval()                    # drawn in float64 whatever the dtype asked for
+    return model.eval()
+
+
+def random_model(features: str, seed: int = 0, dtype=torch.float64, **overrides) -> FlowNet3D:
+    """A small FlowNet3D, `randomise`d (in float64 whatever ``dtype``, then cast)."""
+    return randomise(FlowNet3D(FlowNet3DConfig.small(features, **overrides)), seed).to(dtype)
 
 
 def run(model: FlowNet3D, pc1, pc2, f1=None, f2=None) -> np.ndarray:
@@ -107,6 +114,60 @@ def test_reference_infers_the_variant_from_the_call():
         flownet3d_forward(params, pc1[0], pc2[0], f1[0], f2[0])
     assert "sa1.mlp.0.conv.weight: (32, 3) (want (32, 6))" in str(info.value)
     assert "fp.mlp.0.conv.weight: (256, 256) (want (256, 259))" in str(info.value)
+
+
+# One layer at a time: (name, fast module, reference call, inputs) from one table, so a break in the
+# whole-network comparison above points at its layer. Sizes are small and odd on purpose.
+EPS = 1e-3
+
+
+def _layer_cases():
+    def sa(c_in):
+        mod = SetAbstraction(24, 0.9, 6, c_in, (8, 16), EPS, 0.1)
+        ref = lambda p, xyz, f: rf.set_abstraction(xyz, f, 24, 0.9, 6, mlp_layers(p, "mlp"), EPS)[1]
+        return mod, ref, lambda rng: (rng.uniform(-1, 1, (60, 3)), rng.normal(size=(60, c_in)) if c_in else None)
+
+    def embedding():
+        mod = FlowEmbedding(7, 5, (8, 8), EPS, 0.1)
+        ref = lambda p, *a: rf.flow_embedding(*a, 7, mlp_layers(p, "mlp"), EPS)
+        return mod, ref, lambda rng: (rng.uniform(-1, 1, (20, 3)), rng.uniform(-1, 1, (30, 3)),
+                                      rng.normal(size=(20, 5)), rng.normal(size=(30, 5)))
+
+    def upconv(mlp):
+        mod = SetUpConv(4, 6, 5, mlp, (8,), EPS, 0.1)
+        ref = lambda p, *a: rf.set_upconv(*a, 4, mlp_layers(p, "mlp"), mlp_layers(p, "mlp2"), EPS)
+        return mod, ref, lambda rng: (rng.uniform(-1, 1, (25, 3)), rng.uniform(-1, 1, (9, 3)),
+                                      rng.normal(size=(25, 5)), rng.normal(size=(9, 6)))
+
+    def fp(c_skip):
+        mod = FeaturePropagation(6 + c_skip, (8, 4), EPS, 0.1)
+        ref = lambda p, *a: rf.feature_propagation(*a, mlp_layers(p, "mlp"), EPS)
+        return mod, ref, lambda rng: (rng.uniform(-1, 1, (25, 3)), rng.uniform(-1, 1, (9, 3)),
+                                      rng.normal(size=(25, c_skip)) if c_skip else None, rng.normal(size=(9, 6)))
+
+    def head():
+        mod = FlowHead(6, (8,), EPS, 0.1)
+        ref = lambda p, x: rf.flow_head(x, mlp_layers(p, "mlp"), p["conv.weight"], p["conv.bias"], EPS)
+        return mod, ref, lambda rng: (rng.normal(size=(15, 6)),)
+
+    return {"set_abstraction": sa(4), "set_abstraction_xyz_only": sa(0), "flow_embedding": embedding(),
+            "set_upconv": upconv((8,)), "set_upconv_no_mlp": upconv(()), "feature_propagation": fp(5),
+            "feature_propagation_no_skip": fp(0), "flow_head": head()}
+
+
+@pytest.mark.parametrize("name", list(_layer_cases()))
+@settings(max_examples=8)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_each_layer_matches_its_reference_function(name, seed):
+    module, ref, make = _layer_cases()[name]
+    module = randomise(module, seed % 2**31)
+    args = make(np.random.default_rng(seed))
+    with torch.no_grad():
+        got = module(*(None if a is None else torch.from_numpy(a).unsqueeze(0) for a in args))
+    got = (got[1] if isinstance(got, tuple) else got)[0].numpy()                 # (M, C) of sample 0
+    want = ref({k: v.numpy() for k, v in module.state_dict().items()}, *args)
+    assert got.shape == want.shape
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9 * np.abs(want).max())
 
 
 @pytest.mark.parametrize("features", VARIANTS)
