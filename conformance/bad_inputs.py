@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from .cases import GRADIENTS, flows, lattice, rng_for, unit_rows
+from .store import load_weights
 
 
 def _valid() -> dict[str, dict]:
@@ -35,6 +36,9 @@ def _valid() -> dict[str, dict]:
         "scene_flow_metrics": dict(pred=pred, gt=gt, mask=mask),
     }
     base.update({grad: base[loss] for loss, grad in GRADIENTS.items()})
+    params, config = load_weights("tiny_rgb")
+    base["flownet3d_forward"] = dict(params=params, pc1=lattice(r, 140, -2, 2), pc2=lattice(r, 150, -2, 2),
+                                     feat1=r.uniform(size=(140, 3)), feat2=r.uniform(size=(150, 3)), config=config)
     return base
 
 
@@ -42,7 +46,7 @@ def _valid() -> dict[str, dict]:
 #: "vec3" a (3,) vector
 KINDS = {"points": "xyz", "centers": "xyz", "queries": "xyz", "known": "xyz", "unknown": "xyz",
          "known_feats": "feat", "pred": "xyz", "gt": "xyz", "pc1": "xyz", "pc2": "xyz", "normals2": "xyz",
-         "mask": "mask", "viewpoint": "vec3"}
+         "mask": "mask", "viewpoint": "vec3", "feat1": "feat", "feat2": "feat"}
 
 
 def _with_nan(a: np.ndarray, value: float) -> np.ndarray:
@@ -84,6 +88,13 @@ def _specific(fn: str, kw: dict) -> list[tuple[str, str, object]]:
         "point_to_plane_loss": lambda: [("unknown anchor", "anchor", "nearest"), ("anchor gt without gt", "gt", None)],
         "combined_loss": lambda: [("lambda_pp < 0", "lambda_pp", -1.0), ("lambda_cos < 0", "lambda_cos", -0.5)],
         "scene_flow_metrics": lambda: [("unknown protocol", "protocol", "kitti")],
+        "flownet3d_forward": lambda: [
+            ("fewer points than sa1 samples", "pc1", kw["pc1"][:100]),
+            ("rgb variant without feat1", "feat1", None),
+            ("params missing an entry", "params", {k: v for k, v in kw["params"].items() if k != "sa1.mlp.0.conv.bias"}),
+            ("params misshapen", "params", {**kw["params"], "head.conv.bias": np.zeros(4)}),
+            ("params NaN", "params", {**kw["params"], "fp.mlp.0.conv.weight": _with_nan(kw["params"]["fp.mlp.0.conv.weight"], np.nan)}),
+        ],
     }.get(loss, list)()
     if "mask" in kw:
         rules.append(("mask selects nothing", "mask", np.zeros(len(kw["mask"]), bool)))

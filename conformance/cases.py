@@ -242,15 +242,74 @@ def metrics_cases():
     return [("scene_flow_metrics", name, kw) for name, kw in out]
 
 
+# ---------------------------------------------------------------------------------------------- model
+def tiny_config(features: str):
+    """FlowNet3D at the test scale (`FlowNet3DConfig.small`) with every MLP narrowed to 8-64
+    channels, so that its stored weights take ~300 KiB; the layer structure is the paper's."""
+    from reference.flownet3d_config import FlowNet3DConfig
+
+    return FlowNet3DConfig.small(
+        features=features, sa_mlps=((8, 8, 16), (16, 16, 32), (32, 32, 32), (32, 32, 64)),
+        embedding_mlp=(32, 32, 32), upconv_mlps=((), (32, 32, 32), (32, 32, 32)),
+        upconv_mlp2s=((32, 32), (32,), (32,)), fp_mlp=(32, 32), head_mlp=(16,))
+
+
+def random_weights(config, rng: np.random.Generator) -> dict:
+    """A state dict of the config's names and shapes: He-scaled convolutions, BatchNorm statistics
+    away from the trivial (gamma, beta, running mean and variance all drawn)."""
+    from reference.flownet3d_config import parameter_shapes
+
+    params = {}
+    for name, shape in parameter_shapes(config).items():
+        if name.endswith("num_batches_tracked"):
+            params[name] = np.array(1000, dtype=np.int64)
+        elif name.endswith("conv.weight"):
+            params[name] = rng.normal(size=shape) * np.sqrt(2.0 / shape[1])
+        elif name.endswith("bn.running_var"):
+            params[name] = rng.uniform(0.5, 2.0, size=shape)
+        elif name.endswith("bn.weight"):
+            params[name] = rng.uniform(0.5, 1.5, size=shape)
+        else:                                               # biases, beta, running mean
+            params[name] = rng.normal(scale=0.1, size=shape)
+    return params
+
+
+def model_weights() -> dict[str, tuple[dict, object]]:
+    """Stored weight sets: name -> (params, config)."""
+    return {f"tiny_{f}": (random_weights(tiny_config(f), rng_for(f"weights_{f}")), tiny_config(f))
+            for f in ("rgb", "xyz")}
+
+
+def model_cases(weights: dict):
+    """Two frames of 256 points on a 2**-9 grid in [-2, 2]^3 (every distance exact in float32), the
+    second a moved copy with noise, or an unrelated cloud; colours for the rgb variant."""
+    out = []
+    for variant in ("rgb", "xyz"):
+        params, config = weights[f"tiny_{variant}"]
+        for name in ("moved", "unrelated", "n_unequal"):
+            r = rng_for(f"model_{variant}_{name}")
+            n1, n2 = (256, 256) if name != "n_unequal" else (200, 300)
+            pc1 = lattice(r, n1, -2.0, 2.0, 2.0 ** -9)
+            pc2 = (on_grid(pc1 + [0.25, -0.125, 0.0625] + r.normal(scale=0.02, size=pc1.shape), 2.0 ** -9)
+                   if name == "moved" else lattice(r, n2, -2.0, 2.0, 2.0 ** -9))
+            kw = dict(params=params, pc1=pc1, pc2=pc2, feat1=None, feat2=None, config=config)
+            if variant == "rgb":
+                kw.update(feat1=r.uniform(0, 1, size=(len(pc1), 3)), feat2=r.uniform(0, 1, size=(len(pc2), 3)))
+            out.append(("flownet3d_forward", f"{variant}_{name}", kw, {"weights": f"tiny_{variant}"}))
+    return out
+
+
 # ---------------------------------------------------------------------------------------------- registry
-def golden_inputs() -> list[tuple[str, str, dict]]:
-    """Every golden case as (function, case name, keyword arguments)."""
+def golden_inputs(weights: dict | None = None) -> list[tuple[str, str, dict, dict]]:
+    """Every golden case as (function, case name, keyword arguments, meta); `weights` are the model's
+    weight sets (`model_weights()` unless given)."""
     out = []
     for fn, make in (("farthest_point_sample", fps_cases), ("ball_query", ball_cases), ("knn", knn_cases),
                      ("interpolate_three_nn", interpolate_cases), ("estimate_normals", normals_cases)):
-        out += [(fn, name, kw) for name, kw in make()]
+        out += [(fn, name, kw, {}) for name, kw in make()]
     for fn, name, kw in loss_cases():
-        out.append((fn, name, kw))
-        out.append((GRADIENTS[fn], name, kw))
-    out += metrics_cases()
+        out.append((fn, name, kw, {}))
+        out.append((GRADIENTS[fn], name, kw, {}))
+    out += [(fn, name, kw, {}) for fn, name, kw in metrics_cases()]
+    out += model_cases(weights if weights is not None else model_weights())
     return out

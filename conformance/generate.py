@@ -17,20 +17,22 @@ import numpy as np
 
 import reference
 
-from .cases import golden_inputs
-from .store import CASES_DIR, Case, load, save
+from .cases import golden_inputs, model_weights
+from .store import CASES_DIR, Case, load, load_weights, save, save_weights
 
 
-def build() -> dict[str, list[Case]]:
+def build(weights: dict) -> dict[str, list[Case]]:
     """function -> its golden cases with the reference's outputs."""
     by_fn: dict[str, list[Case]] = defaultdict(list)
-    for fn, name, kwargs in golden_inputs():
+    for fn, name, kwargs, meta in golden_inputs(weights):
         output = getattr(reference, fn)(**kwargs)
-        by_fn[fn].append(Case(fn, name, kwargs, output))
+        by_fn[fn].append(Case(fn, name, kwargs, output, meta))
     return by_fn
 
 
 def _same(a, b) -> bool:
+    if a is None or b is None or not isinstance(a, (tuple, dict, np.ndarray, float, int, str, bool, np.generic)):
+        return a == b                                   # None, a FlowNet3DConfig
     if isinstance(a, tuple):
         return isinstance(b, tuple) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
     if isinstance(a, dict):
@@ -56,10 +58,7 @@ def check(by_fn: dict[str, list[Case]], directory: Path) -> list[str]:
             problems.append(f"{fn}({name}): only {'stored' if name in stored else 'in cases.py'}")
         for name in sorted(set(stored) & set(fresh)):
             s, f = stored[name], fresh[name]
-            if s.kwargs.keys() != f.kwargs.keys() or not all(
-                    (s.kwargs[k] is None and f.kwargs[k] is None) or
-                    (s.kwargs[k] is not None and f.kwargs[k] is not None and _same(s.kwargs[k], f.kwargs[k]))
-                    for k in s.kwargs):
+            if s.kwargs.keys() != f.kwargs.keys() or not all(_same(s.kwargs[k], f.kwargs[k]) for k in s.kwargs):
                 problems.append(f"{fn}({name}): the stored inputs differ from cases.py")
             elif not _same(s.output, f.output):
                 problems.append(f"{fn}({name}): the reference's output differs from the stored one")
@@ -71,16 +70,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--check", action="store_true", help="compare with the stored cases instead of writing them")
     parser.add_argument("--out", type=Path, default=CASES_DIR, help="directory of the case files (default: %(default)s)")
     args = parser.parse_args(argv)
-    by_fn = build()
+    weights = model_weights()
     if args.check:
-        problems = check(by_fn, args.out)
+        problems = [f"weights {name}: the stored weights differ from cases.py"
+                    for name, (params, config) in weights.items()
+                    if not (args.out / "weights" / f"{name}.npz").exists()
+                    or not _same((params, config), load_weights(name, args.out))]
+        by_fn = build(weights)
+        problems += check(by_fn, args.out)
         for line in problems:
             print(line)
         n = sum(len(v) for v in by_fn.values())
         print(f"{n} golden cases of {len(by_fn)} functions: "
               + ("up to date" if not problems else f"{len(problems)} difference(s)"))
         return 1 if problems else 0
+    by_fn = build(weights)
     total = 0
+    for name, (params, config) in weights.items():
+        path = save_weights(name, params, config, args.out)
+        total += path.stat().st_size
+        print(f"{path}: FlowNet3D weights ({config.features} variant)")
     for fn, cases in sorted(by_fn.items()):
         path = save(fn, cases, args.out)
         total += path.stat().st_size

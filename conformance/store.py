@@ -4,7 +4,10 @@ Keys are ``<case>/in/<argument>`` (the keyword arguments), ``<case>/out/<part>``
 output) and ``<case>/meta/<what>``; 0-d arrays hold scalars (floats, ints, strings, bools) and are
 handed to the port as Python scalars. ``meta/none`` lists the arguments passed as None; ``meta/out``
 says how the output was stored (``array``, ``scalar``, ``tuple`` as parts 0, 1, ... or ``dict``).
-Plain NumPy arrays only, so ``np.load(..., allow_pickle=False)`` reads everything.
+Plain NumPy arrays only, so ``np.load(..., allow_pickle=False)`` reads everything. A model case
+stores its inputs but not its weights: ``meta/weights`` names ``cases/weights/<name>.npz`` (the
+``fast.model.save_npz`` format, read without torch), which `load` turns back into the ``params``
+and ``config`` arguments.
 """
 from __future__ import annotations
 
@@ -14,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 CASES_DIR = Path(__file__).resolve().parent / "cases"
+WEIGHTS_DIR = "weights"      # model cases: meta/weights names cases/weights/<name>.npz (fast.model.save_npz format)
 
 
 @dataclass
@@ -31,8 +35,9 @@ def _scalar(v):
 
 def encode(case: Case) -> dict:
     out: dict = {}
-    none = [k for k, v in case.kwargs.items() if v is None]
-    for key, value in case.kwargs.items():
+    kwargs = {k: v for k, v in case.kwargs.items() if not ("weights" in case.meta and k in ("params", "config"))}
+    none = [k for k, v in kwargs.items() if v is None]
+    for key, value in kwargs.items():
         if value is not None:
             out[f"{case.name}/in/{key}"] = np.asarray(value)
     out[f"{case.name}/meta/none"] = np.array(",".join(none))
@@ -64,6 +69,22 @@ def save(function: str, cases: list[Case], directory: Path = CASES_DIR) -> Path:
     return path
 
 
+def save_weights(name: str, params: dict, config, directory: Path = CASES_DIR) -> Path:
+    """A weight set in the format of ``fast.model.save_npz`` (state-dict names, config JSON)."""
+    from reference.flownet3d_config import CONFIG_KEY
+
+    path = directory / WEIGHTS_DIR / f"{name}.npz"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, **params, **{CONFIG_KEY: np.array(config.to_json())})
+    return path
+
+
+def load_weights(name: str, directory: Path = CASES_DIR) -> tuple[dict, object]:
+    from reference.flownet3d_config import read_weights_npz
+
+    return read_weights_npz(directory / WEIGHTS_DIR / f"{name}.npz")
+
+
 def load(path: Path) -> list[Case]:
     """The cases of one ``<function>.npz``, in the order they were written."""
     function = path.stem
@@ -88,6 +109,8 @@ def load(path: Path) -> list[Case]:
         else:
             output = _scalar(parts["value"])
         meta = {k: _scalar(v) for k, v in g["meta"].items()}
+        if "weights" in meta:
+            kwargs["params"], kwargs["config"] = load_weights(meta["weights"], path.parent)
         cases.append(Case(function, name, kwargs, output, meta))
     return cases
 

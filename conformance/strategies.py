@@ -14,6 +14,7 @@ import numpy as np
 from hypothesis import strategies as st
 
 from .cases import GRADIENTS, GRID, flows, lattice, sheet, unit_rows
+from .store import load_weights
 
 
 @dataclass
@@ -147,6 +148,21 @@ def metrics(draw):
                   dict(pred=pred, gt=gt, mask=_mask(draw, rng, n), protocol=protocol))
 
 
+@st.composite
+def model(draw):
+    """Fresh clouds for the stored tiny weights (either variant), on the model cases' 2**-9 grid."""
+    seed, variant = draw(seeds), draw(st.sampled_from(["rgb", "xyz"]))
+    n1, n2 = draw(st.integers(128, 320)), draw(st.integers(128, 320))
+    params, config = load_weights(f"tiny_{variant}")
+    rng = np.random.default_rng(seed)
+    pc1 = lattice(rng, n1, -2.0, 2.0, 2.0 ** -9)
+    pc2 = lattice(rng, n2, -2.0, 2.0, 2.0 ** -9)
+    feats = dict(feat1=rng.uniform(size=(n1, 3)), feat2=rng.uniform(size=(n2, 3))) if variant == "rgb" else \
+        dict(feat1=None, feat2=None)
+    return Recipe(_label(seed=seed, variant=variant, n1=n1, n2=n2),
+                  dict(params=params, pc1=pc1, pc2=pc2, config=config, **feats))
+
+
 STRATEGIES = {
     "farthest_point_sample": fps(),
     "ball_query": ball(),
@@ -159,5 +175,6 @@ STRATEGIES = {
     "point_to_plane_loss": point_to_plane(),
     "combined_loss": point_to_plane(combined=True),
     "scene_flow_metrics": metrics(),
+    "flownet3d_forward": model(),
 }
 STRATEGIES.update({grad: STRATEGIES[loss] for loss, grad in GRADIENTS.items()})

@@ -7,7 +7,7 @@ cases). A failure names the function and the recipe of the input (``seed=.. n=..
 from __future__ import annotations
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 
 import reference
 
@@ -17,13 +17,16 @@ from .conftest import LIVE
 from .strategies import STRATEGIES
 from .tolerances import tolerance
 
+#: functions whose every call costs ~0.1-1 s get a quarter of the examples (the golden cases cover them too)
+EXPENSIVE = {"flownet3d_forward"}
+
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.port_function(n)) for n in STRATEGIES])
 def test_live(name):
     port.function(name)                                  # missing: skip before Hypothesis starts
     ref, tol = getattr(reference, name), tolerance(name)
 
-    @LIVE
+    @settings(LIVE, max_examples=max(1, LIVE.max_examples // 4) if name in EXPENSIVE else LIVE.max_examples)
     @given(recipe=STRATEGIES[name])
     def agree(recipe):
         want = ref(**recipe.kwargs)

@@ -54,8 +54,8 @@ TOLERANCE: dict[str, Tol] = {
     # metrics: epe and cos(ade) to rounding; acc05 / acc10 / outliers exact up to the points that
     # lie within THRESHOLD_SLACK of a threshold (none in the golden cases); counts exact
     "scene_flow_metrics": Tol(1e-5, 1e-6),
-    # the FlowNet3D forward: ~10 layers of float32 matrix products
-    "flownet3d_forward": Tol(1e-3, 1e-4),
+    # the FlowNet3D forward: ~20 layers of float32 matrix products (fast measures ~1e-6 relative)
+    "flownet3d_forward": Tol(1e-4, 1e-5),
 }
 
 #: an error or relative error this close to an accuracy / outlier threshold may fall on either side
