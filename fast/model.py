@@ -97,7 +97,7 @@ class SharedMLP(nn.Sequential):
     def forward(self, x: torch.Tensor) -> torch.Tensor:             # (..., C_in) -> (..., C_out)
         return self._after_first_conv(self[0].conv(x)) if len(self) else x
 
-    def forward_concat(self, pieces: list) -> torch.Tensor:
+    def forward_concat(self, pieces: list, groups: int = 1) -> torch.Tensor:
         r"""``self(torch.cat(pieces, -1))``, the pieces in channel order, without the concatenation.
 
         The first layer is linear in each block of its input, :math:`W [p_1, \dots, p_n] + b =
@@ -105,7 +105,13 @@ class SharedMLP(nn.Sequential):
         is smallest: a `Grouped` piece on its N source points before the gather (K times fewer
         products: the bulk of the flow embedding's and set-upconvs' cost), a ``(B, M, 1, C)`` piece
         once per centre. Pieces broadcast to ``(B, M, K, C_q)``; without layers they are concatenated.
+        ``groups`` > 1: the batch stacks that many equal groups (frames) whose BatchNorm statistics
+        stay apart in training, as if the MLP were called on each group in turn.
         """
+        if groups > 1 and self.training and len(self):
+            split = [[Grouped(*fi) for fi in zip(p.feats.chunk(groups), p.idx.chunk(groups))]
+                     if isinstance(p, Grouped) else p.chunk(groups) for p in pieces]
+            return torch.cat([self.forward_concat(list(group)) for group in zip(*split)])
         if not len(self):
             full = [gather(p.feats, p.idx) if isinstance(p, Grouped) else p for p in pieces]
             lead = torch.broadcast_shapes(*(f.shape[:-1] for f in full))
@@ -143,13 +149,14 @@ class SetAbstraction(nn.Module):
         self.mlp = SharedMLP(3 + c_in, mlp, eps, momentum)
         self.out_channels = self.mlp.out_channels
 
-    def forward(self, xyz: torch.Tensor, features: torch.Tensor | None):
-        # xyz (B, N, 3), features (B, N, C) or None
+    def forward(self, xyz: torch.Tensor, features: torch.Tensor | None, frames: int = 1):
+        # xyz (B, N, 3), features (B, N, C) or None; frames > 1: the batch stacks that many frames,
+        # one neighbour search for all, BatchNorm statistics per frame in training (`forward_concat`)
         new_xyz = gather(xyz, farthest_point_sample(xyz, self.npoint))   # (B, M, 3)   x_i
         idx = ball_query(xyz, new_xyz, self.radius, self.nsample)         # (B, M, K)   j in B(x_i)
         dx = gather(xyz, idx) - new_xyz.unsqueeze(2)                      # (B, M, K, 3) x_j - x_i
         pieces = [dx] if features is None else [dx, Grouped(features, idx)]   # [x_j - x_i, f_j]
-        return new_xyz, self.mlp.forward_concat(pieces).amax(dim=2)       # (B, M, 3), (B, M, C')
+        return new_xyz, self.mlp.forward_concat(pieces, frames).amax(dim=2)   # (B, M, 3), (B, M, C')
 
 
 class FlowEmbedding(nn.Module):
@@ -266,10 +273,7 @@ class FlowNet3D(nn.Module):
 
     def forward(self, pc1, pc2, feat1=None, feat2=None) -> torch.Tensor:
         pc1, pc2, feat1, feat2, unbatched = self._check_inputs(pc1, pc2, feat1, feat2)
-        l1_xyz1, l1_f1 = self.sa1(pc1, feat1)                             # (B, 1024, 3), (B, 1024, 64)
-        l2_xyz1, l2_f1 = self.sa2(l1_xyz1, l1_f1)                         # (B, 256, 3), (B, 256, 128)
-        l1_xyz2, l1_f2 = self.sa1(pc2, feat2)                             # frame 2, same weights
-        l2_xyz2, l2_f2 = self.sa2(l1_xyz2, l1_f2)                         # (B, 256, 3), (B, 256, 128)
+        l1_xyz1, l1_f1, l2_xyz1, l2_f1, l2_xyz2, l2_f2 = self._encode(pc1, pc2, feat1, feat2)
         emb = self.embedding(l2_xyz1, l2_xyz2, l2_f1, l2_f2)              # (B, 256, 128)
         l3_xyz, l3_f = self.sa3(l2_xyz1, emb)                             # (B, 64, 3), (B, 64, 256)
         l4_xyz, l4_f = self.sa4(l3_xyz, l3_f)                             # (B, 16, 3), (B, 16, 512)
@@ -279,6 +283,21 @@ class FlowNet3D(nn.Module):
         x = self.fp(pc1, l1_xyz1, feat1, up)                              # (B, N, 256)
         flow = self.head(x)                                               # (B, N, 3)
         return flow[0] if unbatched else flow
+
+    def _encode(self, pc1, pc2, feat1, feat2):
+        """sa1 and sa2 on both frames, with shared weights; BatchNorm statistics per frame in
+        training, as TF's two calls. Frames of one size go through the neighbour search together."""
+        if pc1.shape != pc2.shape:
+            l1_xyz1, l1_f1 = self.sa1(pc1, feat1)                         # (B, 1024, 3), (B, 1024, 64)
+            l2_xyz1, l2_f1 = self.sa2(l1_xyz1, l1_f1)                     # (B, 256, 3), (B, 256, 128)
+            l1_xyz2, l1_f2 = self.sa1(pc2, feat2)
+            l2_xyz2, l2_f2 = self.sa2(l1_xyz2, l1_f2)
+            return l1_xyz1, l1_f1, l2_xyz1, l2_f1, l2_xyz2, l2_f2
+        b = pc1.shape[0]
+        feats = None if feat1 is None else torch.cat([feat1, feat2])      # (2B, N, C)
+        l1_xyz, l1_f = self.sa1(torch.cat([pc1, pc2]), feats, frames=2)   # (2B, 1024, 3), (2B, 1024, 64)
+        l2_xyz, l2_f = self.sa2(l1_xyz, l1_f, frames=2)                   # (2B, 256, 3), (2B, 256, 128)
+        return l1_xyz[:b], l1_f[:b], l2_xyz[:b], l2_f[:b], l2_xyz[b:], l2_f[b:]
 
     def _check_inputs(self, pc1, pc2, feat1, feat2):
         ref = next(self.parameters())

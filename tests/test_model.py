@@ -7,6 +7,7 @@ same neighbours and the comparison measures the arithmetic alone.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -424,3 +425,21 @@ def test_reference_module_exports():
     for name in ("flownet3d_forward", "set_abstraction", "flow_embedding", "set_upconv",
                  "feature_propagation", "shared_mlp", "batch_norm", "flow_head", "FlowNet3DConfig"):
         assert callable(getattr(reference, name))
+
+
+def test_frames_share_the_neighbour_search_but_not_batchnorm_statistics():
+    """Two frames of one size go through sa1 stacked (one FPS for both); in training each frame
+    still normalises with its own batch statistics and updates the running ones in turn, exactly
+    as two separate calls (TF FlowNet3D's weight-shared sa layers)."""
+    torch.manual_seed(25)
+    stacked = FlowNet3D(FlowNet3DConfig.small("rgb")).double().train()
+    separate = copy.deepcopy(stacked)
+    pc1, pc2, f1, f2 = (torch.from_numpy(a) for a in clouds(26, batch=2))
+    f2 = f2 * 3.0 + 1.0                                        # frame 2's statistics differ from frame 1's
+    _, got = stacked.sa1(torch.cat([pc1, pc2]), torch.cat([f1, f2]), frames=2)
+    want = torch.cat([separate.sa1(pc1, f1)[1], separate.sa1(pc2, f2)[1]])
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    for a, b in zip(stacked.sa1.buffers(), separate.sa1.buffers()):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    _, pooled = stacked.sa1(torch.cat([pc1, pc2]), torch.cat([f1, f2]))  # one group: mixed statistics
+    assert (pooled - want).abs().max() > 1e-3
