@@ -16,10 +16,16 @@ A first layer fed a concatenation of gathered neighbour features is computed blo
 fewer FLOPs than projecting the gathered copies (10.9 instead of 16.2 GFLOP a training sample at
 2048 points); `reference/flownet3d.py` computes the plain concatenation, and the tests compare.
 Neighbour search (`fast.neighbours`) selects indices and carries no gradient; the gathered
-coordinates and features do.
+coordinates and features do. Two frames of one size go through sa1/sa2's neighbour search as one
+batch (one FPS loop), while in training each keeps its own BatchNorm statistics, as TF's two calls.
 
 Weights travel as a NumPy `.npz` of the state dict (`save_npz` / `load_npz`), which
-`reference.flownet3d.load_npz` reads without torch.
+`reference.flownet3d.load_npz` reads without torch:
+
+    model = FlowNet3D(FlowNet3DConfig(features="xyz"))      # the paper's net, no colour input
+    flow = model(pc1, pc2)                                  # (B, N, 3) from (B, N, 3) clouds
+    save_npz(model, "flownet3d_xyz.npz")
+    model = load_npz("flownet3d_xyz.npz")                   # strict: any mismatch is a ValueError
 """
 from __future__ import annotations
 
