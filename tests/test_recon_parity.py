@@ -204,3 +204,30 @@ def test_fast_matches_reference(name, build, float32, seed):
     for dtype in (torch.float64, torch.float32) if float32 else (torch.float64,):
         got = getattr(fast, name)(**{k: _to_fast(v, dtype) for k, v in args.items()}, **kwargs)
         _compare(name, got, want, TOL[dtype])
+
+
+@settings(max_examples=4)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_icp_grid_search_matches_the_reference(seed):
+    """The torch hashed-grid search (used on accelerators) gives the reference's transform on the CPU too."""
+    args, kwargs = icp_inputs(np.random.default_rng(seed))
+    want = reference.point_to_plane_icp(**args, **kwargs)
+    got = fast.point_to_plane_icp(**{k: torch.from_numpy(v) for k, v in args.items()}, **kwargs, search="grid")
+    _compare("point_to_plane_icp(search='grid')", got, want, TOL[torch.float64])
+
+
+@settings(max_examples=6)
+@given(seed=st.integers(0, 2**32 - 1), radius=st.floats(0.02, 0.5))
+def test_grid_nearest_is_exact_within_the_radius(seed, radius):
+    """nearest_within == brute force: every match within `radius`, none beyond, ties to the lower index."""
+    from fast.icp import _grids, nearest_within
+    rng = np.random.default_rng(seed)
+    pts = np.round(rng.uniform(0, 1, size=(int(rng.integers(5, 300)), 3)), 2)   # coarse lattice: real ties
+    queries = np.round(rng.uniform(-0.2, 1.2, size=(50, 3)), 2)
+    d, i = nearest_within(_grids(torch.from_numpy(pts), radius), torch.from_numpy(queries), radius)
+    dist = np.linalg.norm(queries[:, None] - pts[None], axis=2)
+    want = np.argmin(dist, axis=1)                                               # first minimum: lower index
+    near = dist.min(axis=1) <= radius
+    assert np.array_equal(i.numpy()[~near], np.full((~near).sum(), -1))
+    np.testing.assert_allclose(d.numpy()[near], dist.min(axis=1)[near], atol=1e-12)
+    assert np.array_equal(i.numpy()[near], want[near])
