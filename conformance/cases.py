@@ -302,7 +302,9 @@ def model_cases(weights: dict):
 # ---------------------------------------------------------------------------------------------- registry
 def golden_inputs(weights: dict | None = None) -> list[tuple[str, str, dict, dict]]:
     """Every golden case as (function, case name, keyword arguments, meta); `weights` are the model's
-    weight sets (`model_weights()` unless given)."""
+    weight sets (`model_weights()` unless given). The reconstruction cases are in `cases_recon`."""
+    from .cases_recon import recon_inputs
+
     out = []
     for fn, make in (("farthest_point_sample", fps_cases), ("ball_query", ball_cases), ("knn", knn_cases),
                      ("interpolate_three_nn", interpolate_cases), ("estimate_normals", normals_cases)):
@@ -312,4 +314,5 @@ def golden_inputs(weights: dict | None = None) -> list[tuple[str, str, dict, dic
         out.append((GRADIENTS[fn], name, kw, {}))
     out += [(fn, name, kw, {}) for fn, name, kw in metrics_cases()]
     out += model_cases(weights if weights is not None else model_weights())
+    out += [(fn, name, kw, {}) for fn, name, kw in recon_inputs()]
     return out

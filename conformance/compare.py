@@ -192,10 +192,96 @@ def compare_metrics(fn, case, got, want, kwargs, tol):
             fail(fn, case, got[key], key, want[key], f"exact up to {ambiguous} point(s) within rounding of a threshold")
 
 
+# ---------------------------------------------------------------------------------------------- reconstruction
+def _nudge_pose(kw, rng, size=1e-6):
+    T = np.array(kw["cam_to_world"], dtype=np.float64)
+    T[:3, 3] += rng.normal(scale=size, size=3)
+    return {**kw, "cam_to_world": T}
+
+
+#: functions that round to pixels or voxels: how to move their input by a float32-sized amount
+PERTURB = {
+    "integrate_tsdf": lambda kw, rng: {**_nudge_pose(kw, rng), "depth": np.asarray(kw["depth"]) * (
+        1 + 1e-6 * rng.normal(size=np.shape(kw["depth"])))},
+    "project_to_depth": lambda kw, rng: {**kw, "points_world": np.asarray(kw["points_world"]) + rng.normal(
+        scale=1e-6, size=np.shape(kw["points_world"]))},
+    "raycast": _nudge_pose,
+}
+
+
+def stable_elements(fn: str, kwargs: dict, want, tol: Tol, draws: int = 2) -> np.ndarray:
+    """Where the reference's own answer survives perturbations of float32 size (`PERTURB`), per
+    output element (voxel, pixel): only there is an answer owed. `want` is the unperturbed output."""
+    rng = np.random.default_rng(0)
+    parts = want if isinstance(want, tuple) else (want,)
+    stable = np.ones(np.shape(parts[0])[: 3 if fn == "integrate_tsdf" else 2], dtype=bool)
+    for _ in range(draws):
+        again = getattr(reference, fn)(**PERTURB[fn](kwargs, rng))
+        for w, a in zip(parts, again if isinstance(again, tuple) else (again,)):
+            w, a = np.asarray(w, float), np.asarray(a, float)
+            with np.errstate(invalid="ignore"):
+                same = (np.abs(w - a) <= tol.bound(w)) | (np.isnan(w) & np.isnan(a))
+            stable &= same.reshape(stable.shape + (-1,)).all(axis=-1)
+    return stable
+
+
+def compare_rounded(fn, case, got, want, kwargs, tol):
+    """Element-wise on the stable elements; the message says how many were left out."""
+    stable = stable_elements(fn, kwargs, want, tol)
+    note = f"{int((~stable).sum())} of {stable.size} elements unstable under float32-sized perturbation, not compared"
+    if isinstance(want, tuple):
+        if not isinstance(got, (tuple, list)) or len(got) != len(want):
+            pytest.fail(f"{fn}({case}): got {type(got).__name__}, reference a tuple of {len(want)}", pytrace=False)
+        for i, (g, w) in enumerate(zip(got, want)):
+            g = as_array(fn, case, g, w, f"output {i}")
+            assert_close(fn, case, g[stable], w[stable], tol, what=f"output {i}; {note}")
+    else:
+        g = as_array(fn, case, got, want)
+        assert_close(fn, case, g[stable], want[stable], tol, what=note)
+
+
+def compare_mesh(fn, case, got, want, kwargs, tol):
+    """Marching-cubes meshes: the same vertices (as a set: their order is the implementation's), the
+    same number of faces and total area, and the faces wound the same way as the reference's."""
+    if not isinstance(got, (tuple, list)) or len(got) != 2:
+        pytest.fail(f"{fn}({case}): got {type(got).__name__}, reference a tuple (verts, faces)", pytrace=False)
+    verts = as_array(fn, case, got[0], want[0], "verts").astype(np.float64)
+    faces = np.asarray(got[1])
+    if faces.shape != want[1].shape or not np.issubdtype(faces.dtype, np.integer):
+        pytest.fail(f"{fn}({case}): got faces of shape {faces.shape} and dtype {faces.dtype}, reference "
+                    f"{want[1].shape} {want[1].dtype}", pytrace=False)
+    if len(verts) == 0:
+        return
+    order_g, order_w = np.lexsort(np.round(verts, 6).T[::-1]), np.lexsort(np.round(want[0], 6).T[::-1])
+    assert_close(fn, case, verts[order_g], want[0][order_w], tol, what="verts, sorted")
+    if faces.min() < 0 or faces.max() >= len(verts):
+        pytest.fail(f"{fn}({case}): faces index vertices outside [0, {len(verts)})", pytrace=False)
+    area_g, facing_g = _faces(verts, faces, kwargs)
+    area_w, facing_w = _faces(np.asarray(want[0], float), want[1], kwargs)
+    if abs(facing_g - facing_w) > 0.02:                  # a few faces in saddle cubes may tilt either way
+        fail(fn, case, facing_g, "fraction of faces facing positive TSDF", facing_w, "0.02",
+             "the faces are oriented the other way round (the winding order decides the normal)")
+    if not abs(area_g - area_w) <= tol.bound(area_w) * len(faces):
+        fail(fn, case, area_g, "total area", area_w, tol, "the same vertices, triangulated differently")
+
+
+def _faces(verts, faces, kwargs):
+    """Total area, and the fraction of faces whose right-hand normal points up the TSDF gradient."""
+    a, b, c = (verts[faces[:, i]] for i in range(3))
+    normal = np.cross(b - a, c - a)
+    coords = np.clip(((a + b + c) / 3 - kwargs["origin"]) / kwargs["voxel_size"], 0, None)
+    grad = reference.trilinear_sample(reference.sdf_gradient(kwargs["tsdf"]), coords)
+    return 0.5 * np.linalg.norm(normal, axis=1).sum(), float(np.mean(np.einsum("ij,ij->i", normal, grad) > 0))
+
+
 COMPARATORS = {
     "knn": compare_knn,
     "estimate_normals": compare_normals,
     "scene_flow_metrics": compare_metrics,
+    "integrate_tsdf": compare_rounded,
+    "project_to_depth": compare_rounded,
+    "raycast": compare_rounded,
+    "extract_mesh": compare_mesh,
 }
 
 

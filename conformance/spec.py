@@ -11,5 +11,8 @@ LOSSES = ("l2_loss", "squared_l2_loss", "cosine_loss", "point_to_plane_loss", "c
 GRADIENTS = tuple(f"{name}_grad" for name in LOSSES)
 METRICS = ("scene_flow_metrics",)
 MODEL = ("flownet3d_forward",)
+RECONSTRUCTION = ("depth_to_points", "project_to_depth", "integrate_tsdf", "raycast", "trilinear_sample",
+                  "sdf_gradient", "extract_mesh", "mesh_error", "point_to_plane_icp", "refine_field", "warp_volume",
+                  "fuse", "killing_fusion", "sobolev_fusion")
 
-FUNCTIONS = NEIGHBOURS + LOSSES + GRADIENTS + METRICS + MODEL
+FUNCTIONS = NEIGHBOURS + LOSSES + GRADIENTS + METRICS + MODEL + RECONSTRUCTION

@@ -56,6 +56,23 @@ TOLERANCE: dict[str, Tol] = {
     "scene_flow_metrics": Tol(1e-5, 1e-6),
     # the FlowNet3D forward: ~20 layers of float32 matrix products (fast measures ~1e-6 relative)
     "flownet3d_forward": Tol(1e-4, 1e-5),
+    # reconstruction (volumes of ~10^3 voxels, metres): measured float32 errors are 10-100x smaller;
+    # integration, z-buffer and ray casting compare the elements their input determines
+    # (compare.stable_elements), marching cubes its vertex set (compare.compare_mesh)
+    "depth_to_points": Tol(1e-5, 1e-6),
+    "project_to_depth": Tol(1e-5, 1e-6),
+    "integrate_tsdf": Tol(1e-5, 1e-5),       # TSDF values eta / mu: metres divided by ~6 cm
+    "raycast": Tol(1e-5, 2e-5),              # points (metres) and unit normals
+    "trilinear_sample": Tol(1e-5, 1e-5),
+    "sdf_gradient": Tol(1e-5, 1e-6),
+    "extract_mesh": Tol(1e-5, 1e-6),
+    "mesh_error": Tol(1e-4, 1e-7),
+    "point_to_plane_icp": Tol(1e-4, 1e-5),   # the converged 4x4 transform
+    "refine_field": Tol(1e-4, 1e-5),         # 30 steps of gradient descent
+    "warp_volume": Tol(1e-5, 1e-5),
+    "fuse": Tol(1e-5, 1e-6),
+    "killing_fusion": Tol(1e-4, 1e-5),
+    "sobolev_fusion": Tol(1e-4, 1e-5),
 }
 
 #: an error or relative error this close to an accuracy / outlier threshold may fall on either side
