@@ -190,6 +190,16 @@ def test_float32_model_is_close_to_float64():
     assert np.abs(got - want).max() / np.abs(want).max() < 1e-4
 
 
+def test_the_paper_network_runs_at_its_smallest_input():
+    """The default configuration end to end, at 1024 points a frame (sa1 keeps all of them)."""
+    torch.manual_seed(27)
+    model = FlowNet3D().eval()                                                   # paper config, rgb
+    pc1, pc2, f1, f2 = (torch.tensor(a, dtype=torch.float32) for a in clouds(28, n1=1024, n2=1100))
+    with torch.no_grad():
+        flow = model(pc1 * 3, pc2 * 3, f1, f2)
+    assert flow.shape == (1, 1024, 3) and bool(torch.isfinite(flow).all())
+
+
 # --- behaviour that can be asserted exactly -----------------------------------------------------
 
 def test_a_batch_is_its_samples_run_one_by_one():
