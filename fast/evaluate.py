@@ -30,6 +30,7 @@ import csv
 import json
 import math
 import sys
+import warnings
 from pathlib import Path
 from typing import Iterable
 
@@ -117,7 +118,8 @@ def evaluate_model(model: torch.nn.Module, loader: Iterable[dict], device=None,
     Returns `{"model": {protocol: {metric: (S,) array}}, "zero": {...}}` for the S samples seen, the
     metrics being those of `fast.scene_flow_metrics` (epe, acc05, acc10, ade_deg, outliers, n_points,
     n_moving). The model is put in eval mode (BatchNorm running statistics) and restored afterwards.
-    `max_batches` stops early (used by `--dry-run`). Re-orderings are drawn from a generator seeded
+    `max_batches` stops early (used by `--dry-run`). Pairs whose mask selects no point are left out
+    with a warning (their metrics are undefined). Re-orderings are drawn from a generator seeded
     with `seed`, so an evaluation is repeatable.
     """
     protocols = tuple(protocols)
@@ -131,6 +133,7 @@ def evaluate_model(model: torch.nn.Module, loader: Iterable[dict], device=None,
     was_training = model.training
     model.eval()
     out = {who: {p: {} for p in protocols} for who in ("model", "zero")}
+    skipped = 0
     try:
         batches = loader
         if progress:
@@ -145,14 +148,23 @@ def evaluate_model(model: torch.nn.Module, loader: Iterable[dict], device=None,
             if feat1 is not None:
                 feat1, feat2 = feat1.to(dtype), feat2.to(dtype)
             pred = predict_flow(model, pc1, pc2, feat1, feat2, reorderings, scale, generator)  # (B, N, 3)
+            keep = mask.any(dim=1)  # (B,): a pair without any valid point has no metrics
+            if not bool(keep.all()):
+                skipped += int((~keep).sum())
+                pred, gt, mask = pred[keep], gt[keep], mask[keep]
+                if not bool(keep.any()):
+                    continue
             for who, flow in (("model", pred), ("zero", torch.zeros_like(gt))):
                 for p in protocols:
                     for key, value in scene_flow_metrics(flow, gt, mask, protocol=p).items():
                         out[who][p].setdefault(key, []).append(value.detach().double().cpu().numpy())
     finally:
         model.train(was_training)
+    if skipped:
+        warnings.warn(f"left out {skipped} pair(s) whose mask selects no point (their metrics are undefined)",
+                      stacklevel=2)
     if not out["model"][protocols[0]]:
-        raise ValueError("loader yielded no batch to evaluate")
+        raise ValueError("loader yielded no pair to evaluate (none, or none with a valid point)")
     return {who: {p: {k: np.concatenate(v) for k, v in d.items()} for p, d in by_p.items()}
             for who, by_p in out.items()}
 

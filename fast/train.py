@@ -70,6 +70,8 @@ class TrainConfig:
                                   "files); none = the built-in procedural data set")
     synthetic_train: int = _opt(2000, "built-in data set only: training pairs to generate (cached)")
     synthetic_test: int = _opt(200, "built-in data set only: held-out pairs to generate (cached)")
+    synthetic_points: int = _opt(8192, "built-in data set only: points per frame stored in each file "
+                                       "(FlowNet3D's files: 8192)")
     npoints: int = _opt(2048, "points per frame, drawn at random from each file (FlowNet3D: 2048 of 8192)")
     input: str = _opt("rgb", "network input: rgb = colours as point features (FlowNet3D's model_concat_upsa), "
                              "xyz = coordinates only", choices=("rgb", "xyz"))
@@ -111,8 +113,8 @@ class TrainConfig:
         def flag(name):
             return "--" + name.replace("_", "-")
 
-        for name, low in (("synthetic_train", 1), ("synthetic_test", 1), ("npoints", 1), ("embedding_k", 1),
-                          ("epochs", 1), ("batch_size", 1), ("lr_decay_epochs", 1), ("seed", 0),
+        for name, low in (("synthetic_train", 1), ("synthetic_test", 1), ("synthetic_points", 1), ("npoints", 1),
+                          ("embedding_k", 1), ("epochs", 1), ("batch_size", 1), ("lr_decay_epochs", 1), ("seed", 0),
                           ("val_samples", 0), ("workers", 0), ("threads", 0)):
             setattr(self, name, as_int(getattr(self, name), flag(name), low=low))
         for name, allow_zero in (("lambda_pp", True), ("lambda_cos", True), ("lr", False), ("lr_min", True),
@@ -134,6 +136,9 @@ class TrainConfig:
             raise ValueError(f"--sa-npoints must be 4 integers, got {self.sa_npoints!r}") from None
         if len(self.sa_npoints) != 4:
             raise ValueError(f"--sa-npoints must be 4 integers (sa1..sa4), got {self.sa_npoints!r}")
+        if self.data is None and self.npoints > self.synthetic_points:
+            raise ValueError(f"--npoints {self.npoints} exceeds the --synthetic-points {self.synthetic_points} "
+                             f"stored per frame")
         if self.sa_npoints[0] > self.npoints:
             raise ValueError(f"--sa-npoints: sa1 keeps {self.sa_npoints[0]} points, more than --npoints "
                              f"{self.npoints} per frame")
@@ -184,10 +189,12 @@ class TrainConfig:
 
 
 #: The built-in quick run (`python -m fast.train` with neither --data nor --preset): FlowNet3D's
-#: recipe with smaller clouds, a 4x thinner point hierarchy (the same layer widths), fewer pairs and
-#: epochs, and the learning-rate steps compressed to match, so it finishes in minutes on 2 CPU cores.
-QUICK = dict(synthetic_train=320, synthetic_test=64, npoints=512, sa_npoints=(256, 64, 16, 8), embedding_k=32,
-             epochs=12, batch_size=16, lr_decay_epochs=4, workers=0)
+#: recipe on smaller problems so that it finishes in minutes on 2 CPU cores: 160 + 32 generated pairs
+#: of 1024 points a frame, 256 drawn per frame, the point hierarchy of `FlowNet3DConfig.small()`
+#: (npoint 128 64 16 8, flow-embedding k 16; the layer widths unchanged), 8 epochs with the
+#: learning-rate and BatchNorm steps every 4 epochs.
+QUICK = dict(synthetic_train=160, synthetic_test=32, synthetic_points=1024, npoints=256, sa_npoints=(128, 64, 16, 8),
+             embedding_k=16, epochs=8, batch_size=16, lr_decay_epochs=4, workers=0)
 PRESETS = {"flownet3d": {}, "quick": QUICK}
 
 
@@ -350,13 +357,14 @@ def data_root(cfg: TrainConfig, ctx: Dist) -> Path:
         return root
     from .synthetic import builtin_dataset
 
-    if ctx.main:
-        root = builtin_dataset(n_train=cfg.synthetic_train, n_test=cfg.synthetic_test, seed=0)
+    def make():
+        return builtin_dataset(n_train=cfg.synthetic_train, n_test=cfg.synthetic_test, seed=0,
+                               npoints=cfg.synthetic_points, progress=ctx.main)
+
+    root = make() if ctx.main else None  # rank 0 generates, the others then find it cached
     if ctx.world > 1:
         dist.barrier()
-    if not ctx.main:
-        root = builtin_dataset(n_train=cfg.synthetic_train, n_test=cfg.synthetic_test, seed=0)
-    return Path(root)
+    return Path(root if ctx.main else make())
 
 
 def build_datasets(cfg: TrainConfig, ctx: Dist):
@@ -367,6 +375,8 @@ def build_datasets(cfg: TrainConfig, ctx: Dist):
     val_set = FlyingThings3D(root, npoints=cfg.npoints, train=False, seed=cfg.seed)
     if cfg.val_samples:
         val_set = Subset(val_set, range(min(cfg.val_samples, len(val_set))))
+    if len(val_set) < ctx.world:
+        raise ValueError(f"{len(val_set)} held-out pairs cannot be shared by {ctx.world} processes")
     if len(train_set) < cfg.batch_size:
         raise ValueError(f"--batch-size {cfg.batch_size} exceeds the {len(train_set)} training pairs in {root}")
     return root, train_set, val_set
@@ -387,6 +397,13 @@ def loss_terms(cfg: TrainConfig, batch: dict, pred: torch.Tensor) -> dict[str, t
         terms["cos"] = cosine_loss(pred, gt, mask)
     total = terms[base] + cfg.lambda_pp * terms.get("pp", 0.0) + cfg.lambda_cos * terms.get("cos", 0.0)
     return {"loss": total, **terms}
+
+
+def describe(cfg: TrainConfig) -> str:
+    """One line with the sizes and the recipe of a run."""
+    return (f"{cfg.input} FlowNet3D (sa npoints {' '.join(map(str, cfg.sa_npoints))}, embedding k {cfg.embedding_k}), "
+            f"{cfg.npoints} points a frame, loss {cfg.loss}, {cfg.epochs} epochs of batch {cfg.batch_size}, "
+            f"Adam lr {cfg.lr:g} x{cfg.lr_decay:g} every {cfg.lr_decay_epochs} epochs")
 
 
 def _to(batch: dict, device, dtype) -> dict:
@@ -507,7 +524,7 @@ def train(cfg: TrainConfig, resume: str | os.PathLike | None = None, dry_run: bo
 
         writer = SummaryWriter(log_dir=str(run_dir / "tensorboard"), purge_step=step if resume else None)
         print(f"run {run_dir}: {len(train_set)} training / {len(val_set)} held-out pairs from {root}, "
-              f"{ctx.world} process(es) on {ctx.device}, {threads} thread(s) each", flush=True)
+              f"{ctx.world} process(es) on {ctx.device}, {threads} thread(s) each\n{describe(cfg)}", flush=True)
 
     dtype = next(model.parameters()).dtype
     history, results = [], None
@@ -584,7 +601,7 @@ def train(cfg: TrainConfig, resume: str | os.PathLike | None = None, dry_run: bo
     rows = summary_rows(results, model_label=f"FlowNet3D ({cfg.loss})")
     if ctx.main:
         writer.close()
-        print(f"\nheld-out pairs ({len(val_set)}), final weights of {run_dir}:")
+        print(f"\n{describe(cfg)}\nheld-out pairs ({len(val_set)}), final weights of {run_dir}:")
         print(format_table(rows), flush=True)
     if ctx.world > 1:
         dist.barrier()
@@ -599,7 +616,7 @@ RESUME_OVERRIDES = ("epochs", "workers", "threads", "device", "val_samples")  # 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m fast.train", description=__doc__.split("\n\n")[0] + "\n\n" + __doc__.split("\n\n")[1],
+        prog="python -m fast.train", description="\n\n".join(__doc__.split("\n\n")[:4]),
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="Defaults are FlowNet3D's recipe; [quick: ...] is what the no-argument run on the built-in "
                "data uses instead (--preset quick; --preset flownet3d = the recipe on the built-in data).")
@@ -628,7 +645,11 @@ def build_parser() -> argparse.ArgumentParser:
             kw["nargs"], kw["metavar"] = f.metadata["nargs"], "N"
             kw["type"] = int
         elif isinstance(default, (int, float)):
-            kw["type"] = type(default)
+            kw["type"], kw["metavar"] = type(default), "N" if isinstance(default, int) else "X"
+        else:
+            kw["metavar"] = {"data": "DIR", "runs_dir": "DIR", "device": "DEVICE"}.get(f.name, "NAME")
+        if "choices" in kw:
+            kw.pop("metavar", None)
         parser.add_argument(flag, **kw)
     return parser
 
@@ -658,6 +679,9 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                              f"{', '.join('--' + k.replace('_', '-') for k in fixed)}")
         return TrainConfig.from_dict({**json.loads(cfg_path.read_text()), **given})
     preset = getattr(args, "preset", "flownet3d" if "data" in given else "quick")
+    if preset == "quick" and not hasattr(args, "preset"):
+        print("no --data: the quick run on the built-in synthetic data (a scaled-down FlowNet3D, --preset quick; "
+              "see --help)", flush=True)
     return TrainConfig(**{**PRESETS[preset], **given})
 
 

@@ -158,3 +158,18 @@ def test_reorderings_average_predictions_in_the_input_order():
     assert not torch.allclose(got, single, atol=1e-4)  # FPS and ball query do depend on the order
     with pytest.raises(ValueError, match="reorderings"):
         predict_flow(model, pc1, pc2, reorderings=0)
+
+
+def test_pairs_without_a_valid_point_are_left_out_with_a_warning():
+    from fast.evaluate import evaluate_model
+
+    model = FlowNet3D(small_config("xyz"))
+    g = torch.Generator().manual_seed(0)
+    batch = {"pc1": torch.randn(3, 128, 3, generator=g), "pc2": torch.randn(3, 128, 3, generator=g),
+             "flow": torch.randn(3, 128, 3, generator=g), "mask": torch.ones(3, 128, dtype=torch.bool)}
+    batch["mask"][1] = False
+    with pytest.warns(UserWarning, match="left out 1 pair"):
+        res = evaluate_model(model, [batch], protocols=("flownet3d",))
+    want = torch.linalg.vector_norm(batch["flow"][[0, 2]], dim=-1).mean(dim=1).double().numpy()
+    np.testing.assert_allclose(res["zero"]["flownet3d"]["epe"], want, rtol=1e-6)
+    assert model.training  # evaluation restores the mode it found

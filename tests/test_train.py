@@ -152,7 +152,8 @@ def test_config_validation_and_round_trip():
         TrainConfig.from_dict({"lerning_rate": 1e-3})
     cfg = TrainConfig(**QUICK, loss="sql2+cos", input="xyz")
     assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
-    assert cfg.run_name() == f"synthetic{QUICK['synthetic_train']}-xyz-sql2+cos-n512-b16-e{QUICK['epochs']}-s0"
+    assert cfg.run_name() == (f"synthetic{QUICK['synthetic_train']}-xyz-sql2+cos-n{QUICK['npoints']}"
+                              f"-b{QUICK['batch_size']}-e{QUICK['epochs']}-s0")
     assert cfg.model_config().sa_npoints == QUICK["sa_npoints"] and cfg.model_config().in_channels == 0
 
 
