@@ -36,6 +36,10 @@ def _valid() -> dict[str, dict]:
         "scene_flow_metrics": dict(pred=pred, gt=gt, mask=mask),
     }
     base.update({grad: base[loss] for loss, grad in GRADIENTS.items()})
+    from .cases_recon import recon_inputs
+
+    for fn, _, kw in recon_inputs():                   # the first golden case of each reconstruction function
+        base.setdefault(fn, kw)
     params, config = load_weights("tiny_rgb")
     base["flownet3d_forward"] = dict(params=params, pc1=lattice(r, 140, -2, 2), pc2=lattice(r, 150, -2, 2),
                                      feat1=r.uniform(size=(140, 3)), feat2=r.uniform(size=(150, 3)), config=config)
@@ -46,7 +50,13 @@ def _valid() -> dict[str, dict]:
 #: "vec3" a (3,) vector
 KINDS = {"points": "xyz", "centers": "xyz", "queries": "xyz", "known": "xyz", "unknown": "xyz",
          "known_feats": "feat", "pred": "xyz", "gt": "xyz", "pc1": "xyz", "pc2": "xyz", "normals2": "xyz",
-         "mask": "mask", "viewpoint": "vec3", "feat1": "feat", "feat2": "feat"}
+         "mask": "mask", "viewpoint": "vec3", "feat1": "feat", "feat2": "feat",
+         # reconstruction
+         "points_world": "xyz", "coords_vox": "xyz", "src": "xyz", "dst": "xyz", "dst_normals": "xyz", "verts": "xyz",
+         "gt_verts": "xyz", "origin": "vec3", "depth": "image", "K": "intrinsics", "cam_to_world": "pose",
+         "init": "pose", "faces": "faces", "gt_faces": "faces", "v": "field", "v0": "field",
+         **{name: "volume" for name in ("tsdf", "weight", "volume", "phi", "phi_live", "phi_global", "phi_g", "w_g",
+                                        "phi_l", "w_l", "weight_live", "weight_global")}}
 
 
 def _with_nan(a: np.ndarray, value: float) -> np.ndarray:
@@ -59,14 +69,26 @@ def _generic(arg: str, a: np.ndarray) -> list[tuple[str, object]]:
     kind = KINDS[arg]
     if kind == "mask":
         return [("int dtype", a.astype(np.int64)), ("wrong length", a[:-1])]
+    if kind == "faces":
+        return [("index out of range", a + a.max() + 1), ("float dtype", a.astype(np.float64)), ("2 columns", a[:, :2])]
     out = [("NaN", _with_nan(a, np.nan)), ("inf", _with_nan(a, np.inf))]
     if kind == "xyz":
         out += [("integer dtype", np.round(a).astype(np.int64)), ("2 columns", a[:, :2]), ("1-D", a.ravel()),
                 ("empty", a[:0])]
     elif kind == "feat":
         out += [("integer dtype", np.round(a).astype(np.int64)), ("1-D", a[:, 0]), ("one row too few", a[:-1])]
-    else:
+    elif kind == "vec3":
         out += [("2 entries", a[:2])]
+    elif kind == "image":
+        out = [("negative", _with_nan(a, -0.5)), ("1-D", a.ravel()), ("integer dtype", (a * 1000).astype(np.int64))]
+    elif kind == "intrinsics":
+        out += [("2x3", a[:2]), ("negative focal length", a * [[-1], [1], [1]]), ("last row not 0 0 1", a + 0.5)]
+    elif kind == "pose":
+        out += [("3x4", a[:3]), ("scaled rotation", a * [[2], [2], [2], [1]]), ("mirror", a * [[1], [1], [-1], [1]])]
+    elif kind == "volume":
+        out += [("2-D", a[0]), ("one voxel thick", a[:1]), ("integer dtype", np.round(a).astype(np.int64))]
+    elif kind == "field":
+        out += [("2 components", a[..., :2]), ("one voxel short", a[:-1])]
     return out
 
 
@@ -88,6 +110,19 @@ def _specific(fn: str, kw: dict) -> list[tuple[str, str, object]]:
         "point_to_plane_loss": lambda: [("unknown anchor", "anchor", "nearest"), ("anchor gt without gt", "gt", None)],
         "combined_loss": lambda: [("lambda_pp < 0", "lambda_pp", -1.0), ("lambda_cos < 0", "lambda_cos", -0.5)],
         "scene_flow_metrics": lambda: [("unknown protocol", "protocol", "kitti")],
+        "project_to_depth": lambda: [("height 0", "height", 0), ("width < 0", "width", -3)],
+        "integrate_tsdf": lambda: [("tsdf beyond 1", "tsdf", kw["tsdf"] * 1.5), ("negative weight", "weight", -kw["weight"] - 1),
+                                   ("voxel_size 0", "voxel_size", 0.0), ("trunc_voxels 0", "trunc_voxels", 0.0)],
+        "raycast": lambda: [("height 0", "height", 0), ("voxel_size < 0", "voxel_size", -1.0)],
+        "extract_mesh": lambda: [("tsdf beyond 1", "tsdf", kw["tsdf"] * 1.5), ("voxel_size 0", "voxel_size", 0.0)],
+        "point_to_plane_icp": lambda: [("iterations 0", "iterations", 0), ("max_distance 0", "max_distance", 0.0),
+                                       ("no match within max_distance", "max_distance", 1e-9),
+                                       ("dst_normals one row short", "dst_normals", kw["dst_normals"][:-1])],
+        "refine_field": lambda: [("iterations < 0", "iterations", -1), ("step 0", "step", 0.0),
+                                 ("phi_global another shape", "phi_global", kw["phi_global"][:-1])],
+        "fuse": lambda: [("phi_l another shape", "phi_l", kw["phi_l"][:-1])],
+        "killing_fusion": lambda: [("iterations < 0", "iterations", -1), ("step 0", "step", 0.0)],
+        "sobolev_fusion": lambda: [("iterations < 0", "iterations", -1), ("step 0", "step", 0.0)],
         "flownet3d_forward": lambda: [
             ("fewer points than sa1 samples", "pc1", kw["pc1"][:100]),
             ("rgb variant without feat1", "feat1", None),

@@ -178,3 +178,134 @@ STRATEGIES = {
     "flownet3d_forward": model(),
 }
 STRATEGIES.update({grad: STRATEGIES[loss] for loss, grad in GRADIENTS.items()})
+
+
+# ---------------------------------------------------------------------------------------------- reconstruction
+from . import cases_recon as scenes  # noqa: E402  (the scene helpers of the golden cases)
+
+
+def _near_identity(rng) -> np.ndarray:
+    return scenes.pose(float(rng.uniform(-0.05, 0.05)), rng.uniform(-0.01, 0.01, 3), axis=rng.normal(size=3))
+
+
+@st.composite
+def scan(draw):
+    """A sphere scanned from a pose near the identity, and a prior volume around it."""
+    seed, prior = draw(seeds), draw(st.booleans())
+    rng = np.random.default_rng(seed)
+    K, centre, radius, origin = scenes._scene()
+    centre = centre + rng.uniform(-0.01, 0.01, 3)
+    T = _near_identity(rng)
+    depth = scenes.sphere_depth(K, T, 24, 32, centre, radius * rng.uniform(0.7, 1.1))
+    depth[rng.uniform(size=depth.shape) < 0.1] = 0.0
+    w = np.where(rng.uniform(size=scenes.SHAPE) < 0.3, rng.integers(1, 4, size=scenes.SHAPE), 0).astype(float) \
+        if prior else np.zeros(scenes.SHAPE)
+    f = np.where(w > 0, rng.uniform(-1, 1, size=scenes.SHAPE), 1.0)
+    return seed, rng, dict(tsdf=f, weight=w, depth=depth, K=K, cam_to_world=T, origin=origin, voxel_size=scenes.VOXEL)
+
+
+@st.composite
+def integrate(draw):
+    seed, rng, kw = draw(scan())
+    trunc, cap = draw(st.sampled_from([4.0, 2.0])), draw(st.sampled_from([np.inf, 2.0]))
+    return Recipe(_label(seed=seed, trunc_voxels=trunc, max_weight=cap), dict(kw, trunc_voxels=trunc, max_weight=cap))
+
+
+@st.composite
+def raycast(draw):
+    import reference
+
+    seed, rng, kw = draw(scan())
+    F, W = reference.integrate_tsdf(np.ones(scenes.SHAPE), np.zeros(scenes.SHAPE), kw["depth"], kw["K"],
+                                    kw["cam_to_world"], kw["origin"], kw["voxel_size"])
+    return Recipe(_label(seed=seed), dict(tsdf=F, weight=W, K=scenes.camera(12, 16, 16.0), cam_to_world=_near_identity(rng),
+                                          height=12, width=16, origin=kw["origin"], voxel_size=kw["voxel_size"]))
+
+
+@st.composite
+def camera_fn(draw, name: str):
+    seed, rng, kw = draw(scan())
+    if name == "depth_to_points":
+        depth = kw["depth"] + (kw["depth"] == 0) * rng.uniform(0.3, 0.9, size=kw["depth"].shape) * \
+            (rng.uniform(size=kw["depth"].shape) < 0.5)
+        return Recipe(_label(seed=seed), dict(depth=depth, K=kw["K"], cam_to_world=kw["cam_to_world"]))
+    pts = kw["origin"] + rng.uniform(-4, 20, size=(int(rng.integers(1, 200)), 3)) * scenes.VOXEL
+    pts[:3] = [[0, 0, -1.0], [0, 0, 0.0], [9.0, 0, 0.5]][: len(pts)]   # behind, in the camera, off the image
+    return Recipe(_label(seed=seed, n=len(pts)), dict(points_world=pts, K=kw["K"], cam_to_world=kw["cam_to_world"],
+                                                      height=24, width=32))
+
+
+@st.composite
+def volume_pair(draw):
+    seed, rng = draw(seeds), None
+    rng = np.random.default_rng(seed)
+    shape = tuple(int(s) for s in rng.integers(5, 10, size=3))
+    c = np.asarray(shape) / 2 + rng.uniform(-0.5, 0.5, 3)
+    r = float(rng.uniform(1.5, min(shape) / 2))
+    live = scenes.sphere_tsdf(shape, c, r)
+    canon = scenes.sphere_tsdf(shape, c + rng.uniform(-0.7, 0.7, 3), r)
+    return seed, rng, shape, live, canon
+
+
+@st.composite
+def volume_fn(draw, name: str):
+    seed, rng, shape, live, canon = draw(volume_pair())
+    field = rng.uniform(-0.8, 0.8, size=shape + (3,))
+    label = _label(seed=seed, shape=shape)
+    if name == "trilinear_sample":
+        vol = live if draw(st.booleans()) else rng.normal(size=shape + (2,))
+        return Recipe(label, dict(volume=vol, coords_vox=rng.uniform(-2, max(shape) + 1, size=(40, 3))))
+    if name == "sdf_gradient":
+        return Recipe(label, dict(volume=rng.uniform(-1, 1, size=shape)))
+    if name == "warp_volume":
+        return Recipe(label, dict(phi=live, v=field))
+    if name == "fuse":
+        w = [np.where(rng.uniform(size=shape) < 0.5, rng.integers(1, 4, size=shape), 0).astype(float) for _ in "gl"]
+        return Recipe(label, dict(phi_g=canon, w_g=w[0], phi_l=live, w_l=w[1], max_weight=draw(st.sampled_from(
+            [np.inf, 3.0]))))
+    if name == "refine_field":
+        return Recipe(label, dict(phi_live=live, phi_global=canon, v0=0.2 * field, iterations=draw(st.integers(0, 10)),
+                                  step=draw(st.sampled_from([0.1, 0.2]))))
+    if name == "extract_mesh":
+        weight = (rng.uniform(size=shape) < 0.9).astype(float) if draw(st.booleans()) else np.ones(shape)
+        return Recipe(label, dict(tsdf=live, weight=weight, origin=rng.uniform(-1, 1, 3), voxel_size=0.25))
+    small = tuple(min(s, 6) for s in shape)
+    kw = dict(phi_live=live[:small[0], :small[1], :small[2]], phi_global=canon[:small[0], :small[1], :small[2]],
+              iterations=draw(st.integers(1, 4)), min_update=0.0)
+    return Recipe(label, kw)
+
+
+@st.composite
+def icp(draw):
+    seed = draw(seeds)
+    rng = np.random.default_rng(seed)
+    (_, _, kw), *_ = scenes.icp_cases()
+    motion = scenes.pose(float(rng.uniform(-0.02, 0.02)), rng.uniform(-0.005, 0.005, 3), axis=rng.normal(size=3))
+    src = (kw["dst"][rng.permutation(len(kw["dst"]))[:200]] - motion[:3, 3]) @ motion[:3, :3]
+    return Recipe(_label(seed=seed), dict(kw, src=src, iterations=draw(st.integers(3, 15))))
+
+
+@st.composite
+def mesh_error(draw):
+    import trimesh
+
+    seed, sub = draw(seeds), draw(st.integers(0, 2))
+    rng = np.random.default_rng(seed)
+    gt = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
+    rec = trimesh.creation.icosphere(subdivisions=sub, radius=float(rng.uniform(0.4, 0.6)))
+    verts = rec.vertices + rng.normal(scale=0.01, size=rec.vertices.shape)
+    return Recipe(_label(seed=seed, subdivisions=sub), dict(verts=verts, faces=np.asarray(rec.faces, np.int64),
+                                                            gt_verts=np.asarray(gt.vertices),
+                                                            gt_faces=np.asarray(gt.faces, np.int64)))
+
+
+STRATEGIES.update({
+    "depth_to_points": camera_fn("depth_to_points"),
+    "project_to_depth": camera_fn("project_to_depth"),
+    "integrate_tsdf": integrate(),
+    "raycast": raycast(),
+    "point_to_plane_icp": icp(),
+    "mesh_error": mesh_error(),
+    **{name: volume_fn(name) for name in ("trilinear_sample", "sdf_gradient", "warp_volume", "fuse", "refine_field",
+                                          "extract_mesh", "killing_fusion", "sobolev_fusion")},
+})

@@ -18,7 +18,7 @@ from .strategies import STRATEGIES
 from .tolerances import tolerance
 
 #: functions whose every call costs ~0.1-1 s get a quarter of the examples (the golden cases cover them too)
-EXPENSIVE = {"flownet3d_forward"}
+EXPENSIVE = {"flownet3d_forward", "raycast", "sobolev_fusion", "killing_fusion", "refine_field"}
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.port_function(n)) for n in STRATEGIES])
