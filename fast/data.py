@@ -44,8 +44,8 @@ Decisions (where FlowNet3D's code is ambiguous or buggy):
 * **Centring.** Both clouds minus the mean of the *sampled* frame-1 points, as FlowNet3D's training
   and evaluation scripts do; the mean is returned as ``offset``.
 * **Normals** (FlowNet3D++: "we pre-compute per-point surface normals"; used only by the loss, never
-  as an input feature): `fast.estimate_normals` (PCA over ``normals_k`` nearest neighbours) on the
-  *full* frame-2 cloud of the file, in camera coordinates before centring, each normal flipped to
+  as an input feature): `fast.estimate_normals`'s PCA over ``normals_k`` nearest neighbours (found
+  with a k-d tree, `full_cloud_normals`) on the *full* frame-2 cloud of the file, in camera coordinates before centring, each normal flipped to
   face the camera at the origin; then gathered at the sampled indices. Estimating on the full cloud
   (8192 points) rather than on the 2048 sampled ones gives the normals of the surface, not of a
   sparser sampling that changes every epoch. They are computed once per file and cached on disk as
@@ -103,12 +103,16 @@ def load_pair(path, npoints: int | None = None, max_bad_fraction: float = 0.01) 
     except OSError as exc:
         raise ValueError(f"{path}: cannot read the file ({exc})") from None
     try:
-        with np.load(io.BytesIO(raw), allow_pickle=False) as npz:
+        npz = np.load(io.BytesIO(raw), allow_pickle=False)
+    except (zipfile.BadZipFile, zlib.error, OSError, EOFError, ValueError) as exc:
+        raise ValueError(f"{path}: not a readable .npz file ({type(exc).__name__}: {exc})") from None
+    if not isinstance(npz, np.lib.npyio.NpzFile):
+        raise ValueError(f"{path}: not an .npz archive (a single .npy array?)")
+    try:
+        with npz:
             arrays = {key: npz[key] for key in npz.files}  # decompresses everything: corruption shows here
     except (zipfile.BadZipFile, zlib.error, OSError, EOFError, ValueError, KeyError) as exc:
         raise ValueError(f"{path}: not a readable .npz file ({type(exc).__name__}: {exc})") from None
-    except AttributeError:  # np.load gave a plain array (.npy), which has no context manager
-        raise ValueError(f"{path}: not an .npz archive (a single .npy array?)") from None
     if all(k in arrays for k in FT3D_KEYS):
         fmt = "ft3d"
         pc1, pc2, flow = arrays["points1"], arrays["points2"], arrays["flow"]
@@ -182,15 +186,37 @@ def default_cache_dir() -> Path:
     return Path(base) / "flownet3dpp"
 
 
+def full_cloud_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
+    r"""`fast.estimate_normals`'s estimator for clouds of any size, with a k-d tree: O(N log N).
+
+    For each point, its `k` nearest neighbours (the point included) with mean :math:`\bar p`; the
+    normal is the eigenvector of the smallest eigenvalue of
+    :math:`\sum_j (p_j - \bar p)(p_j - \bar p)^\top`, flipped to face the camera at the origin. The
+    same estimator as `fast.estimate_normals` (the tests check they agree), but that one searches
+    neighbours by brute force, quadratic in N: right for a batch of 2048 points, far too slow to
+    precompute 20k FlyingThings3D frames of 8192 points or KITTI frames of 40-90k (seconds to
+    minutes each, against milliseconds here). Runs once per file, in NumPy float64.
+    Returns (N, 3) float32 unit vectors.
+    """
+    from scipy.spatial import cKDTree
+
+    k = min(k, points.shape[0])
+    _, idx = cKDTree(points).query(points, k)                        # (N, k) ascending distance
+    nbrs = points[idx.reshape(points.shape[0], k)]                   # (N, k, 3)
+    centred = nbrs - nbrs.mean(axis=1, keepdims=True)                # (N, k, 3)
+    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))  # ascending eigenvalues
+    normals = vecs[:, :, 0]                                          # (N, 3) unit, smallest eigenvalue
+    normals[np.einsum("ni,ni->n", normals, -points) < 0] *= -1.0     # face the camera at the origin
+    return normals.astype(np.float32)
+
+
 def cached_normals(points: np.ndarray, key: str, k: int, cache_dir) -> np.ndarray:
-    """Normals of `points` (N, 3), camera at the origin, from `cache_dir` or computed and stored there.
+    """`full_cloud_normals(points, k)` from `cache_dir`, or computed and stored there.
 
     `key` identifies the cloud (the file's content hash). The cache file is written atomically
     (temporary file + rename), so concurrent DataLoader workers never read a partial entry. A cache
     entry of the wrong shape or with non-unit rows is recomputed, not trusted.
     """
-    from .normals import estimate_normals  # the foundation's PCA normals (torch)
-
     cache_dir = Path(cache_dir)
     entry = cache_dir / f"{key}-k{k}.npy"
     if entry.exists():
@@ -200,10 +226,7 @@ def cached_normals(points: np.ndarray, key: str, k: int, cache_dir) -> np.ndarra
                 return normals
         except (OSError, ValueError, EOFError):
             pass  # unreadable entry: recompute and overwrite
-    k_eff = min(k, points.shape[0])
-    with torch.no_grad():
-        normals = estimate_normals(torch.from_numpy(points), k=k_eff, viewpoint=(0.0, 0.0, 0.0))
-    normals = normals.cpu().numpy().astype(np.float32)
+    normals = full_cloud_normals(points, k)
     cache_dir.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=cache_dir, suffix=".npy.tmp")
     try:

@@ -137,7 +137,8 @@ def fit_ground_plane(points: np.ndarray, seed: int = 0, iterations: int = 200, b
     """RANSAC road plane ``n . x = c`` (unit `n` with ``n_y > 0``, y up) through the points (N, 3).
 
     Planes tilted more than `max_tilt_deg` from horizontal are rejected; the best one (most points
-    within `band`) is refit by least squares (SVD) to its inliers. Raises ValueError with fewer than
+    within `band`) is refit by least squares to its inliers within `band / 2`, then `band / 4` of the
+    refit plane (so the feet of objects standing on the road do not tilt it). Raises ValueError with fewer than
     3 points or no acceptable plane.
     """
     if points.shape[0] < 3:
@@ -160,11 +161,15 @@ def fit_ground_plane(points: np.ndarray, seed: int = 0, iterations: int = 200, b
     if best is None:
         raise ValueError("points: no plane within the tilt limit; is this a road scene?")
     n, c = best
-    inliers = points[np.abs(points @ n - c) < band]
-    centre = inliers.mean(axis=0)
-    n = np.linalg.eigh(np.cov((inliers - centre).T))[1][:, 0]      # least-squares normal: smallest eigenvector
-    n = n * np.sign(n[1] or 1.0)
-    return n, float(n @ centre)
+    for tight in (band / 2, band / 4):   # least-squares refits on ever closer inliers: objects standing on
+        inliers = points[np.abs(points @ n - c) < tight]   # the road (their foot is in the band) lose weight
+        if inliers.shape[0] < 3:
+            break
+        centre = inliers.mean(axis=0)
+        n = np.linalg.eigh(np.cov((inliers - centre).T))[1][:, 0]  # normal: the smallest eigenvector
+        n = n * np.sign(n[1] or 1.0)
+        c = float(n @ centre)
+    return n, float(c)
 
 
 def scene_flow_from_kitti(disp1, disp1_valid, disp2, disp2_valid, flow, flow_valid, calib,
@@ -201,8 +206,9 @@ def scene_flow_from_kitti(disp1, disp1_valid, disp2, disp2_valid, flow, flow_val
         low = pos1[keep & (pos1[:, 1] < -1.0)]
         n, c = fit_ground_plane(low, seed=seed)
         keep &= pos1 @ n - c >= ground_margin                       # strictly above the road band
-    pos1, moved = pos1[keep], moved[keep]
-    return {"pos1": pos1, "pos2": moved.copy(), "gt": moved - pos1}
+    pos1 = pos1[keep]
+    gt = moved[keep] - pos1
+    return {"pos1": pos1, "pos2": pos1 + gt, "gt": gt}     # pos2 = pos1 + gt exactly, as FlowNet3D's files
 
 
 # ----------------------------------------------------------------------------------------------

@@ -239,12 +239,16 @@ def cast(scene: Scene, frame: int, dirs_cam: np.ndarray) -> dict:
         d = d_w @ r                                                  # (M, 3) local directions
         for g in mesh.groups:
             cand = _sphere_candidates(o, d, g["centre"], g["radius"])
-            if cand.size == 0:
+            # Back-face culling: the camera is outside every (closed, outward-wound) primitive, so a
+            # first hit is always on a face whose front the camera sees: (o - v0) . n > 0.
+            front = np.nonzero(np.einsum("fi,fi->f", o - g["v0"], g["n"]) > 0)[0]
+            if cand.size == 0 or front.size == 0:
                 continue
-            t, f = _nearest_triangle(o, d[cand], g)
+            sub = {key: g[key][front] for key in ("v0", "e1", "e2", "n")}
+            t, f = _nearest_triangle(o, d[cand], sub)
             closer = t < best[cand]
             rows = cand[closer]
-            best[rows], surface[rows], face[rows] = t[closer], j, g["faces"][f[closer]]
+            best[rows], surface[rows], face[rows] = t[closer], j, g["faces"][front[f[closer]]]
     # Texture coordinates and normals of the hits.
     local = origin + best[:, None] * d_w                             # world, for the planes
     normal = np.zeros((m, 3))
