@@ -193,18 +193,20 @@ def compare_metrics(fn, case, got, want, kwargs, tol):
 
 
 # ---------------------------------------------------------------------------------------------- reconstruction
-def _nudge_pose(kw, rng, size=1e-6):
+def _nudge_pose(kw, rng, size=1e-7):
     T = np.array(kw["cam_to_world"], dtype=np.float64)
     T[:3, 3] += rng.normal(scale=size, size=3)
     return {**kw, "cam_to_world": T}
 
 
-#: functions that round to pixels or voxels: how to move their input by a float32-sized amount
+#: functions that round to pixels or voxels: how to move their input by a float32-sized amount (a
+#: few float32 roundings of coordinates of ~1 m: 1e-7), small enough that the continuous part of the
+#: output moves by less than the tolerance
 PERTURB = {
     "integrate_tsdf": lambda kw, rng: {**_nudge_pose(kw, rng), "depth": np.asarray(kw["depth"]) * (
-        1 + 1e-6 * rng.normal(size=np.shape(kw["depth"])))},
+        1 + 1e-7 * rng.normal(size=np.shape(kw["depth"])))},
     "project_to_depth": lambda kw, rng: {**kw, "points_world": np.asarray(kw["points_world"]) + rng.normal(
-        scale=1e-6, size=np.shape(kw["points_world"]))},
+        scale=1e-7, size=np.shape(kw["points_world"]))},
     "raycast": _nudge_pose,
 }
 
@@ -226,18 +228,19 @@ def stable_elements(fn: str, kwargs: dict, want, tol: Tol, draws: int = 2) -> np
 
 
 def compare_rounded(fn, case, got, want, kwargs, tol):
-    """Element-wise on the stable elements; the message says how many were left out."""
+    """Element-wise on the stable elements (the others are set to the reference's value); the
+    message says how many were left out."""
     stable = stable_elements(fn, kwargs, want, tol)
     note = f"{int((~stable).sum())} of {stable.size} elements unstable under float32-sized perturbation, not compared"
     if isinstance(want, tuple):
         if not isinstance(got, (tuple, list)) or len(got) != len(want):
             pytest.fail(f"{fn}({case}): got {type(got).__name__}, reference a tuple of {len(want)}", pytrace=False)
-        for i, (g, w) in enumerate(zip(got, want)):
-            g = as_array(fn, case, g, w, f"output {i}")
-            assert_close(fn, case, g[stable], w[stable], tol, what=f"output {i}; {note}")
+        pairs = [(as_array(fn, case, g, w, f"output {i}"), w, f"output {i}; ") for i, (g, w) in enumerate(zip(got, want))]
     else:
-        g = as_array(fn, case, got, want)
-        assert_close(fn, case, g[stable], want[stable], tol, what=note)
+        pairs = [(as_array(fn, case, got, want), want, "")]
+    for g, w, what in pairs:
+        unstable = ~stable.reshape(stable.shape + (1,) * (w.ndim - stable.ndim))
+        assert_close(fn, case, np.where(unstable, w, g), w, tol, what=what + note)
 
 
 def compare_mesh(fn, case, got, want, kwargs, tol):

@@ -17,4 +17,6 @@ BROKEN = {
     "point_to_plane_grad_half": "point_to_plane_loss_grad",
     "cosine_raises_when_static": "cosine_loss",
     "l2_nan_on_empty_mask": "l2_loss",
+    "zbuffer_farthest": "project_to_depth",
+    "integrate_no_band_skip": "integrate_tsdf",
 }
