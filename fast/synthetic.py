@@ -32,7 +32,8 @@ FlowNet3D's FlyingThings3D preprocessing:
 Arrays are stored as float32 (points, colours, flow) and bool (mask) in an ``.npz`` written with
 fixed zip timestamps, so the same seed gives byte-identical files and `fast.data`'s normals cache
 (keyed by file content) survives regeneration. Pair `i` of a split depends only on (seed, split, i):
-generating more pairs never changes the first ones. About 0.1 s per pair on one core (see the tests).
+generating more pairs never changes the first ones. Cost on one core (CPU time): about 0.05 s a pair
+at 1024 points a frame, 0.12 s at 8192 (so 64 FlowNet3D-sized pairs in about 8 s).
 """
 from __future__ import annotations
 
@@ -58,12 +59,18 @@ WIDTH, HEIGHT = 960, 540        # FlyingThings3D's image size
 FOCAL = 1050.0                  # its focal length in pixels
 CX, CY = 479.5, 269.5           # principal point: the image centre, pixel centres at integers
 MAX_DEPTH = 35.0                # FlowNet3D's depth cut (metres, strict <)
-FORMAT_VERSION = 1              # bump when the generator's output changes (builtin_dataset's cache key)
+FORMAT_VERSION = 2              # bump when the generator's output changes (builtin_dataset's cache key)
 SHAPES = ("box", "icosphere", "cylinder", "capsule", "cone", "torus")
 
 
 # ----------------------------------------------------------------------------------------------
 # Scene description
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (F, 3) arrays (np.cross's axis handling costs more than the product)."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
 
 
 @dataclass
@@ -89,10 +96,13 @@ class Mesh:
             v0, e1, e2 = tri[faces, 0], tri[faces, 1] - tri[faces, 0], tri[faces, 2] - tri[faces, 0]
             self.groups.append({
                 "faces": faces, "centre": centre, "radius": float(np.linalg.norm(pts - centre, axis=1).max()),
-                "v0": v0, "e1": e1, "e2": e2, "n": np.cross(e1, e2),      # (Fg, 3) each
+                "v0": v0, "e1": e1, "e2": e2, "n": _cross(e1, e2),        # (Fg, 3) each
+                "v0_e1": _cross(v0, e1), "e2_v0": _cross(e2, v0),
             })
-        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])   # (F, 3)
+            self.groups[-1]["v0_n"] = np.einsum("fi,fi->f", v0, self.groups[-1]["n"])  # (Fg,)
+        n = _cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])     # (F, 3)
         self.normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        self.radius = float(np.linalg.norm(self.vertices, axis=1).max())   # about the local origin
 
 
 @dataclass
@@ -194,18 +204,23 @@ def _sphere_candidates(o: np.ndarray, d: np.ndarray, centre: np.ndarray, radius:
     return np.nonzero((disc >= 0) & (np.sqrt(np.maximum(disc, 0)) > b))[0]
 
 
-def _nearest_triangle(o: np.ndarray, d: np.ndarray, g: dict) -> tuple[np.ndarray, np.ndarray]:
+_GROUP_KEYS = ("v0", "e1", "e2", "n", "v0_e1", "e2_v0")
+
+
+def _nearest_triangle(o: np.ndarray, skew: np.ndarray, d: np.ndarray, g: dict) -> tuple[np.ndarray, np.ndarray]:
     """Moller-Trumbore for rays sharing the origin `o`: nearest hit `t` (C,) (inf: none) and its face (C,).
 
     With one origin, ``tvec = o - v0`` and ``qvec = tvec x e1`` do not depend on the ray, and the
-    determinant, `u` and `v` become three (C, 3) @ (3, F) products.
+    determinant, `u` and `v` become three (C, 3) @ (3, F) products. The cross products with `o` are
+    products with its skew matrix; those between face vectors are precomputed (``v0_e1 = v0 x e1``,
+    ``e2_v0 = e2 x v0``).
     """
-    tvec = o - g["v0"]                                               # (F, 3)
-    qvec = np.cross(tvec, g["e1"])                                   # (F, 3)
+    qvec = g["e1"] @ skew.T - g["v0_e1"]                             # (F, 3) (o - v0) x e1
+    pvec_t = -(g["e2"] @ skew.T) - g["e2_v0"]                        # (F, 3) e2 x (o - v0)
     det = -(d @ g["n"].T)                                            # (C, F) = e1 . (d x e2)
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / det
-        u = (d @ np.cross(g["e2"], tvec).T) * inv                    # tvec . (d x e2) / det
+        u = (d @ pvec_t.T) * inv                                     # tvec . (d x e2) / det
         v = (d @ qvec.T) * inv                                       # d . qvec / det
         t = np.einsum("fi,fi->f", g["e2"], qvec)[None, :] * inv      # e2 . qvec / det
     ok = (np.abs(det) > 1e-14) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-9)
@@ -237,15 +252,18 @@ def cast(scene: Scene, frame: int, dirs_cam: np.ndarray) -> dict:
         r, tr = mesh.poses[frame - 1]
         o = (origin - tr) @ r                                        # (3,) camera centre, local frame
         d = d_w @ r                                                  # (M, 3) local directions
+        near = _sphere_candidates(o, d, np.zeros(3), mesh.radius)      # rays that may hit the mesh
+        if near.size == 0:
+            continue
+        skew = np.array([[0.0, -o[2], o[1]], [o[2], 0.0, -o[0]], [-o[1], o[0], 0.0]])  # o x . = skew @ .
         for g in mesh.groups:
-            cand = _sphere_candidates(o, d, g["centre"], g["radius"])
+            cand = near[_sphere_candidates(o, d[near], g["centre"], g["radius"])]
             # Back-face culling: the camera is outside every (closed, outward-wound) primitive, so a
             # first hit is always on a face whose front the camera sees: (o - v0) . n > 0.
-            front = np.nonzero(np.einsum("fi,fi->f", o - g["v0"], g["n"]) > 0)[0]
+            front = np.nonzero(g["n"] @ o - g["v0_n"] > 0)[0]
             if cand.size == 0 or front.size == 0:
                 continue
-            sub = {key: g[key][front] for key in ("v0", "e1", "e2", "n")}
-            t, f = _nearest_triangle(o, d[cand], sub)
+            t, f = _nearest_triangle(o, skew, d[cand], {key: g[key][front] for key in _GROUP_KEYS})
             closer = t < best[cand]
             rows = cand[closer]
             best[rows], surface[rows], face[rows] = t[closer], j, g["faces"][front[f[closer]]]
@@ -283,18 +301,26 @@ def _pixel_rays(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 def _render(scene: Scene, frame: int, n: int, rng: np.random.Generator) -> tuple[dict, np.ndarray]:
     """`n` of the visible pixels with depth < MAX_DEPTH, uniformly without replacement, in random order."""
-    order = rng.permutation(WIDTH * HEIGHT)
-    chunks, found, start = [], 0, 0
-    while found < n and start < order.size:
-        pix = order[start:start + max(n - found, 1024) * 5 // 4]
-        start += pix.size
+    total = WIDTH * HEIGHT
+    # A uniform random subset a quarter larger than needed (Floyd's algorithm, cheap), and only if too
+    # few of its pixels are closer than MAX_DEPTH, every pixel in random order: either way the first
+    # `n` valid pixels are a uniform sample of the valid ones.
+    first = min(total, n + n // 4 + 64)
+    chunks, found = [], 0
+    for pix in (rng.choice(total, first, replace=False), None):
+        if pix is None:
+            if first == total:
+                break
+            chunks, pix = [], rng.permutation(total)
         dirs = _pixel_rays((pix % WIDTH).astype(np.float64), (pix // WIDTH).astype(np.float64))
         hits = cast(scene, frame, dirs)
         keep = hits["t"] < MAX_DEPTH
         hits = {k: a[keep] for k, a in hits.items()}
         hits["points"] = hits["t"][:, None] * dirs[keep]             # camera coordinates
         chunks.append(hits)
-        found += int(keep.sum())
+        found = int(keep.sum())
+        if found >= n:
+            break
     if found < n:
         raise ValueError(f"npoints: only {found} pixels of the scene are closer than {MAX_DEPTH} m, fewer than {n}")
     hits = {k: np.concatenate([c[k] for c in chunks])[:n] for k in chunks[0]}
