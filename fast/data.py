@@ -58,6 +58,9 @@ Decisions (where FlowNet3D's code is ambiguous or buggy):
   file and how many rows went, if they are at most `max_bad_fraction` (default 1 %) of a frame;
   more than that is a ``ValueError`` (the file is broken, not noisy). ``check_files=True`` loads
   every file at construction and leaves out, with one warning listing them, those that fail.
+
+``python -m fast.data ROOT`` validates every file under ROOT and precomputes the normals cache (about
+20 ms a FlyingThings3D file), listing the bad files; exit status 1 if there are any.
 """
 from __future__ import annotations
 
@@ -389,3 +392,48 @@ class KITTI(_PairDataset):
 
         return pick(n1), pick(n2)
 
+
+
+def main(argv=None) -> int:
+    """``python -m fast.data ROOT``: validate every `.npz` under ROOT and precompute the normals cache."""
+    import argparse
+
+    parser = argparse.ArgumentParser(
+        prog="python -m fast.data",
+        description="Check a folder of FlowNet3D .npz files (FlyingThings3D or KITTI) and precompute the frame-2 "
+                    "normals the point-to-plane loss needs, so training does not pay for them in its first epoch.")
+    parser.add_argument("root", type=Path, help="folder searched recursively for .npz files")
+    parser.add_argument("--normals-k", type=int, default=16, help="neighbours per normal (default 16)")
+    parser.add_argument("--cache-dir", type=Path, default=None,
+                        help=f"normals cache (default {default_cache_dir() / 'normals'})")
+    parser.add_argument("--npoints", type=int, default=None, help="also fail files with fewer points a frame")
+    args = parser.parse_args(argv)
+    files = sorted(args.root.rglob("*.npz"))
+    if not files:
+        parser.error(f"no .npz files under {args.root}")
+    try:
+        k = as_int(args.normals_k, "normals_k", low=3)
+    except ValueError as exc:
+        parser.error(str(exc))
+    cache = args.cache_dir or default_cache_dir() / "normals"
+    bad, counts = [], {"ft3d": 0, "kitti": 0}
+    for f in files:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("always")
+                d = load_pair(f, npoints=args.npoints)
+            cached_normals(d["pc2"], d["sha"], k, cache)
+            counts[d["format"]] += 1
+        except ValueError as exc:
+            bad.append(str(exc))
+    print(f"{len(files) - len(bad)} good files ({counts['ft3d']} FlyingThings3D, {counts['kitti']} KITTI), "
+          f"{len(bad)} bad; normals (k={k}) cached in {cache}")
+    for message in bad:
+        print(f"  bad: {message}")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
