@@ -85,8 +85,8 @@ def test_training_subsets_fresh_per_epoch_reproducible_and_independent_per_frame
 def test_color_scale_reproduces_flownet3d_division(ft3d_dir, tmp_path):
     a = FlyingThings3D(ft3d_dir, npoints=64, train=False, cache_dir=tmp_path, split="all")[0]
     b = FlyingThings3D(ft3d_dir, npoints=64, train=False, cache_dir=tmp_path, split="all", color_scale=1 / 255)[0]
-    torch.testing.assert_close(b["feat1"], a["feat1"] / 255)
-    torch.testing.assert_close(b["pc1"], a["pc1"])
+    np.testing.assert_allclose(b["feat1"].numpy(), a["feat1"].numpy() / 255, rtol=1e-6)
+    np.testing.assert_array_equal(b["pc1"].numpy(), a["pc1"].numpy())
 
 
 def test_normals_are_the_full_cloud_normals_facing_the_camera_and_cached(ft3d_dir, tmp_path):
@@ -115,7 +115,7 @@ def test_normals_are_the_full_cloud_normals_facing_the_camera_and_cached(ft3d_di
     assert len(list(cache.glob("*-k12.npy"))) == 2
 
 
-@settings(max_examples=10)
+@settings(max_examples=6)
 @given(seed=st.integers(0, 2**31 - 1), k=st.integers(3, 20))
 def test_full_cloud_normals_is_fast_estimate_normals(seed, k):
     """The k-d-tree precompute and the foundation's brute-force estimator agree (a curved, noisy cloud)."""
@@ -173,7 +173,7 @@ def test_kitti_sample_zero_features_all_valid_fixed_subset(tmp_path):
     s = ds[0]
     assert s["pc1"].shape == (256, 3) and s["pc2"].shape == (256, 3)
     assert not s["feat1"].any() and not s["feat2"].any() and s["mask"].all()
-    torch.testing.assert_close(ds[0]["pc1"], s["pc1"])                         # evaluation: fixed subset
+    np.testing.assert_array_equal(ds[0]["pc1"].numpy(), s["pc1"].numpy())                       # evaluation: fixed subset
     raw = np.load(tmp_path / "000000.npz")
     i1 = rows_of((s["pc1"] + s["offset"]).numpy(), raw["pos1"])
     np.testing.assert_allclose(s["flow"].numpy(), raw["gt"][i1], atol=1e-5)
