@@ -111,7 +111,8 @@ def _specific(fn: str, kw: dict) -> list[tuple[str, str, object]]:
         "combined_loss": lambda: [("lambda_pp < 0", "lambda_pp", -1.0), ("lambda_cos < 0", "lambda_cos", -0.5)],
         "scene_flow_metrics": lambda: [("unknown protocol", "protocol", "kitti")],
         "project_to_depth": lambda: [("height 0", "height", 0), ("width < 0", "width", -3)],
-        "integrate_tsdf": lambda: [("tsdf beyond 1", "tsdf", kw["tsdf"] * 1.5), ("negative weight", "weight", -kw["weight"] - 1),
+        "integrate_tsdf": lambda: [("tsdf beyond 1", "tsdf", kw["tsdf"] * 1.5),
+                                   ("negative weight", "weight", -kw["weight"] - 1),
                                    ("voxel_size 0", "voxel_size", 0.0), ("trunc_voxels 0", "trunc_voxels", 0.0)],
         "raycast": lambda: [("height 0", "height", 0), ("voxel_size < 0", "voxel_size", -1.0)],
         "extract_mesh": lambda: [("tsdf beyond 1", "tsdf", kw["tsdf"] * 1.5), ("voxel_size 0", "voxel_size", 0.0)],
@@ -128,7 +129,8 @@ def _specific(fn: str, kw: dict) -> list[tuple[str, str, object]]:
             ("rgb variant without feat1", "feat1", None),
             ("params missing an entry", "params", {k: v for k, v in kw["params"].items() if k != "sa1.mlp.0.conv.bias"}),
             ("params misshapen", "params", {**kw["params"], "head.conv.bias": np.zeros(4)}),
-            ("params NaN", "params", {**kw["params"], "fp.mlp.0.conv.weight": _with_nan(kw["params"]["fp.mlp.0.conv.weight"], np.nan)}),
+            ("params NaN", "params", {**kw["params"], "fp.mlp.0.conv.weight": _with_nan(
+                kw["params"]["fp.mlp.0.conv.weight"], np.nan)}),
         ],
     }.get(loss, list)()
     if "mask" in kw:

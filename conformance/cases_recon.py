@@ -207,13 +207,12 @@ def mesh_error_cases():
     gt = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
     rec = trimesh.creation.icosphere(subdivisions=1, radius=0.52)
     noisy = rec.vertices + 0.01 * unit_rows(r, len(rec.vertices))
+    faces, gt_v, gt_f = np.asarray(rec.faces, np.int64), np.asarray(gt.vertices), np.asarray(gt.faces, np.int64)
     return [
-        ("mesh_error", "coarser_larger_sphere", dict(verts=np.asarray(rec.vertices), faces=np.asarray(rec.faces, np.int64),
-                                                     gt_verts=np.asarray(gt.vertices), gt_faces=np.asarray(gt.faces, np.int64))),
-        ("mesh_error", "noisy", dict(verts=noisy, faces=np.asarray(rec.faces, np.int64), gt_verts=np.asarray(gt.vertices),
-                                     gt_faces=np.asarray(gt.faces, np.int64))),
-        ("mesh_error", "identical", dict(verts=np.asarray(gt.vertices), faces=np.asarray(gt.faces, np.int64),
-                                         gt_verts=np.asarray(gt.vertices), gt_faces=np.asarray(gt.faces, np.int64))),
+        ("mesh_error", "coarser_larger_sphere", dict(verts=np.asarray(rec.vertices), faces=faces, gt_verts=gt_v,
+                                                     gt_faces=gt_f)),
+        ("mesh_error", "noisy", dict(verts=noisy, faces=faces, gt_verts=gt_v, gt_faces=gt_f)),
+        ("mesh_error", "identical", dict(verts=gt_v, faces=gt_f, gt_verts=gt_v, gt_faces=gt_f)),
     ]
 
 

@@ -26,3 +26,20 @@ def test_golden(case):
 def test_cases_exist():
     """The suite is not vacuous: the stored cases are there (a broken checkout would pass nothing)."""
     assert len(CASES) >= 100, f"only {len(CASES)} golden cases found; run python -m conformance.generate"
+
+
+def test_every_protocol_function_is_covered():
+    """Each function of the protocol has golden cases, a live strategy, bad input, a tolerance, and
+    exists in the reference: a function added to spec.py without them would go unchecked."""
+    import reference
+
+    from .bad_inputs import bad_inputs
+    from .spec import FUNCTIONS
+    from .strategies import STRATEGIES
+    from .tolerances import TOLERANCE
+
+    golden, bad = {c.function for c in CASES}, {fn for fn, *_ in bad_inputs()}
+    for what, have in (("golden cases", golden), ("a live strategy", set(STRATEGIES)), ("bad input", bad),
+                       ("a tolerance", set(TOLERANCE)), ("a reference function", set(dir(reference)))):
+        lacking = sorted(set(FUNCTIONS) - have)
+        assert not lacking, f"without {what}: {lacking}"
