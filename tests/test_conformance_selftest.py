@@ -10,6 +10,7 @@ and report the rest as missing. The runs go two at a time (two cores).
 """
 from __future__ import annotations
 
+import importlib.util
 import os
 import re
 import subprocess
@@ -20,9 +21,19 @@ from pathlib import Path
 
 import pytest
 
-from conformance.broken_ports import BROKEN
-
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def _broken_ports() -> dict[str, str]:
+    """`conformance.broken_ports.BROKEN` (module -> the function it breaks), read from its file: the
+    project root need not be on sys.path when pytest collects tests/."""
+    spec = importlib.util.spec_from_file_location("_broken_ports", ROOT / "conformance" / "broken_ports" / "__init__.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.BROKEN
+
+
+BROKEN = _broken_ports()
 VALUE_MISMATCH = r"{fn}\([^\n]*\): got [^\n]* at index [^\n]*, reference [^\n]*, tolerance "
 #: what each broken port's failure must say besides the function's name (default: a value mismatch)
 EXPECTED = {
