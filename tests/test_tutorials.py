@@ -109,3 +109,104 @@ def test_04_metrics(tmp_path, monkeypatch):
     assert r["mean_angle_b"] < b["ade_deg"]                    # Jensen: ADE >= the mean angle
     assert (r["acc_fn3d"], r["acc_hpl"]) == (1.0, 0.0)
     assert_figures(tmp_path, "04_equal_epe_different_angle.png")
+
+
+def test_02_flownet3d_layers(tmp_path, monkeypatch):
+    ns = run_tutorial("02_flownet3d_layers.py", tmp_path, monkeypatch)
+    r, c = ns["results"], ns["config"]
+    rows = {name: (points, channels) for name, points, channels in r["rows"]}
+    assert rows["sa1, frame 1"] == (f"{c.sa_npoints[0]} points", c.sa_mlps[0][-1])
+    assert rows["sa2, frame 2 (same weights)"] == (f"{c.sa_npoints[1]} points", c.sa_mlps[1][-1])
+    assert rows["flow embedding"] == (f"{c.sa_npoints[1]} points", c.embedding_mlp[-1])
+    assert rows["sa4"] == (f"{c.sa_npoints[3]} points", c.sa_mlps[3][-1])
+    assert rows["set upconv 3 (2 -> 1)"] == (f"{c.sa_npoints[0]} points", c.upconv_mlp2s[2][-1])
+    assert rows["head"] == (f"{ns['n_points']} points", 3)
+    assert r["flow_shape"] == [ns["n_points"], 3]
+    assert r["diff_layers"] == 0.0                            # the layers chained are flownet3d_forward
+    assert r["diff_fast"] < 1e-10                             # and the torch model, in float64
+    assert r["diff_shift"] < 1e-10                            # translation does not change the flow
+    assert r["n_weights"] == sum(p.numel() for p in ns["model"].parameters())
+    assert_figures(tmp_path, "02_levels.png")
+
+
+def test_05_training(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))   # the normals cache stays here
+    monkeypatch.setenv("TUTORIAL_RUNS", str(tmp_path / "runs"))
+    ns = run_tutorial("05_training.py", tmp_path, monkeypatch)
+    r = ns["results"]
+    epochs = r["sizes"]["epochs"]
+    for loss in ("l2", "l2+pp+cos"):
+        h = r["history"][loss]
+        assert [row["epoch"] for row in h] == list(range(1, epochs + 1))
+        csv_rows = r["csv_rows"][loss]
+        assert len(csv_rows) == epochs
+        for row, logged in zip(h, csv_rows):                  # metrics.csv holds what train returned
+            assert float(logged["val_epe"]) == pytest.approx(row["val_epe"], rel=1e-6)
+            assert float(logged["train_loss"]) == pytest.approx(row["train_loss"], rel=1e-6)
+        assert all(math.isfinite(row["train_loss"]) and row["val_epe"] > 0 for row in h)
+    for a, b in zip(r["history"]["l2"], r["history"]["l2+pp+cos"]):
+        assert a["val_epe_zero"] == b["val_epe_zero"]         # the same held-out pairs
+    assert all(row["train_loss"] == pytest.approx(row["train_l2"], rel=1e-12) for row in r["history"]["l2"])
+    assert r["sum_gap"] < 1e-5                                # total = L2 + 1.3 L_pp + 0.9 L_cos
+    assert r["ref_total"] == pytest.approx(r["fast_total"], rel=1e-4)   # fast.losses == reference, one pair
+    assert 0 < r["ref_metrics"]["epe"] < 100 and 0 <= r["ref_metrics"]["acc10"] <= 1
+    assert_figures(tmp_path, "05_training_curves.png")
+
+
+def test_06_icp(tmp_path, monkeypatch, shared_data):
+    shared_data("7scenes", "frame-000002.depth.png")
+    ns = run_tutorial("06_icp.py", tmp_path, monkeypatch)
+    r = ns["results"]
+    assert r["start"][0] == pytest.approx(4.0, abs=1e-6) and r["start"][1] > 70   # started far off
+    assert r["rot_err"] < 0.1 and r["trans_err"] < 3.0        # back to the ground truth (deg, mm)
+    assert r["fitness"] > 0.95 and r["median_residual_mm"] < 5.0
+    assert r["chain_gap"] < 1e-12                             # n chained single steps == one call
+    if r["open3d_gap"] is not None:
+        assert r["open3d_gap"][0] < 1e-3 and r["open3d_gap"][1] < 0.01
+    assert_figures(tmp_path, "06_icp.png")
+
+
+def test_07_tsdf_raycast(tmp_path, monkeypatch, shared_data):
+    shared_data("snoopy", "snoopy_depth_000050.png")
+    ns = run_tutorial("07_tsdf_raycast.py", tmp_path, monkeypatch)
+    r = ns["results"]
+    assert r["weights"] == [0.0, 1.0]                         # one frame: weight 1 where observed
+    assert -1.0 <= r["tsdf_range"][0] < 0 < r["tsdf_range"][1] <= 1.0
+    assert abs(r["z_cross"] - r["d0"]) < 0.5 * r["voxel"]     # the zero crossing is the measured depth
+    assert r["profile_front"] == 1.0 and r["profile_back_weight"] == 0.0
+    assert r["hits"] > 0.7 * r["object_pixels"]
+    assert r["median_dist"] < 0.5 * r["voxel"]                # ray cast lands on the measured surface
+    assert r["median_normal_deg"] < 25.0
+    assert r["hits_side"] > 0.5 * r["hits"]
+    assert_figures(tmp_path, "07_tsdf_raycast.png", "07_tsdf_profile.png")
+
+
+def test_08_flow_integrator_refinement(tmp_path, monkeypatch):
+    ns = run_tutorial("08_flow_integrator_refinement.py", tmp_path, monkeypatch)
+    r = ns["results"]
+    e = r["energy"]
+    for name, curve in e.items():
+        assert len(curve) == ns["iterations"] + 1
+        assert curve[-1] < 0.8 * curve[0], name               # Eq. 7 lowers Eq. 6
+    assert e["exact flow"][0] < e["flow with error"][0] < e["no flow"][0]     # the flow does most of the work
+    assert e["exact flow"][-1] < e["flow with error"][-1] < e["no flow"][-1]
+    assert r["chain_gap"] == 0.0
+    assert r["slope_fd"] < 0 and r["slope_eq8"] < 0           # -E' is a descent direction
+    assert 0.5 < r["slope_fd"] / r["slope_eq8"] < 2.0
+    err = r["errors"]
+    assert err["exact flow|before"] < err["no flow|before"]
+    assert err["no flow|after"] < err["no flow|before"]
+    assert_figures(tmp_path, "08_refinement.png")
+
+
+def test_09_dynamic_reconstruction(tmp_path, monkeypatch):
+    ns = run_tutorial("09_dynamic_reconstruction.py", tmp_path, monkeypatch)
+    r = ns["results"]
+    mean = {name: e["mean"] for name, e in r["errors"].items()}
+    assert mean["scene flow"] < mean["rigid only"] and mean["scene flow"] < mean["KillingFusion"]
+    assert mean["scene flow"] < ns["config"].voxel_size       # sub-voxel on average
+    for before, after in r["energy"]["scene flow"]:
+        assert after < before                                 # the refinement lowers Eq. 6 every frame
+    assert all(len(v) == r["n_frames"] - 1 for v in r["icp_rmse"].values())
+    assert all(rmse < 0.005 for v in r["icp_rmse"].values() for rmse in v)
+    assert_figures(tmp_path, "09_error_meshes.png")

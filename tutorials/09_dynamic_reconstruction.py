@@ -1,0 +1,139 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 9. The whole dynamic reconstruction, on a generated deforming sequence
+#
+# The paper's benchmark (Sec. 3.2 and 4.2) measures a scene flow by what it does to a dynamic
+# reconstruction: per live frame $n$,
+#
+# 1. rigid point-to-plane ICP (Eq. 1) of the live cloud against the cloud ray-cast from the model;
+# 2. scene flow live $\to$ canonical;
+# 3. warp the live cloud (Eq. 5) and z-buffer it into a synthetic depth map at the compensated pose;
+# 4. integrate that depth map into an empty live volume $\phi_n$;
+# 5. refine a voxel field with Eq. 6-8 (30 iterations, $\alpha = 0.1$);
+# 6. fuse $\phi_n(\mathbf x + \mathbf v)$ into the canonical volume (weighted average, weights summed).
+#
+# `reference/pipeline.py::Reconstruction.process_frame` runs these six steps (tutorials 6-8 take them
+# apart). The error of the final model against the true canonical surface is the benchmark's number.
+# Here the sequence is generated (`fast.sequences`: an arm bending and drifting in front of the Snoopy
+# camera), so the true surface and the true flow are known exactly. We compare three ways of
+# bringing each live frame into the model:
+#
+# * **rigid only**: ICP, no flow, no refinement: the deformation is fused as it is (blurred in);
+# * **KillingFusion** (the paper's baseline): no point flow; the variational solver of
+#   `reference.killing_fusion` aligns the volumes (data + Killing + level-set terms);
+# * **scene flow**: the exact live $\to$ canonical flow (an oracle, the upper bound a network
+#   approaches), then the 30 refinement iterations.
+
+# %%
+import numpy as np
+import matplotlib.pyplot as plt
+import trimesh
+
+from _tutorial import SMALL, pick, save, table
+from fast.sequences import SequenceSpec, intrinsics, render_frame, rest_shape
+from reference import depth_to_points, extract_mesh, mesh_error
+from reference.pipeline import PipelineConfig, Reconstruction, downsample, oracle_flow
+
+# %% [markdown]
+# ## The sequence
+#
+# Frame 0 is the rest shape and defines the canonical frame (world = frame 0's camera). Each later
+# frame is bent and moved; its stored flow takes each live pixel's point to its canonical position.
+# The pipeline runs on every `factor`-th pixel (the intrinsics scaled to match).
+
+# %%
+n_frames, factor = pick(6, 3), pick(2, 4)
+spec = SequenceSpec.from_seed("arm", "bend", frames=n_frames, seed=0)
+rest = rest_shape("arm")
+rng = np.random.default_rng(0)
+frames = [render_frame(spec, rest, t, rng) for t in range(n_frames)]
+gt_mesh = trimesh.Trimesh(spec.vertices(rest.vertices, 0), rest.faces, process=False)
+K_full = intrinsics()
+depths, targets = [], []
+for f in frames:
+    depth, K = downsample(np.where(f["mask"], f["depth"], 0.0), K_full, factor)
+    flow = f["flow"][::factor, ::factor][depth > 0].astype(np.float64)       # depth_to_points' order
+    depths.append(depth)
+    targets.append(depth_to_points(depth, K, np.eye(4)) + flow)              # canonical positions (world)
+height, width = depths[0].shape
+print(f"{n_frames} frames of {width} x {height}; largest flow "
+      f"{1000 * max(np.linalg.norm(f['flow'][f['mask']], axis=1).max() for f in frames):.0f} mm")
+
+# %% [markdown]
+# ## Three reconstructions
+#
+# The volume is smaller than the paper's $256^3$ of 3 mm (it only has to hold a 30 cm arm); the
+# truncation is the paper's 4 voxels.
+
+# %%
+config = PipelineConfig(volume=pick(96, 48), voxel_size=pick(0.004, 0.008), refine_iterations=30,
+                        baseline_iterations=pick(60, 30))
+variants = {"rigid only": dict(config=PipelineConfig(**{**config.__dict__, "refine_iterations": 0}),
+                               flow=lambda t: (lambda live, canonical, pose: np.zeros_like(live))),
+            "KillingFusion": dict(config=config, flow=lambda t: None),
+            "scene flow": dict(config=config, flow=lambda t: oracle_flow(targets[t]))}
+logs, models = {}, {}
+for name, variant in variants.items():
+    rec = Reconstruction(K, height, width, variant["config"])
+    rec.first_frame(depths[0])
+    logs[name] = [rec.process_frame(depths[t], flow_fn=variant["flow"](t)) for t in range(1, n_frames)]
+    models[name] = rec
+    print(f"{name}: ICP rmse per frame (mm) {[round(1000 * r['icp_rmse'], 2) for r in logs[name]]}")
+
+# %% [markdown]
+# ## The benchmark's number: the model against the true surface
+#
+# `mesh_error` measures the distance from every vertex $\mathbf v_i$ of the reconstructed model
+# (marching cubes at level 0) to the ground-truth canonical surface $S_{gt}$:
+#
+# $$ d_i = \min_{\mathbf y \in S_{gt}} \|\mathbf v_i - \mathbf y\|, \qquad
+#    \text{mean} = \frac1V \sum_i d_i, \qquad \text{rmse} = \Big(\frac1V \sum_i d_i^2\Big)^{1/2} $$
+
+# %%
+errors, meshes = {}, {}
+for name, rec in models.items():
+    verts, faces = extract_mesh(rec.tsdf, rec.weight, rec.origin, config.voxel_size)
+    meshes[name] = (verts, faces)
+    errors[name] = mesh_error(verts, faces, gt_mesh.vertices, gt_mesh.faces)
+print(table([(name, 1000 * e["mean"], 1000 * e["median"], 1000 * e["rmse"], len(meshes[name][0]))
+             for name, e in errors.items()], ("model", "mean (mm)", "median (mm)", "rmse (mm)", "vertices")))
+energy = {name: [(r["energy_before"], r["energy_after"]) for r in log] for name, log in logs.items()}
+
+# %% [markdown]
+# The scene flow model is the closest to the true surface: the flow brings each live frame into the
+# canonical shape before it is fused, and the refinement only has to remove what is left. Rigid
+# fusion averages the bent frames into the model; KillingFusion, starting from a zero field, has to
+# find a centimetre-scale deformation by gradient descent on the volumes alone and stops short (the
+# local minima the paper points at).
+
+# %%
+fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), sharex=True, sharey=True)
+vmax = 10.0                                                             # mm
+for ax, (name, (verts, faces)) in zip(axes, meshes.items()):
+    _, dist, _ = trimesh.proximity.closest_point(gt_mesh, verts)        # per-vertex error (what mesh_error averages)
+    uvw = verts @ K.T
+    u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+    tpc = ax.tripcolor(u, v, faces, facecolors=1000 * dist[faces].mean(axis=1), cmap="inferno", vmin=0, vmax=vmax)
+    ax.set_title(f"{name}: mean error {1000 * errors[name]['mean']:.1f} mm")
+    ax.set_aspect("equal")
+    ax.invert_yaxis()
+    ax.axis("off")
+fig.colorbar(tpc, ax=axes, fraction=0.02, label="distance to the true surface (mm)")
+fig.suptitle(f"canonical model after {n_frames - 1} live frames, coloured by error", y=1.0)
+save(fig, "09_error_meshes")
+
+# %%
+results = {"errors": errors, "energy": energy, "icp_rmse": {n: [r["icp_rmse"] for r in log] for n, log in logs.items()},
+           "n_frames": n_frames, "vertices": {n: len(m[0]) for n, m in meshes.items()}}
+print({n: round(1000 * e["mean"], 3) for n, e in errors.items()})
