@@ -4,16 +4,18 @@ The torch twins of `reference/neighbours.py` (same names, signatures and semanti
 "Neighbours"). Batched `(B, N, 3)` or unbatched `(N, 3)`, CPU or CUDA, float32 or float64; indices
 are int64 on the input's device.
 
-Exactness. Every squared distance is computed as `((q_x - p_x)^2 + (q_y - p_y)^2) + (q_z - p_z)^2`,
-one rounded operation at a time (no `|q|^2 + |p|^2 - 2 q.p` expansion, no fused multiply-add), which
-is the order NumPy sums the three squares in. In float64 the comparisons (radius, ranks, ties) are
-therefore the reference's own, not approximations of them.
+Exactness. Every decision (inside the radius, rank, tie) is taken on squared distances computed as
+`((q_x - p_x)^2 + (q_y - p_y)^2) + (q_z - p_z)^2`, one rounded operation at a time (no fused
+multiply-add), the order NumPy sums the three squares in; in float64 they are the reference's own.
+The fast matrix-product form `|p|^2 - 2 q.p` only prefilters: it is widened by a bound on its
+rounding error (`_Prefilter`), so it never drops a point the exact rule would keep.
 
 Memory. Distances are never held for the whole problem: queries are processed in chunks of about
 `_CHUNK_ELEMENTS` distances (`# (B, m, N)` per chunk), so memory is bounded whatever `M` is.
 
-Speed on CPU comes from avoiding `torch.topk`/`torch.argmax` over long rows (both are scalar loops
-on CPU, ten times slower than the vectorised `amin`/`amax`); see `_first_argmax` and `knn`.
+Speed on CPU: one matrix product per chunk instead of eight elementwise passes; compaction by
+`nonzero` instead of a sort; no `torch.topk`/`torch.argmax` over long rows (scalar loops on CPU,
+ten times slower than the vectorised `amin`/`amax`); see `_first_argmax`, `ball_query`, `knn`.
 """
 from __future__ import annotations
 
@@ -29,23 +31,45 @@ def _like(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     return x.to(device=ref.device, dtype=ref.dtype)
 
 
-def _planes(points: torch.Tensor) -> torch.Tensor:
-    """`(B, N, 3)` -> `(B, 3, N)` contiguous coordinate planes."""
-    return points.transpose(1, 2).contiguous()  # (B, 3, N)
+def _sq_dist(queries: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Exact squared distances `(..., C)` of `queries (..., 1, 3)` to `points (..., C, 3)`, NumPy's order."""
+    diff = queries - points  # (..., C, 3)
+    diff = diff * diff
+    return (diff[..., 0] + diff[..., 1]) + diff[..., 2]
 
 
-def _sq_dist(queries: torch.Tensor, planes: torch.Tensor, out: torch.Tensor, tmp: torch.Tensor) -> torch.Tensor:
-    """Exact squared distances `(B, m, N)` of `queries (B, m, 3)` to the points `planes (B, 3, N)`.
+class _Prefilter:
+    """Certified matrix-product bounds on squared distances, for one batch of clouds.
 
-    Written into `out`, with `tmp` as scratch (both `(B, m, N)`); summed as NumPy does.
+    With coordinates centred on each cloud's bounding-box centre, one batched matrix product
+    gives `partial_ij = |p_j|^2 - 2 q_i . p_j = d2_ij - |q_i|^2` for a whole chunk of queries
+    (a single pass, instead of the eight of the exact formula). Rounding moves it by at most
+    `err = 16 eps (S^2 + extent^2)` from the exact `d2_ij - |q_i|^2` computed as `_sq_dist`
+    does (`S` = largest centred point norm + largest centred query norm; the rounding of a
+    4-term dot product, of the norms and of the centring are each below `4 eps S^2`). A
+    prefilter widened by `err` therefore never drops a point the exact rule keeps; the
+    survivors are then decided on exact distances, so the result is the exact one.
     """
-    torch.sub(queries[..., 0:1], planes[:, 0:1, :], out=out)  # (B, m, N): dx
-    out.mul_(out)
-    for c in (1, 2):
-        torch.sub(queries[..., c:c + 1], planes[:, c:c + 1, :], out=tmp)  # (B, m, N): dy, dz
-        tmp.mul_(tmp)
-        out.add_(tmp)
-    return out
+
+    def __init__(self, points: torch.Tensor, queries: torch.Tensor, extent: float = 0.0):
+        lo, hi = points.amin(dim=1, keepdim=True), points.amax(dim=1, keepdim=True)  # (B, 1, 3)
+        centre = (lo + hi) / 2
+        pc, self.qc = points - centre, queries - centre  # (B, N, 3), (B, M, 3)
+        pn = (pc[..., 0] * pc[..., 0] + pc[..., 1] * pc[..., 1]) + pc[..., 2] * pc[..., 2]  # (B, N)
+        self.aug = torch.cat([pc.transpose(1, 2), pn.unsqueeze(1)], dim=1)  # (B, 4, N)
+        s = pn.amax(dim=1).sqrt() + torch.linalg.vector_norm(self.qc, dim=-1).amax(dim=1)  # (B,)
+        eps = torch.finfo(points.dtype).eps
+        self.err = (16 * eps * (s * s + extent * extent)).view(-1, 1, 1)  # (B, 1, 1)
+
+    def partial(self, s: int, e: int, out: torch.Tensor) -> torch.Tensor:
+        """`|p_j|^2 - 2 q_i . p_j` for queries `s:e`: `(B, e - s, N)`, written into `out`."""
+        qc = self.qc[:, s:e]  # (B, m, 3)
+        qa = torch.cat([-2 * qc, torch.ones_like(qc[..., :1])], dim=-1)  # (B, m, 4)
+        return torch.bmm(qa, self.aug, out=out)
+
+    def query_norm2(self, s: int, e: int) -> torch.Tensor:
+        qc = self.qc[:, s:e]  # (B, m, 3)
+        return ((qc[..., 0] * qc[..., 0] + qc[..., 1] * qc[..., 1]) + qc[..., 2] * qc[..., 2]).unsqueeze(-1)
 
 
 def _chunks(b: int, m: int, n: int):
@@ -54,27 +78,43 @@ def _chunks(b: int, m: int, n: int):
     return [(s, min(m, s + step)) for s in range(0, m, step)]
 
 
-def _buffers(points: torch.Tensor, b: int, m: int, n: int):
-    step = max(1, _CHUNK_ELEMENTS // max(1, b * n))
-    rows = min(step, m)
-    return (torch.empty(b, rows, n, dtype=points.dtype, device=points.device),
-            torch.empty(b, rows, n, dtype=points.dtype, device=points.device))
+def _chunk_buffer(points: torch.Tensor, b: int, m: int, n: int) -> torch.Tensor:
+    rows = min(max(1, _CHUNK_ELEMENTS // max(1, b * n)), m)
+    return torch.empty(b, rows, n, dtype=points.dtype, device=points.device)  # (B, m, N)
 
 
 def _first_true(mask: torch.Tensor, count: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Indices of the first `count` True entries of each row of `mask (R, N)`, in increasing order.
+    """Column indices of the first `count` True entries of each row of `mask (R, N)`, increasing.
 
-    Returns `idx (R, count)` int64 (`N` where a row has fewer) and the number of Trues per row `(R,)`;
-    `count=None` takes the largest number of Trues of any row. The running count `cs` is
-    non-decreasing along a row, so the j-th True is the first position with `cs >= j`: a binary
-    search per slot instead of a scan or a sort.
+    Returns `idx (R, count)` int64 (`N` where a row has fewer) and the number of Trues per row
+    `(R,)`; `count=None` takes the largest number of Trues of any row. `nonzero` lists the Trues
+    row by row in increasing column order, so an entry's slot is its rank within its row.
     """
-    cs = torch.cumsum(mask, dim=-1, dtype=torch.int32)  # (R, N)
+    r, n = mask.shape
+    rows, cols = mask.nonzero(as_tuple=True)  # (T,), (T,): row-major order
+    per_row = torch.bincount(rows, minlength=r)  # (R,)
     if count is None:
-        count = int(cs[:, -1].max())
-    want = torch.arange(1, count + 1, dtype=torch.int32, device=mask.device)  # (count,)
-    idx = torch.searchsorted(cs, want.expand(mask.shape[0], count).contiguous())  # (R, count)
-    return idx, cs[:, -1]
+        count = int(per_row.max()) if r else 0
+    slot = torch.arange(rows.numel(), device=mask.device) - (torch.cumsum(per_row, 0) - per_row)[rows]  # (T,)
+    keep = slot < count
+    idx = torch.full((r, count), n, dtype=torch.int64, device=mask.device)  # (R, count)
+    idx[rows[keep], slot[keep]] = cols[keep]
+    return idx, per_row
+
+
+def _candidates(points: torch.Tensor, queries: torch.Tensor, mask: torch.Tensor, b: int, m: int):
+    """The True entries of `mask (B*m, N)` compacted per row, with their exact squared distances.
+
+    `queries (B, m, 3)`. Returns `idx (R, C)` (clamped into range), `d2 (R, C)` (inf past a
+    row's count) and the count per row `(R,)`.
+    """
+    n = points.shape[1]
+    ci, count = _first_true(mask)  # (R, C)
+    ci.clamp_(max=n - 1)
+    flat = ci + (torch.arange(b, device=ci.device) * n).repeat_interleave(m).unsqueeze(1)  # (R, C)
+    d2 = _sq_dist(queries.reshape(b * m, 1, 3), points.reshape(b * n, 3)[flat])  # (R, C)
+    d2.masked_fill_(torch.arange(ci.shape[1], device=ci.device) >= count.unsqueeze(1), float("inf"))
+    return ci, d2, count
 
 
 def _first_argmax(values: torch.Tensor, group: int) -> torch.Tensor:
@@ -147,22 +187,109 @@ def ball_query(points, centers, radius, nsample):
     centers = _like(centers, points)
     b, n, _ = points.shape
     m = centers.shape[1]
-    planes = _planes(points)  # (B, 3, N)
-    r2 = radius * radius
-    out = torch.empty(b, m, nsample, dtype=torch.int64, device=points.device)  # (B, M, S)
-    buf, tmp = _buffers(points, b, m, n)
-    slot = torch.arange(nsample, device=points.device)  # (S,)
+    r2 = torch.tensor(radius * radius, dtype=points.dtype, device=points.device)  # compared as the points' dtype
+    out = torch.empty(b, centers.shape[1], nsample, dtype=torch.int64, device=points.device)  # (B, M, S)
+    if points.device.type == "cpu":
+        _ball_query_slabs(points, centers, radius, r2, out)
+    else:
+        _ball_query_dense(points, centers, radius, r2, out)
+    return out[0] if unbatched and c_unbatched else out
+
+
+def _take_first(cand: torch.Tensor, inside: torch.Tensor, nsample: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ball-query slots from candidates `cand (R, C)` (original indices, increasing) and `inside (R, C)`.
+
+    The first `nsample` inside, padded with the first one found; returns `(R, nsample)` and the
+    count inside per row (rows with none are the caller's: the nearest point).
+    """
+    pos, count = _first_true(inside, nsample)  # (R, S)
+    if cand.shape[1] == 0:
+        return pos, count
+    idx = torch.gather(cand, 1, pos.clamp_(max=cand.shape[1] - 1))  # (R, S)
+    slot = torch.arange(nsample, device=cand.device)
+    return torch.where(slot < count.unsqueeze(1), idx, idx[:, :1]), count
+
+
+def _nearest(points: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
+    """Index of the nearest of `points (E, N, 3)` to each of `queries (E, 3)`: `(E, 1)`, exact, first minimum."""
+    return _sq_dist(queries.unsqueeze(1), points).argmin(dim=-1, keepdim=True)  # argmin returns the first
+
+
+def _morton_order(x: torch.Tensor) -> torch.Tensor:
+    """Permutation `(B, M)` putting `x (B, M, 3)` in Z-order (10 bits per axis over each cloud's box)."""
+    lo, hi = x.amin(dim=1, keepdim=True), x.amax(dim=1, keepdim=True)
+    v = ((x - lo) / (hi - lo).clamp_min(torch.finfo(x.dtype).tiny) * 1023).long().clamp_(0, 1023)  # (B, M, 3)
+    for shift, mask in ((16, 0x030000FF), (8, 0x0300F00F), (4, 0x030C30C3), (2, 0x09249249)):
+        v = (v | (v << shift)) & mask  # spread each coordinate's bits three apart
+    code = (v[..., 0] << 2) | (v[..., 1] << 1) | v[..., 2]  # (B, M)
+    return torch.sort(code, dim=1, stable=True).indices
+
+
+def _ball_query_slabs(points, centers, radius: float, r2: torch.Tensor, out: torch.Tensor) -> None:
+    """CPU ball query: centres in Z-order chunks of `q`, each against the points of its own box.
+
+    A chunk of Z-order-consecutive centres has a small bounding box; its balls lie inside that
+    box grown by the radius (and by the rounding bound, so no point the exact rule keeps is
+    outside it). The points sorted by x give the box's x-slab as a contiguous range, filtered by
+    y and z; the survivors, a small fraction of the cloud, are put back in index order and the
+    exact rule applied to them.
+    """
+    b, n, _ = points.shape
+    m = centers.shape[1]
+    nsample = out.shape[-1]
+    eps = torch.finfo(points.dtype).eps
+    xs, perm = torch.sort(points[..., 0], dim=1)  # (B, N) each
+    qperm = _morton_order(centers)  # (B, M)
+    q = max(1, min(32, _CHUNK_ELEMENTS // n))  # centres per chunk
+    n_chunks = -(-m // q)
+    pad = torch.cat([qperm, qperm[:, -1:].expand(b, n_chunks * q - m)], dim=1)  # (B, J*q)
+    boxes = torch.gather(centers, 1, pad.unsqueeze(-1).expand(b, n_chunks * q, 3)).view(b, n_chunks, q, 3)
+    lo, hi = boxes.amin(dim=2), boxes.amax(dim=2)  # (B, J, 3)
+    lo = lo - (radius * (1 + 8 * eps) + 8 * eps * lo.abs())  # grown by the radius and the rounding bound
+    hi = hi + (radius * (1 + 8 * eps) + 8 * eps * hi.abs())
+    start = torch.searchsorted(xs, lo[..., 0].contiguous(), side="left").tolist()  # (B, J): x-slab of each box
+    stop = torch.searchsorted(xs, hi[..., 0].contiguous(), side="right").tolist()  # (B, J)
+    for bi in range(b):
+        for j in range(n_chunks):
+            qi = qperm[bi, j * q:(j + 1) * q]  # (Q,): these centres
+            c = centers[bi, qi]  # (Q, 3)
+            slab = perm[bi, start[bi][j]:stop[bi][j]]  # (L,): the box's x-slab
+            sp = points[bi, slab]  # (L, 3)
+            keep = (sp[:, 1:] >= lo[bi, j, 1:]).all(dim=1) & (sp[:, 1:] <= hi[bi, j, 1:]).all(dim=1)
+            cand = torch.sort(slab[keep]).values  # (C,): in the box, in index order
+            cp = points[bi, cand].T  # (3, C)
+            d2 = (c[:, 0:1] - cp[0]).square_()  # (Q, C): exact, NumPy's order
+            d2.add_((c[:, 1:2] - cp[1]).square_()).add_((c[:, 2:3] - cp[2]).square_())
+            idx, count = _take_first(cand.expand(len(qi), -1), d2 < r2, nsample)  # (Q, S)
+            empty = count == 0
+            if bool(empty.any()):
+                rows = torch.nonzero(empty).squeeze(1)
+                idx[rows] = _nearest(points[bi].expand(len(rows), n, 3), c[rows])
+            out[bi, qi] = idx
+
+
+def _ball_query_dense(points, centers, radius: float, r2: torch.Tensor, out: torch.Tensor) -> None:
+    """Ball query for accelerators: every distance by one matrix product per chunk, then exact.
+
+    `_Prefilter`'s widened test keeps a superset of each ball (few points), whose exact
+    distances decide.
+    """
+    b, n, _ = points.shape
+    m = centers.shape[1]
+    nsample = out.shape[-1]
+    pre = _Prefilter(points, centers, extent=radius)
+    buf = _chunk_buffer(points, b, m, n)
     for s, e in _chunks(b, m, n):
-        d2 = _sq_dist(centers[:, s:e], planes, buf[:, :e - s], tmp[:, :e - s])  # (B, m, N)
-        flat = d2.reshape(-1, n)  # (R, N), R = B*m
-        idx, count = _first_true(flat < r2, nsample)  # (R, S), (R,)
-        first = idx[:, :1]  # (R, 1)
-        idx = torch.where(slot < count.unsqueeze(1), idx, first)  # pad with the first found
+        part = pre.partial(s, e, buf[:, :e - s])  # (B, m, N): d2 - |c|^2, approximately
+        thr = r2 - pre.query_norm2(s, e) + pre.err  # (B, m, 1): widened by the rounding bound
+        maybe = (part < thr).reshape(-1, n)  # (R, N), R = B*m: a superset of the ball
+        ci, d2, _ = _candidates(points, centers[:, s:e], maybe, b, e - s)  # (R, C), increasing index
+        idx, count = _take_first(ci, d2 < r2, nsample)  # (R, S): exact rule, first in index order
         empty = count == 0
         if bool(empty.any()):
-            idx[empty] = flat[empty].argmin(dim=-1, keepdim=True)  # first minimum: the nearest
+            rows = torch.nonzero(empty).squeeze(1)
+            idx[rows] = _nearest(points[rows // (e - s)], centers[:, s:e].reshape(-1, 3)[rows])
         out[:, s:e] = idx.view(b, e - s, nsample)
-    return out[0] if unbatched and c_unbatched else out
 
 
 def knn(points, queries, k):
@@ -171,11 +298,12 @@ def knn(points, queries, k):
     `dist` is Euclidean, ascending along the last axis; equal distances keep the lower index first.
     `1 <= k <= N`.
 
-    Selection without `topk`: per query, strided groups of `g` points give `G = N // g >= 4k` group
-    minima (one vectorised `amin`); the k-th smallest of those, `t`, bounds the k-th nearest
-    squared distance from above (k groups each hold a point within `t`). The candidates
-    `d2 <= t` (about `1.2 k` of them) are gathered in index order and sorted stably, which
-    ranks by distance with ties to the lower index, exactly.
+    Selection without `topk` over whole rows: per query, strided groups of `g` points give
+    `G = N // g >= 4k` group minima of the matrix-product distances (`_Prefilter`, one vectorised
+    `amin`); the k-th smallest of those, `t`, bounds the k-th nearest squared distance from above
+    (k groups each hold a point within `t`). The candidates within `t` plus twice the rounding
+    bound (about `1.2 k` of them) get exact distances, in index order, and a stable sort ranks
+    them by distance with ties to the lower index: the exact answer.
     """
     points, unbatched = as_batched(points, "points")
     queries, q_unbatched = as_batched(queries, "queries")
@@ -210,27 +338,23 @@ def _knn(points: torch.Tensor, queries: torch.Tensor, k: int) -> tuple[torch.Ten
 def _knn_select(points: torch.Tensor, queries: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     b, n, _ = points.shape
     m = queries.shape[1]
-    planes = _planes(points)  # (B, 3, N)
+    pre = _Prefilter(points, queries)
     g = max(1, n // (4 * k))  # group size; G = n // g >= 4k groups
     n_groups = n // g
     dist = torch.empty(b, m, k, dtype=points.dtype, device=points.device)  # (B, M, k)
     index = torch.empty(b, m, k, dtype=torch.int64, device=points.device)  # (B, M, k)
-    buf, tmp = _buffers(points, b, m, n)
+    buf = _chunk_buffer(points, b, m, n)
     for s, e in _chunks(b, m, n):
-        d2 = _sq_dist(queries[:, s:e], planes, buf[:, :e - s], tmp[:, :e - s]).reshape(-1, n)  # (R, N)
+        part = pre.partial(s, e, buf[:, :e - s])  # (B, m, N): d2 - |q|^2, approximately
         if g > 1:
-            gmin = d2[:, :g * n_groups].view(-1, g, n_groups).amin(dim=1)  # (R, G): strided groups
-            t = torch.kthvalue(gmin, k, dim=-1, keepdim=True).values  # (R, 1): >= k-th nearest
-            cand = d2 <= t  # (R, N): at least k per row, every tie of the k-th included
+            gmin = part[..., :g * n_groups].reshape(b, e - s, g, n_groups).amin(dim=2)  # (B, m, G): strided groups
+            t = torch.kthvalue(gmin, k, dim=-1, keepdim=True).values  # (B, m, 1)
+            cand = (part <= t + 2 * pre.err).reshape(-1, n)  # (R, N): every point the exact rule could rank <= k
         else:
-            cand = torch.ones_like(d2, dtype=torch.bool)
-        ci, count = _first_true(cand)  # (R, C): candidate indices, increasing
-        n_cand = ci.shape[1]
-        ci = ci.clamp_(max=n - 1)
-        cd = torch.gather(d2, 1, ci)  # (R, C)
-        cd.masked_fill_(torch.arange(n_cand, device=d2.device) >= count.unsqueeze(1), float("inf"))
-        cd, order = torch.sort(cd, dim=-1, stable=True)  # ascending; ties keep index order
-        dist[:, s:e] = cd[:, :k].sqrt().view(b, e - s, k)
+            cand = torch.ones(b * (e - s), n, dtype=torch.bool, device=points.device)
+        ci, d2, _ = _candidates(points, queries[:, s:e], cand, b, e - s)  # (R, C), increasing index
+        d2, order = torch.sort(d2, dim=-1, stable=True)  # ascending; ties keep index order
+        dist[:, s:e] = d2[:, :k].sqrt().view(b, e - s, k)
         index[:, s:e] = torch.gather(ci, 1, order[:, :k]).view(b, e - s, k)
     return dist, index
 

@@ -2,6 +2,8 @@
 
 - FPS's two-level argmax (clouds of >= 1024 points, padded to a multiple of the group size);
 - queries split over several chunks, the last one ragged (the chunk size is patched down);
+- both ball-query paths (CPU: Z-order boxes against x-slabs; accelerators: certified matrix-product
+  prefilter), which must agree exactly with each other and with the reference;
 - kNN candidate selection with heavy ties (an integer grid, `k` up to `N`);
 - kNN distances differentiable when a coordinate requires a gradient, 0 (not NaN) at distance 0;
 - the same results on CUDA, when there is one.
@@ -50,6 +52,24 @@ def test_chunked_ball_query_and_knn_match_reference(monkeypatch, dtype):
         rd, ri = reference.knn(pts[b], qs[b], 7)
         np.testing.assert_array_equal(idx[b].numpy(), ri)
         np.testing.assert_allclose(dist[b].numpy(), rd, rtol=1e-6 if dtype == torch.float32 else 1e-14)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_ball_query_paths_agree(dtype):
+    rng = np.random.default_rng(11)
+    pts = torch.from_numpy(np.stack([cloud(12, 2000), cloud(13, 2000)])).to(dtype)
+    centers = pts[:, rng.choice(2000, 300, replace=False)] + torch.from_numpy(rng.normal(0, 0.3, (2, 300, 3))).to(dtype)
+    radius = 1.0
+    r2 = torch.tensor(radius * radius, dtype=dtype)
+    slabs = torch.empty(2, 300, 16, dtype=torch.int64)
+    dense = torch.empty_like(slabs)
+    fn._ball_query_slabs(pts, centers, radius, r2, slabs)
+    fn._ball_query_dense(pts, centers, radius, r2, dense)
+    assert torch.equal(slabs, dense)
+    assert len(torch.unique(slabs[:, :, 1:] != slabs[:, :, :1])) == 2  # some balls full, some padded
+    if dtype == torch.float64:
+        for b in range(2):
+            np.testing.assert_array_equal(slabs[b].numpy(), reference.ball_query(pts[b].numpy(), centers[b].numpy(), radius, 16))
 
 
 @pytest.mark.parametrize("k", [1, 3, 10, 27, 64])
