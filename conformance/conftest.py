@@ -33,6 +33,7 @@ _SEEN: dict[str, str] = {}
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "port_function(name): the SPEC function a conformance test checks")
+    port.load()                                  # a port that does not import stops the run here, said once
 
 
 def pytest_report_header(config):
