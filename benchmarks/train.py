@@ -5,8 +5,9 @@ One run measures, with the same thread count:
 1. the machine's fp32 matmul rate (best of several 2048 x 2048 products), the ceiling a network made
    of 1x1 convolutions could reach;
 2. the model's FLOPs per training sample, counted by `torch.utils.flop_counter.FlopCounterMode` over a
-   real forward + backward (matrix products only: the 1x1 convolutions), beside the analytic
-   forward count from the layer table as a cross-check;
+   real forward + backward (matrix products only: the 1x1 convolutions), beside the nominal forward
+   count from the layer table (every neighbour multiplied; `fast.model` computes the first layer of
+   each grouped MLP per point before gathering, so it executes fewer);
 3. training throughput: samples/s of full optimiser steps (forward, FlowNet3D++ loss `l2+pp+cos`,
    backward, Adam) on a batch of built-in synthetic pairs held in memory, and separately the time
    `fast.data` takes to load such a batch;
@@ -213,6 +214,7 @@ def main(argv=None) -> int:
         cfg = FlowNet3DConfig(features=args.features, sa_npoints=QUICK["sa_npoints"], embedding_k=QUICK["embedding_k"])
         npoints = args.npoints or QUICK["npoints"]
 
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     rate = matmul_gflops(device=device)
     print(f"fp32 matmul 2048^3: {rate:.1f} GFLOP/s ({threads} threads)", flush=True)
     batch, load_s = load_batch(args.batch_size, npoints, device, args.features)
@@ -250,7 +252,8 @@ def main(argv=None) -> int:
         "# FlowNet3D training throughput",
         "",
         f"Command: `{cmd}`  ",
-        f"Machine: {machine()}; {threads} torch threads; device {device}.  ",
+        f"Machine: {machine()}; {threads} torch threads; device {device}; load average when started "
+        f"{load:.1f} (other jobs on the machine share its cores).  ",
         f"Configuration: {args.config} network ({'FlowNet3D, TF model_concat_upsa' if args.config == 'paper' else 'fast.train quick preset'}: "
         f"sa npoints {' '.join(map(str, cfg.sa_npoints))}, embedding k {cfg.embedding_k}), `{args.features}` input, "
         f"{npoints} points per frame, batch {args.batch_size}, loss l2+pp+cos, Adam.",
@@ -259,12 +262,14 @@ def main(argv=None) -> int:
         "| --- | --- |",
         f"| fp32 matmul rate (2048 x 2048, best of 10) | {rate:.1f} GFLOP/s |",
         f"| forward FLOPs per sample (FlopCounterMode) | {fwd_flops / args.batch_size / 1e9:.3f} G |",
-        f"| forward FLOPs per sample (analytic, 1x1 convs) | {analytic / 1e9:.3f} G |",
+        f"| forward FLOPs per sample, nominal (the layer table's 1x1 convs, every neighbour multiplied) | "
+        f"{analytic / 1e9:.3f} G |",
         f"| forward + backward FLOPs per sample (FlopCounterMode) | {per_sample / 1e9:.3f} G "
         f"({train_flops / fwd_flops:.2f} x forward) |",
         f"| training step (median of {args.steps}, after 1 warm-up) | {step_s:.3f} s |",
         f"| **training throughput** | **{sps:.2f} samples/s** |",
-        f"| **fraction of the matmul rate reached** | **{frac:.1%}** (target >= 40 %) |",
+        f"| **fraction of the matmul rate reached** (executed FLOPs) | **{frac:.1%}** (target >= 40 %) |",
+        f"| fraction with the nominal FLOPs (3 x nominal forward) | {3 * analytic * sps / (rate * 1e9):.1%} |",
         f"| loading one batch through fast.data (normals cached, 1 process) | {load_s:.3f} s "
         f"({load_s / step_s:.1%} of a step) |",
         "",

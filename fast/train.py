@@ -101,7 +101,8 @@ class TrainConfig:
     seed: int = _opt(0, "seed of the weights, the point sampling and the data order")
     val_samples: int = _opt(0, "held-out pairs evaluated each epoch (0 = all)")
     workers: int = _opt(2, "DataLoader worker processes per training process")
-    threads: int = _opt(0, "torch CPU threads per process (0 = the usable cores / local processes)")
+    threads: int = _opt(0, "torch CPU threads per process (0 = $OMP_NUM_THREADS if set, else the usable cores "
+                           "/ local processes)")
     device: str = _opt("auto", "torch device (auto = the local GPU if there is one, else cpu)")
     deterministic: bool = _opt(False, "torch.use_deterministic_algorithms (bit-exact reruns on GPU, slower)")
     runs_dir: str = _opt("runs", "parent folder of the run folders")
@@ -191,10 +192,10 @@ class TrainConfig:
 #: The built-in quick run (`python -m fast.train` with neither --data nor --preset): FlowNet3D's
 #: recipe on smaller problems so that it finishes in minutes on 2 CPU cores: 160 + 32 generated pairs
 #: of 1024 points a frame, 256 drawn per frame, the point hierarchy of `FlowNet3DConfig.small()`
-#: (npoint 128 64 16 8, flow-embedding k 16; the layer widths unchanged), 8 epochs with the
-#: learning-rate and BatchNorm steps every 4 epochs.
+#: (npoint 128 64 16 8, flow-embedding k 16; the layer widths unchanged), batch 8 (twice the steps
+#: of batch 16 for the same work), 24 epochs with the learning-rate and BatchNorm steps every 8.
 QUICK = dict(synthetic_train=160, synthetic_test=32, synthetic_points=1024, npoints=256, sa_npoints=(128, 64, 16, 8),
-             embedding_k=16, epochs=8, batch_size=16, lr_decay_epochs=4, workers=0)
+             embedding_k=16, epochs=24, batch_size=8, lr_decay_epochs=8, workers=0)
 PRESETS = {"flownet3d": {}, "quick": QUICK}
 
 
@@ -261,10 +262,12 @@ def init_distributed(cfg: TrainConfig) -> Dist:
 
 
 def set_threads(cfg: TrainConfig, ctx: Dist) -> int:
-    """CPU threads: --threads, else the cores this process may use, shared by the local processes."""
-    if cfg.threads:
-        n = cfg.threads
-    else:
+    """CPU threads per process: --threads; else $OMP_NUM_THREADS when set (torchrun sets it to 1 for
+    several local processes); else the cores this process may use, shared by the local processes."""
+    n = cfg.threads
+    if not n and os.environ.get("OMP_NUM_THREADS", "").isdigit():
+        n = int(os.environ["OMP_NUM_THREADS"])
+    if not n:
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         n = max(1, cores // ctx.local_world)
     torch.set_num_threads(n)
