@@ -94,13 +94,12 @@ def integrate_tsdf(tsdf, weight, depth, K, cam_to_world, origin, voxel_size, tru
     for i0 in range(0, X, slab):
         i1 = min(X, i0 + slab)
         px, py, pz = (ij[c][i0:i1, :, None] + kz[c] for c in range(3))        # (S, Y, Z) each
-        u = (K[0, 0] * px + K[0, 1] * py) / pz + K[0, 2]
-        v = K[1, 1] * py / pz + K[1, 2]
-        col = torch.floor(u + 0.5)
-        row = torch.floor(v + 0.5)
+        inv_z = torch.reciprocal(pz)
+        col = torch.floor((K[0, 0] * px + K[0, 1] * py) * inv_z + (K[0, 2] + 0.5))   # nearest pixel column
+        row = torch.floor(K[1, 1] * py * inv_z + (K[1, 2] + 0.5))
         on_image = (pz > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
-        pixel = torch.where(on_image, row * width + col, torch.zeros_like(row)).long()
-        measured = torch.where(on_image, depth_flat[pixel], torch.zeros_like(pz))
+        pixel = (row.clamp_(0, height - 1) * width + col.clamp_(0, width - 1)).long()
+        measured = depth_flat[pixel]                                          # meaningful where on_image
         eta = measured - pz
         update = on_image & (measured > 0) & (eta >= -mu)
         d = torch.clamp(eta / mu, max=1.0)

@@ -76,8 +76,10 @@ def refine_energy_grad(phi_live, phi_global, v, mask=None) -> np.ndarray:
     return _refine_grad(phi_live, phi_global, sdf_gradient(phi_live), v, mask)
 
 
-def _refine_grad(phi_live, phi_global, grad_live, v, mask) -> np.ndarray:
-    x = voxel_grid(phi_live.shape)[mask] + v[mask]
+def _refine_grad(phi_live, phi_global, grad_live, v, mask, band=None) -> np.ndarray:
+    """Eq. 8 on the voxels of `mask` (their integer coordinates `band`, computed here if not given)."""
+    band = np.argwhere(mask).astype(np.float64) if band is None else band
+    x = band + v[mask]
     residual = trilinear_sample(phi_live, x) - phi_global[mask]       # phi_n(x + v) - phi_global(x)
     out = np.zeros_like(v)
     out[mask] = residual[:, None] * trilinear_sample(grad_live, x)    # times grad phi_n(x + v)
@@ -96,8 +98,9 @@ def refine_field(phi_live, phi_global, v0, iterations=30, step=0.1, weight_live=
     step = as_positive(step, "step")
     mask = band_mask(phi_live, phi_global, weight_live, weight_global)
     grad_live = sdf_gradient(phi_live)  # the live volume is fixed; only where it is sampled moves
+    band = np.argwhere(mask).astype(np.float64)
     for _ in range(iterations):
-        v = v - step * _refine_grad(phi_live, phi_global, grad_live, v, mask)
+        v = v - step * _refine_grad(phi_live, phi_global, grad_live, v, mask, band)
     return v
 
 
