@@ -98,7 +98,7 @@ def integrate_tsdf(tsdf, weight, depth, K, cam_to_world, origin, voxel_size, tru
         col = torch.floor((K[0, 0] * px + K[0, 1] * py) * inv_z + (K[0, 2] + 0.5))   # nearest pixel column
         row = torch.floor(K[1, 1] * py * inv_z + (K[1, 2] + 0.5))
         on_image = (pz > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
-        pixel = (row.clamp_(0, height - 1) * width + col.clamp_(0, width - 1)).long()
+        pixel = torch.where(on_image, row * width + col, 0.0).long()          # (z <= 0 gives inf / NaN: masked)
         measured = depth_flat[pixel]                                          # meaningful where on_image
         eta = measured - pz
         update = on_image & (measured > 0) & (eta >= -mu)
