@@ -9,10 +9,12 @@ from __future__ import annotations
 import math
 import re
 import runpy
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 TUTORIALS = Path(__file__).resolve().parents[1] / "tutorials"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -23,9 +25,12 @@ def run_tutorial(name: str, tmp_path: Path, monkeypatch) -> dict:
     monkeypatch.setenv("TUTORIAL_SMALL", "1")
     monkeypatch.setenv("TUTORIAL_FIGURES", str(tmp_path))
     monkeypatch.syspath_prepend(str(TUTORIALS))
-    monkeypatch.delitem(__import__("sys").modules, "_tutorial", raising=False)   # re-read SMALL
-    ns = runpy.run_path(str(TUTORIALS / name), run_name="__main__")
-    return ns
+    monkeypatch.delitem(sys.modules, "_tutorial", raising=False)   # re-read TUTORIAL_SMALL
+    threads = torch.get_num_threads()             # fast.train sets its own; keep the suite's
+    try:
+        return runpy.run_path(str(TUTORIALS / name), run_name="__main__")
+    finally:
+        torch.set_num_threads(threads)
 
 
 def figures(tmp_path: Path) -> dict[str, bytes]:
@@ -190,6 +195,8 @@ def test_08_flow_integrator_refinement(tmp_path, monkeypatch):
         assert curve[-1] < 0.8 * curve[0], name               # Eq. 7 lowers Eq. 6
     assert e["exact flow"][0] < e["flow with error"][0] < e["no flow"][0]     # the flow does most of the work
     assert e["exact flow"][-1] < e["flow with error"][-1] < e["no flow"][-1]
+    assert e["no flow"][-1] > 3 * e["flow with error"][-1]    # 30 local steps cannot replace the flow
+    assert np.abs(ns["fields"]["no flow"]).max() < 1.0        # the refined field stays under a voxel
     assert r["chain_gap"] == 0.0
     assert r["slope_fd"] < 0 and r["slope_eq8"] < 0           # -E' is a descent direction
     assert 0.5 < r["slope_fd"] / r["slope_eq8"] < 2.0

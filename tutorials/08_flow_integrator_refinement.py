@@ -153,10 +153,15 @@ print(f"dE along -E': finite difference {slope_fd:.4f}, Eq. 8 {slope_eq8:.4f}")
 # The live volume brought into the canonical frame, $\phi_n(\mathbf x + \mathbf v(\mathbf x))$
 # (`warp_volume`), should be the canonical surface. We measure its mesh against the ground-truth
 # surface (`mesh_error`: distances from the reconstructed vertices to the true surface), with and
-# without refinement. Without flow the bent arm stays bent, and a small refinement cannot undo a
-# deformation of centimetres (a local minimum: the reason the paper starts from a deep scene flow
-# instead of KillingFusion's zero field); with the flow the live surface lands on the canonical one,
-# and refinement removes part of the error the flow left.
+# without refinement.
+#
+# Reading the numbers (8 mm voxels under `TUTORIAL_SMALL`, 4 mm at full size): the flow does most of
+# the work. It starts refinement from an energy an order of magnitude lower, and after the same 30
+# iterations the energy is still about ten times lower than from no flow: Eq. 7 is a local descent,
+# its field stays under a voxel, and it cannot find a deformation of several voxels by itself (the
+# local minima the paper points at when it starts from a deep scene flow instead of KillingFusion's
+# zero field). Refinement lowers the surface error in every case; with an imperfect flow it removes
+# part of what the flow left.
 
 # %%
 errors = {}
