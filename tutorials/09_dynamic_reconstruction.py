@@ -119,7 +119,7 @@ energy = {name: [(r["energy_before"], r["energy_after"]) for r in log] for name,
 
 # %%
 fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), sharex=True, sharey=True)
-vmax = 10.0                                                             # mm
+vmax = 5.0                                                              # mm
 for ax, (name, (verts, faces)) in zip(axes, meshes.items()):
     _, dist, _ = trimesh.proximity.closest_point(gt_mesh, verts)        # per-vertex error (what mesh_error averages)
     uvw = verts @ K.T
