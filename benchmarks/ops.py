@@ -114,6 +114,9 @@ def peer_fps(clouds32: np.ndarray, npoint: int, workers: int):
     return lambda: list(pool.map(one, clouds32))
 
 
+WORKERS = -1  # cKDTree workers, set from --peer-workers
+
+
 def peer_ball_query(points: np.ndarray, centers: np.ndarray, radius: float, nsample: int):
     from scipy.spatial import cKDTree
 
@@ -122,7 +125,7 @@ def peer_ball_query(points: np.ndarray, centers: np.ndarray, radius: float, nsam
         slot = np.arange(nsample)
         for b, (p, c) in enumerate(zip(points, centers)):
             tree = cKDTree(p)
-            found = tree.query_ball_point(c, radius, workers=-1, return_sorted=True)  # |d| <= r
+            found = tree.query_ball_point(c, radius, workers=WORKERS, return_sorted=True)  # |d| <= r
             lens = np.fromiter(map(len, found), dtype=np.int64, count=len(found))
             flat = np.concatenate([np.asarray(f, dtype=np.int64) for f in found])
             starts = np.cumsum(lens) - lens
@@ -137,7 +140,7 @@ def peer_ball_query(points: np.ndarray, centers: np.ndarray, radius: float, nsam
 
 def peer_knn(points: np.ndarray, queries: np.ndarray, k: int):
     from scipy.spatial import cKDTree
-    return lambda: [cKDTree(p).query(q, k=k, workers=-1) for p, q in zip(points, queries)]
+    return lambda: [cKDTree(p).query(q, k=k, workers=WORKERS) for p, q in zip(points, queries)]
 
 
 def peer_three_nn(known: np.ndarray, feats: np.ndarray, unknown: np.ndarray):
@@ -146,7 +149,7 @@ def peer_three_nn(known: np.ndarray, feats: np.ndarray, unknown: np.ndarray):
     def run():
         out = []
         for x, f, u in zip(known, feats, unknown):
-            d, i = cKDTree(x).query(u, k=3, workers=-1)
+            d, i = cKDTree(x).query(u, k=3, workers=WORKERS)
             w = 1.0 / np.maximum(d, 1e-10) ** 2
             w /= w.sum(axis=1, keepdims=True)
             out.append(np.einsum("mk,mkc->mc", w, f[i]))
@@ -178,10 +181,15 @@ def main(argv=None) -> None:
     ap.add_argument("--repeats", type=int, default=5, help="timed runs per op; the median is reported")
     ap.add_argument("--ref-clouds", type=int, default=1, help="clouds the reference is timed on (scaled to 16)")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    ap.add_argument("--peer-workers", type=int, default=-1,
+                    help="threads of the peers (cKDTree workers, fpsample pool); -1: all cores")
     ap.add_argument("--device", default="cpu", help="device of the fast path (peers and reference: CPU)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "ops.md")
     args = ap.parse_args(argv)
+    global WORKERS
+    WORKERS = args.peer_workers
+    pool_size = os.cpu_count() if args.peer_workers == -1 else args.peer_workers
     if args.threads:
         torch.set_num_threads(args.threads)
     dev = torch.device(args.device)
@@ -214,9 +222,9 @@ def main(argv=None) -> None:
     import fpsample
     p32 = np.ascontiguousarray(pc1_8k, dtype=np.float32)
     fps_peer = [fpsample.fps_sampling(p, 1024, start_idx=0) for p in p32]
-    peers = {f"fpsample.fps_sampling (1 thread)": peer_fps(p32, 1024, 1)}
-    if (os.cpu_count() or 1) > 1:
-        peers[f"fpsample.fps_sampling ({os.cpu_count()} threads)"] = peer_fps(p32, 1024, os.cpu_count())
+    peers = {"fpsample.fps_sampling (1 thread)": peer_fps(p32, 1024, 1)}
+    if (pool_size or 1) > 1:
+        peers[f"fpsample.fps_sampling ({pool_size} threads, one cloud each)"] = peer_fps(p32, 1024, pool_size)
     peer_times = {name: median_time(fn, args.repeats) for name, fn in peers.items()}
     best = min(peer_times, key=peer_times.get)
     check = (agree_idx(fps_fast[:rc], fps_ref) + f"; fpsample = ref "
@@ -333,7 +341,7 @@ def write(args, rows, rc, load_before, load_after, dev) -> None:
         f"Command: `{' '.join(['python', 'benchmarks/' + Path(__file__).name] + sys.argv[1:])}`",
         "",
         f"- Machine: {cpu_model()}, {os.cpu_count()} logical CPUs; torch threads {torch.get_num_threads()}; "
-        f"fast on `{dev}` in float32",
+        f"peer threads {os.cpu_count() if args.peer_workers == -1 else args.peer_workers}; fast on `{dev}` in float32",
         f"- Versions: {', '.join(versions)}; Python {platform.python_version()}",
         f"- Load average (1, 5, 15 min) before: {', '.join(f'{v:.2f}' for v in load_before)}; "
         f"after: {', '.join(f'{v:.2f}' for v in load_after)} (the machine is shared)",

@@ -328,14 +328,14 @@ def _knn(points: torch.Tensor, queries: torch.Tensor, k: int) -> tuple[torch.Ten
     if torch.is_grad_enabled() and (points.requires_grad or queries.requires_grad):
         b, m, _ = idx.shape
         nb = torch.gather(points, 1, idx.reshape(b, m * k, 1).expand(b, m * k, 3)).view(b, m, k, 3)  # (B, M, k, 3)
-        diff = queries.unsqueeze(2) - nb  # (B, M, k, 3)
-        sq = (diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]) + diff[..., 2] * diff[..., 2]  # (B, M, k)
+        sq = _sq_dist(queries.unsqueeze(2), nb)  # (B, M, k)
         pos = sq > 0
         dist = torch.where(pos, torch.where(pos, sq, torch.ones_like(sq)).sqrt(), torch.zeros_like(sq))
     return dist, idx
 
 
 def _knn_select(points: torch.Tensor, queries: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The selection of `knn` (see there), chunk by chunk of queries."""
     b, n, _ = points.shape
     m = queries.shape[1]
     pre = _Prefilter(points, queries)
@@ -382,7 +382,8 @@ def interpolate_three_nn(known, known_feats, unknown, power=2.0):
     w = d.clamp_min(1e-10).pow(-power)  # (B, M, 3)
     w = w / w.sum(dim=-1, keepdim=True)
     b, m, _ = idx.shape
-    c = feats.shape[-1]
-    nb = torch.gather(feats, 1, idx.reshape(b, m * 3, 1).expand(b, m * 3, c)).view(b, m, 3, c)  # (B, M, 3, C)
-    out = (w.to(feats.dtype).unsqueeze(-1) * nb).sum(dim=2)  # (B, M, C)
+    n, c = feats.shape[1], feats.shape[2]
+    flat = (idx + (torch.arange(b, device=idx.device) * n).view(b, 1, 1)).reshape(-1)  # (B*M*3,)
+    nb = feats.reshape(b * n, c).index_select(0, flat).view(b * m, 3, c)  # (B*M, 3, C): whole rows
+    out = torch.bmm(w.to(feats.dtype).view(b * m, 1, 3), nb).view(b, m, c)  # (B, M, C): sum_j w_j f_j
     return out[0] if unbatched and u_unbatched else out
