@@ -247,6 +247,7 @@ def main(argv=None) -> int:
           f"-> {frac:.1%} of the matmul rate", flush=True)
 
     cmd = "python benchmarks/train.py" + (" " + " ".join(argv if argv is not None else sys.argv[1:])).rstrip()
+    network = "FlowNet3D, TF model_concat_upsa" if args.config == "paper" else "fast.train quick preset"
     pct = lambda x: f"{100 * x / prof['total']:.1f} %"  # noqa: E731
     lines = [
         "# FlowNet3D training throughput",
@@ -254,7 +255,7 @@ def main(argv=None) -> int:
         f"Command: `{cmd}`  ",
         f"Machine: {machine()}; {threads} torch threads; device {device}; load average when started "
         f"{load:.1f} (other jobs on the machine share its cores).  ",
-        f"Configuration: {args.config} network ({'FlowNet3D, TF model_concat_upsa' if args.config == 'paper' else 'fast.train quick preset'}: "
+        f"Configuration: {args.config} network ({network}: "
         f"sa npoints {' '.join(map(str, cfg.sa_npoints))}, embedding k {cfg.embedding_k}), `{args.features}` input, "
         f"{npoints} points per frame, batch {args.batch_size}, loss l2+pp+cos, Adam.",
         "",
@@ -279,7 +280,8 @@ def main(argv=None) -> int:
         "| --- | --- | --- |",
         f"| matrix products ({', '.join(MATMUL_OPS[:3])}) | {prof['matmul']:.3f} s | {pct(prof['matmul'])} |",
         f"| BatchNorm forward + backward | {prof['batch_norm']:.3f} s | {pct(prof['batch_norm'])} |",
-        *(f"| neighbours: {name} (forward, whole call) | {t:.3f} s | {pct(t)} |" for name, t in prof["neighbours"].items()),
+        *(f"| neighbours: {name} (forward, whole call) | {t:.3f} s | {pct(t)} |"
+          for name, t in prof["neighbours"].items()),
         "",
         "Largest other operators (self time; gathers, concatenations, max-pools, element-wise work, "
         "including what the neighbour searches run inside):",

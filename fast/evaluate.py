@@ -112,7 +112,7 @@ def _features(batch: dict, model: torch.nn.Module, device) -> tuple[torch.Tensor
 @torch.no_grad()
 def evaluate_model(model: torch.nn.Module, loader: Iterable[dict], device=None,
                    protocols: Iterable[str] = PROTOCOLS, reorderings: int = 1, scale=None, seed: int = 0,
-                   max_batches: int | None = None, progress: bool = False) -> dict[str, dict[str, dict[str, np.ndarray]]]:
+                   max_batches: int | None = None, progress: bool = False) -> dict[str, dict[str, dict]]:
     """Per-sample metrics of `model` and of the zero-flow baseline over the batches of `loader`.
 
     Returns `{"model": {protocol: {metric: (S,) array}}, "zero": {...}}` for the S samples seen, the
@@ -312,7 +312,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="seed of the point sampling and the re-orderings")
     parser.add_argument("--device", default="auto", help="torch device; auto = cuda if available, else cpu")
     parser.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
-    parser.add_argument("--csv", type=Path, default=None, help="also write the table (one row per model/protocol) as CSV")
+    parser.add_argument("--csv", type=Path, default=None,
+                        help="also write the table (one row per model/protocol) as CSV")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures and the options as JSON")
     return parser
 

@@ -390,7 +390,8 @@ def build_datasets(cfg: TrainConfig, ctx: Dist):
 # --------------------------------------------------------------------------------------------------
 def loss_terms(cfg: TrainConfig, batch: dict, pred: torch.Tensor) -> dict[str, torch.Tensor]:
     r"""The loss and its terms: `{"loss": total, "l2" | "sql2": ..., "pp": ..., "cos": ...}`,
-    $\mathcal{L} = \mathcal{L}_2 + \lambda_{pp} \mathcal{L}_{pp} + \lambda_{\cos} \mathcal{L}_{\cos}$ (the paper's Eq. 4)."""
+    $\mathcal{L} = \mathcal{L}_2 + \lambda_{pp} \mathcal{L}_{pp} + \lambda_{\cos} \mathcal{L}_{\cos}$
+    (the paper's Eq. 3, its cosine term as the distance `1 - cos`, SPEC.md)."""
     gt, mask = batch["flow"], batch["mask"]  # (B, N, 3), (B, N)
     base, *extra = cfg.loss.split("+")
     terms = {base: (l2_loss if base == "l2" else squared_l2_loss)(pred, gt, mask)}
@@ -482,7 +483,10 @@ def train(cfg: TrainConfig, resume: str | os.PathLike | None = None, dry_run: bo
         torch.backends.cudnn.benchmark = False
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     progress = sys.stderr.isatty() if progress is None else progress
-    run_dir = Path(resume) if resume is not None else Path(cfg.runs_dir) / (cfg.run_name() + ("-dry-run" if dry_run else ""))
+    if resume is not None:
+        run_dir = Path(resume)
+    else:
+        run_dir = Path(cfg.runs_dir) / (cfg.run_name() + ("-dry-run" if dry_run else ""))
     if resume is None and not dry_run and (run_dir / "last.pt").exists():
         raise ValueError(f"run folder {run_dir} already holds a checkpoint: continue it with --resume {run_dir}, "
                          f"or pick another --name")
@@ -496,7 +500,7 @@ def train(cfg: TrainConfig, resume: str | os.PathLike | None = None, dry_run: bo
     if resume is not None:
         from .evaluate import load_checkpoint, load_state_strict
 
-        ckpt = load_checkpoint(run_dir / "last.pt", map_location=ctx.device)
+        ckpt = load_checkpoint(run_dir / "last.pt", map_location="cpu")  # RNG states must stay on the CPU
         load_state_strict(model, ckpt["model"], f"checkpoint {run_dir / 'last.pt'}")
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
