@@ -289,7 +289,7 @@ def extract_mesh(tsdf, weight, origin, voxel_size) -> tuple[torch.Tensor, torch.
     try:
         verts, faces, _, _ = skimage.measure.marching_cubes(tsdf.detach().cpu().numpy(), level=0.0,
                                                             mask=cube.cpu().numpy(), method="lewiner",
-                                                            gradient_direction="ascent")
+                                                            gradient_direction="descent")  # outward normals (positive volume)
     except RuntimeError:  # no crossing inside the observed cubes
         return empty
     verts = torch.from_numpy(verts.astype(np.float64)).to(tsdf.device, tsdf.dtype)

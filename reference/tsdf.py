@@ -302,7 +302,7 @@ def extract_mesh(tsdf, weight, origin, voxel_size) -> tuple[np.ndarray, np.ndarr
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
     try:
         verts, faces, _, _ = skimage.measure.marching_cubes(tsdf, level=0.0, mask=cube, method="lewiner",
-                                                            gradient_direction="ascent")
+                                                            gradient_direction="descent")  # outward normals (positive volume)
     except RuntimeError:  # "No surface found": the crossings lie outside the observed cubes
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
     return origin + verts.astype(np.float64) * voxel_size, faces.astype(np.int64)

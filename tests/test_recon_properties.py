@@ -107,6 +107,10 @@ def test_sphere_tsdf_zero_level_lies_on_the_sphere(impl):
     err = np.abs(np.linalg.norm(verts - centre, axis=1) - radius)
     facing = (verts - centre)[:, 2] < -0.5 * radius               # the part the camera sees head-on
     assert np.median(err) < 0.1 * vs and err[facing].max() < 0.25 * vs
+    # faces wound so that their normals point outwards (towards positive TSDF)
+    tri = verts[faces]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    assert np.mean(np.einsum("ij,ij->i", normal, tri.mean(axis=1) - centre) > 0) > 0.95
 
 
 @path
