@@ -258,6 +258,9 @@ def main(argv=None) -> int:
         f"Configuration: {args.config} network ({network}: "
         f"sa npoints {' '.join(map(str, cfg.sa_npoints))}, embedding k {cfg.embedding_k}), `{args.features}` input, "
         f"{npoints} points per frame, batch {args.batch_size}, loss l2+pp+cos, Adam.",
+        *([f"**The machine was busy** (load average {load:.1f} on {os.cpu_count()} cores): rates are measured under "
+           f"contention and the fraction is only indicative; rerun on an idle machine.", ""]
+          if load > 0.5 * (os.cpu_count() or 1) else []),
         "",
         "| quantity | value |",
         "| --- | --- |",

@@ -78,6 +78,8 @@ class TrainConfig:
     # --- model (the layer widths are always the paper's; these scale the point counts down)
     sa_npoints: tuple = _opt((1024, 256, 64, 16), "points kept by farthest point sampling at sa1..sa4 "
                                                    "(FlowNet3D: 1024 256 64 16 for 2048 input points)", nargs=4)
+    sa_radii: tuple = _opt((0.5, 1.0, 2.0, 4.0), "ball-query radii of sa1..sa4 in metres (FlowNet3D: 0.5 1 2 4 for "
+                                                  "2048 points; sparser clouds want larger ones)", nargs=4)
     embedding_k: int = _opt(64, "frame-2 neighbours per frame-1 point in the flow embedding (FlowNet3D: 64)")
     # --- loss
     loss: str = _opt("l2+pp+cos", "training loss: l2 (mean error norm, the paper's), sql2 (FlowNet3D's "
@@ -135,6 +137,9 @@ class TrainConfig:
             self.sa_npoints = tuple(as_int(v, "--sa-npoints", low=1) for v in self.sa_npoints)
         except TypeError:
             raise ValueError(f"--sa-npoints must be 4 integers, got {self.sa_npoints!r}") from None
+        if not isinstance(self.sa_radii, (tuple, list)) or len(self.sa_radii) != 4:
+            raise ValueError(f"--sa-radii must be 4 numbers (sa1..sa4), got {self.sa_radii!r}")
+        self.sa_radii = tuple(as_positive(v, "--sa-radii") for v in self.sa_radii)
         if len(self.sa_npoints) != 4:
             raise ValueError(f"--sa-npoints must be 4 integers (sa1..sa4), got {self.sa_npoints!r}")
         if self.data is None and self.npoints > self.synthetic_points:
@@ -159,10 +164,10 @@ class TrainConfig:
         from .model import FlowNet3DConfig
 
         try:
-            return FlowNet3DConfig(features=self.input, sa_npoints=self.sa_npoints, embedding_k=self.embedding_k,
-                                   bn_momentum=self.bn_momentum)
+            return FlowNet3DConfig(features=self.input, sa_npoints=self.sa_npoints, sa_radii=self.sa_radii,
+                                   embedding_k=self.embedding_k, bn_momentum=self.bn_momentum)
         except ValueError as e:
-            raise ValueError(f"--sa-npoints / --embedding-k: {e}") from None
+            raise ValueError(f"--sa-npoints / --sa-radii / --embedding-k: {e}") from None
 
     def to_dict(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -177,8 +182,9 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown training config keys {unknown}; known keys: {sorted(known)}")
         d = dict(d)
-        if "sa_npoints" in d and isinstance(d["sa_npoints"], list):
-            d["sa_npoints"] = tuple(d["sa_npoints"])
+        for key in ("sa_npoints", "sa_radii"):
+            if isinstance(d.get(key), list):
+                d[key] = tuple(d[key])
         return cls(**d)
 
     def run_name(self) -> str:
@@ -192,10 +198,11 @@ class TrainConfig:
 #: The built-in quick run (`python -m fast.train` with neither --data nor --preset): FlowNet3D's
 #: recipe on smaller problems so that it finishes in minutes on 2 CPU cores: 160 + 32 generated pairs
 #: of 1024 points a frame, 256 drawn per frame, the point hierarchy of `FlowNet3DConfig.small()`
-#: (npoint 128 64 16 8, flow-embedding k 16; the layer widths unchanged), batch 8 (twice the steps
-#: of batch 16 for the same work), 24 epochs with the learning-rate and BatchNorm steps every 8.
+#: (npoint 128 64 16 8, flow-embedding k 16; the layer widths unchanged) with the ball radii doubled
+#: for clouds 8 times sparser, batch 8 (twice the steps of batch 16 for the same work), 24 epochs
+#: with the learning-rate and BatchNorm steps every 8.
 QUICK = dict(synthetic_train=160, synthetic_test=32, synthetic_points=1024, npoints=256, sa_npoints=(128, 64, 16, 8),
-             embedding_k=16, epochs=24, batch_size=8, lr_decay_epochs=8, workers=0)
+             sa_radii=(1.0, 2.0, 4.0, 8.0), embedding_k=16, epochs=24, batch_size=8, lr_decay_epochs=8, workers=0)
 PRESETS = {"flownet3d": {}, "quick": QUICK}
 
 
@@ -405,7 +412,8 @@ def loss_terms(cfg: TrainConfig, batch: dict, pred: torch.Tensor) -> dict[str, t
 
 def describe(cfg: TrainConfig) -> str:
     """One line with the sizes and the recipe of a run."""
-    return (f"{cfg.input} FlowNet3D (sa npoints {' '.join(map(str, cfg.sa_npoints))}, embedding k {cfg.embedding_k}), "
+    return (f"{cfg.input} FlowNet3D (sa npoints {' '.join(map(str, cfg.sa_npoints))}, radii "
+            f"{' '.join(f'{r:g}' for r in cfg.sa_radii)}, embedding k {cfg.embedding_k}), "
             f"{cfg.npoints} points a frame, loss {cfg.loss}, {cfg.epochs} epochs of batch {cfg.batch_size}, "
             f"Adam lr {cfg.lr:g} x{cfg.lr_decay:g} every {cfg.lr_decay_epochs} epochs")
 
@@ -649,8 +657,8 @@ def build_parser() -> argparse.ArgumentParser:
         if "choices" in f.metadata:
             kw["choices"] = f.metadata["choices"]
         if "nargs" in f.metadata:
-            kw["nargs"], kw["metavar"] = f.metadata["nargs"], "N"
-            kw["type"] = int
+            kw["type"] = type(default[0])
+            kw["nargs"], kw["metavar"] = f.metadata["nargs"], "N" if kw["type"] is int else "X"
         elif isinstance(default, (int, float)):
             kw["type"], kw["metavar"] = type(default), "N" if isinstance(default, int) else "X"
         else:
@@ -672,8 +680,9 @@ def _show(v) -> str:
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """The TrainConfig of parsed arguments: preset values, then the options given."""
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if hasattr(args, f.name)}
-    if "sa_npoints" in given:
-        given["sa_npoints"] = tuple(given["sa_npoints"])
+    for key in ("sa_npoints", "sa_radii"):
+        if key in given:
+            given[key] = tuple(given[key])
     if args.resume is not None:
         cfg_path = Path(args.resume) / "config.json"
         if not cfg_path.is_file():

@@ -136,6 +136,7 @@ def test_resume_refuses_to_change_the_recipe(ft3d, tmp_path, capsys):
     (["--npoints", "32"], "--sa-npoints"),
     (["--sa-npoints", "64", "128", "16", "8"], "--sa-npoints"),
     (["--epochs", "1.5"], "--epochs"),
+    (["--sa-radii", "0.5", "-1", "2", "4"], "--sa-radii"),
     (["--no-such-option", "3"], "--no-such-option"),
 ])
 def test_bad_options_are_errors_naming_the_option(args, option, tmp_path, capsys):
@@ -155,6 +156,7 @@ def test_config_validation_and_round_trip():
     assert cfg.run_name() == (f"synthetic{QUICK['synthetic_train']}-xyz-sql2+cos-n{QUICK['npoints']}"
                               f"-b{QUICK['batch_size']}-e{QUICK['epochs']}-s0")
     assert cfg.model_config().sa_npoints == QUICK["sa_npoints"] and cfg.model_config().in_channels == 0
+    assert cfg.model_config().sa_radii == QUICK["sa_radii"]
 
 
 def test_schedules_follow_flownet3d():
