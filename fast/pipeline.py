@@ -32,7 +32,7 @@ from .tsdf import empty_volume, integrate_tsdf, raycast
 
 __all__ = ["PipelineConfig", "Reconstruction", "volume_origin", "downsample", "rigid_alignment", "oracle_flow",
            "flyingthings_scale", "sample_indices", "flownet_flow", "warp_points", "synthetic_depth", "live_volume",
-           "refine", "fuse_live", "STEPS"]
+           "refine", "observed_only", "fuse_live", "STEPS"]
 
 STEPS = ("raycast", "icp", "flow", "live_volume", "refine", "fuse")   # the timed steps, in order
 _FLIP_Y = (1.0, -1.0, 1.0)                                            # OpenCV y down -> FlyingThings3D y up
@@ -98,6 +98,8 @@ def sample_indices(n: int, npoints: int, rng: np.random.Generator) -> torch.Tens
 def flownet_flow(model: torch.nn.Module, config: PipelineConfig, frame: int = 0):
     r"""A flow source running a trained FlowNet3D in the FlyingThings3D frame (see reference.flownet_flow):
     :math:`\mathbf q = S F (R^\top(\mathbf x - \mathbf t) - \mathbf c)`, :math:`\mathbf v = R F S^{-1} \mathbf v_{net}`."""
+    if getattr(getattr(model, "config", None), "in_channels", 0) != 0:
+        raise ValueError(f"model: the pipeline is depth-only and needs the 'xyz' variant, got '{model.config.features}'")
     model.eval()
 
     def flow_fn(live_world, canonical_world, cam_to_world):
@@ -150,11 +152,20 @@ def refine(phi_n, w_n, phi_g, w_g, config: PipelineConfig, baseline: str | None 
         iterations = config.refine_iterations
     else:
         solver = {"killing": killing_fusion, "sobolev": sobolev_fusion}[baseline]
-        v, out = solver(phi_n, phi_g, iterations=config.baseline_iterations, trunc_voxels=config.trunc_voxels,
+        live, canonical = observed_only(phi_n, w_n, phi_g, w_g)
+        v, out = solver(live, canonical, iterations=config.baseline_iterations, step=config.baseline_step,
+                        trunc_voxels=config.trunc_voxels,
                         return_info=True)
         iterations = out["iterations"]
     return v, {"energy_before": before, "energy_after": float(refine_energy(phi_n, phi_g, v, band)),
                "refine_iterations": iterations, "band_voxels": int(band.sum())}
+
+
+def observed_only(phi_n, w_n, phi_g, w_g) -> tuple[torch.Tensor, torch.Tensor]:
+    """The volumes as the baselines see them: where only one is observed, the other takes its value
+    (see reference.observed_only: the observation edge is otherwise a TSDF jump of 2)."""
+    live = torch.where(w_n > 0, phi_n, phi_g)                                       # (X, Y, Z)
+    return live, torch.where(w_g > 0, phi_g, live)
 
 
 def fuse_live(phi_g, w_g, phi_n, w_n, v, max_weight=float("inf")) -> tuple[torch.Tensor, torch.Tensor]:

@@ -80,6 +80,7 @@ class PipelineConfig:
     scale: tuple | None = None          # (sx, sy, sz) into the FlyingThings3D range; None = automatic
     baseline: str = "killing"           # flow source "none": "killing" or "sobolev"
     baseline_iterations: int = 100      # cap of the baseline's iterations (it stops at max update < 0.1 voxel)
+    baseline_step: float = 0.1          # the baseline's gradient step (NOTES.md: 0.1, on voxel-unit distances)
     seed: int = 0                       # the point sampling for the network
 
     def __post_init__(self):
@@ -101,6 +102,7 @@ class PipelineConfig:
         if self.baseline not in BASELINES:
             raise ValueError(f"baseline must be one of {BASELINES}, got {self.baseline!r}")
         as_int(self.baseline_iterations, "baseline_iterations", low=1)
+        as_positive(self.baseline_step, "baseline_step")
         as_int(self.seed, "seed", low=0)
 
     @property
@@ -173,7 +175,7 @@ def sample_indices(n: int, npoints: int, rng: np.random.Generator) -> np.ndarray
     return rng.choice(n, npoints, replace=n < npoints)
 
 
-def flownet_flow(params, config: PipelineConfig, frame: int = 0):
+def flownet_flow(params, config: PipelineConfig, frame: int = 0, model_config=None):
     r"""A flow source running FlowNet3D (`flownet3d_forward`, eval mode) in the FlyingThings3D frame.
 
     With :math:`R, \mathbf t` the compensated pose, :math:`F` = diag(1, -1, 1), :math:`S` = diag(scale) and
@@ -183,8 +185,12 @@ def flownet_flow(params, config: PipelineConfig, frame: int = 0):
               \mathbf v_{world} = R\, F S^{-1} \mathbf v_{net}(\mathbf q_{live}, \mathbf q_{canonical})
 
     on `npoints` sampled points of each cloud; the flow of every live point is the three-NN
-    interpolation of the sampled ones. `frame` seeds the sampling (with `config.seed`).
+    interpolation of the sampled ones. `frame` seeds the sampling (with `config.seed`). `params` and
+    `model_config` as `reference.flownet3d.load_npz` returns them; the model must be the `xyz` variant
+    (the input is depth only).
     """
+    if model_config is not None and model_config.in_channels != 0:
+        raise ValueError(f"model_config: the pipeline is depth-only and needs the 'xyz' variant, got '{model_config.features}'")
     def flow_fn(live_world, canonical_world, cam_to_world):
         rng = np.random.default_rng([config.seed, frame])
         R, t = cam_to_world[:3, :3], cam_to_world[:3, 3]
@@ -195,7 +201,8 @@ def flownet_flow(params, config: PipelineConfig, frame: int = 0):
         s = flyingthings_scale(live_cam) if config.scale is None else np.asarray(config.scale, dtype=np.float64)
         c = live_cam[i1].mean(axis=0)
         to_net = OPENCV_TO_FLYINGTHINGS * s                          # S F (diagonal)
-        v_net = flownet3d_forward(params, (live_cam[i1] - c) @ to_net, (can_cam[i2] - c) @ to_net)
+        v_net = flownet3d_forward(params, (live_cam[i1] - c) @ to_net, (can_cam[i2] - c) @ to_net,
+                                  config=model_config)
         v_world = (v_net / np.diag(to_net)) @ R.T                    # R F S^{-1} v
         return interpolate_three_nn(live_world[i1], v_world, live_world)
     return flow_fn
@@ -236,11 +243,30 @@ def refine(phi_n, w_n, phi_g, w_g, config: PipelineConfig, baseline: str | None 
         iterations = config.refine_iterations
     else:
         solver = {"killing": killing_fusion, "sobolev": sobolev_fusion}[baseline]
-        v, out = solver(phi_n, phi_g, iterations=config.baseline_iterations, trunc_voxels=config.trunc_voxels,
+        live, canonical = observed_only(phi_n, w_n, phi_g, w_g)
+        v, out = solver(live, canonical, iterations=config.baseline_iterations, step=config.baseline_step,
+                        trunc_voxels=config.trunc_voxels,
                         return_info=True)
         iterations = out["iterations"]
     return v, {"energy_before": before, "energy_after": refine_energy(phi_n, phi_g, v, band),
                "refine_iterations": iterations, "band_voxels": int(band.sum())}
+
+
+def observed_only(phi_n, w_n, phi_g, w_g) -> tuple[np.ndarray, np.ndarray]:
+    r"""The two volumes as the variational baselines see them: where only one is observed, the other
+    takes its value.
+
+    .. math:: \phi_n' = \begin{cases}\phi_n & W_n > 0 \\ \phi_g & \text{else}\end{cases}, \qquad
+              \phi_g' = \begin{cases}\phi_g & W_g > 0 \\ \phi_n' & \text{else}\end{cases}
+
+    KillingFusion and SobolevFusion sum their energies over every voxel; an unobserved voxel holds
+    TSDF 1, so the edge of an observation (e.g. just behind the truncation band) is a jump of 2 whose
+    gradient drives the data and level-set terms to updates of several voxels per step. Filled this
+    way, a voxel observed in one volume only has no residual and the jump appears only where neither
+    volume saw anything.
+    """
+    live = np.where(w_n > 0, phi_n, phi_g)
+    return live, np.where(w_g > 0, phi_g, live)
 
 
 def fuse_live(phi_g, w_g, phi_n, w_n, v, max_weight=np.inf) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,251 @@
+"""`python -m fast.reconstruct DATA --flow {none,model,oracle} --out DIR`: dynamic reconstruction of a depth sequence.
+
+Runs the scene-flow integrator (`fast.pipeline`, paper Sec. 3.2) over a depth-frame folder
+(`fast.frames`: ``depth/NNNNNN.png`` + intrinsics, or KillingFusion's Snoopy layout) and writes to DIR:
+
+* ``canonical.ply``  the canonical (first-frame) surface, marching cubes of the fused volume, metres;
+* ``frames.csv``     one row per live frame: ICP residual (point-to-plane RMSE, m) and inlier fraction,
+  refinement energy (Eq. 6) before and after, iterations, and the seconds of each step;
+* ``render.png``     the fused model ray-cast and shaded from the first camera;
+* ``summary.json``   the command, configuration, mean frame rate and, where ``DATA/gt_mesh.ply``
+  exists, the mesh error (mean, median, RMSE in mm; also printed as ``mean error X mm``) with
+  ``error.png``, the model coloured by its distance to the ground truth (as the paper's Fig. 4: blue
+  low, red >= 1 cm) beside the ground truth.
+
+Flow sources: ``none`` (``--baseline killing`` or ``sobolev`` alone, run to its stopping rule),
+``model`` (``--checkpoint`` written by `python -m fast.train`: FlowNet3D or FlowNet3D++; clouds
+rescaled into the FlyingThings3D range by ``--scale`` or the automatic factor, see
+`reference.pipeline`), ``oracle`` (the folder's ground-truth ``flow/``, the upper bound).
+
+Example (the paper's set-up on Snoopy; ``--downsample 2`` halves the image for a quick look)::
+
+    python -m fast.reconstruct ../shared/data/snoopy --flow none --out runs/snoopy-kf --frames 50:51
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+from tqdm import tqdm
+
+from .camera import depth_to_points
+from .frames import DepthFrames, open_frames
+from .pipeline import STEPS, PipelineConfig, Reconstruction, downsample, flownet_flow, oracle_flow
+from .tsdf import extract_mesh, mesh_error, raycast
+
+ERROR_RANGE_MM = 10.0          # the colour scale's top (Fig. 4: red = 1 cm or more)
+CSV_FIELDS = ("frame", "icp_rmse", "icp_fitness", "icp_iterations", "energy_before", "energy_after",
+              "refine_iterations", "band_voxels", "live_points", "flow_mean") + tuple(f"time_{s}" for s in STEPS)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m fast.reconstruct", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+    d = PipelineConfig()
+    p.add_argument("data", type=Path, help="depth-frame folder")
+    p.add_argument("--flow", choices=("none", "model", "oracle"), required=True, help="scene-flow source")
+    p.add_argument("--checkpoint", type=Path, help="FlowNet3D checkpoint (best.pt / last.pt) for --flow model")
+    p.add_argument("--baseline", choices=("killing", "sobolev"), default=d.baseline,
+                   help="variational solver for --flow none (default %(default)s)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--frames", default=None, help="frame ids a:b[:step], both inclusive (default: all)")
+    p.add_argument("--volume", type=int, default=d.volume, help="voxels per side (default %(default)s)")
+    p.add_argument("--voxel", type=float, default=d.voxel_size, help="voxel size in metres (default %(default)s)")
+    p.add_argument("--trunc", type=float, default=d.trunc_voxels, help="truncation in voxels (default %(default)s)")
+    p.add_argument("--refine-iterations", type=int, default=d.refine_iterations,
+                   help="Eq. 7 steps per frame (default %(default)s, the paper's benchmark setting)")
+    p.add_argument("--baseline-iterations", type=int, default=d.baseline_iterations,
+                   help="iteration cap of the baseline solver (default %(default)s)")
+    p.add_argument("--icp-max-distance", type=float, default=d.icp_max_distance,
+                   help="ICP match rejection distance in metres (default %(default)s)")
+    p.add_argument("--scale", type=float, nargs=3, metavar=("SX", "SY", "SZ"), default=None,
+                   help="per-axis factors into the FlyingThings3D range (default: automatic, 8 m / object extent)")
+    p.add_argument("--npoints", type=int, default=d.npoints, help="points per cloud for the network (default %(default)s)")
+    p.add_argument("--downsample", type=int, default=1, help="use every n-th pixel (default 1)")
+    p.add_argument("--max-depth", type=float, default=None, help="ignore depth beyond this many metres")
+    p.add_argument("--device", default="auto", help="cpu, cuda or auto (default)")
+    p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of the network's point sampling")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _oracle(frames: DepthFrames, i: int, depth: torch.Tensor, K: torch.Tensor, step: int):
+    """Ground-truth canonical targets of the live points: back-projection (camera = world in the data) + flow."""
+    flow = frames.flow(i)
+    if flow is None:
+        raise ValueError(f"--flow oracle needs ground-truth flow, but {frames.root} has no flow/ folder")
+    flow = torch.from_numpy(flow[::step, ::step]).to(depth)
+    rows, cols = torch.nonzero(depth > 0, as_tuple=True)
+    eye = torch.eye(4, dtype=depth.dtype, device=depth.device)
+    return oracle_flow(depth_to_points(depth, K, eye) + flow[rows, cols])
+
+
+def load_model(path: Path, device, dtype):
+    from .evaluate import load_checkpoint, model_from_checkpoint
+
+    model = model_from_checkpoint(load_checkpoint(path), source=str(path), device=device)
+    return model.to(dtype).eval()
+
+
+def shade(normals: np.ndarray, light=(0.3, -0.5, -1.0)) -> np.ndarray:
+    """Lambertian grey level of `(H, W, 3)` world normals (NaN = background -> 1, white)."""
+    light = np.asarray(light) / np.linalg.norm(light)
+    g = 0.25 + 0.75 * np.abs(np.nan_to_num(normals) @ light)
+    return np.where(np.isfinite(normals[..., 0]), g, 1.0)
+
+
+def render_png(path: Path, rec: Reconstruction, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    _, normals = raycast(rec.tsdf, rec.weight, rec.K, torch.eye(4, dtype=rec.dtype, device=rec.device),
+                         rec.height, rec.width, rec.origin, rec.config.voxel_size)
+    fig, ax = plt.subplots(figsize=(6.4, 4.8 * 1.05), dpi=100)
+    ax.imshow(shade(normals.cpu().double().numpy()), cmap="gray", vmin=0, vmax=1)
+    ax.set_title(title, fontsize=9)
+    ax.axis("off")
+    fig.savefig(path, bbox_inches="tight")
+    plt.close(fig)
+
+
+def error_png(path: Path, rec: Reconstruction, verts: np.ndarray, errors_mm: np.ndarray, gt, title: str) -> None:
+    """Ground truth (shaded, left) and the reconstruction coloured by error (right), from the first camera."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from scipy.spatial import cKDTree
+
+    from .sequences import cast_mesh
+
+    points, normals = raycast(rec.tsdf, rec.weight, rec.K, torch.eye(4, dtype=rec.dtype, device=rec.device),
+                              rec.height, rec.width, rec.origin, rec.config.voxel_size)
+    points, normals = points.cpu().double().numpy(), normals.cpu().double().numpy()
+    hit = np.isfinite(points[..., 0])
+    err = np.full(hit.shape, np.nan)
+    err[hit] = errors_mm[cKDTree(verts).query(points[hit])[1]]         # each pixel: its nearest vertex's error
+    cmap = plt.get_cmap("jet")
+    colour = cmap(np.clip(np.nan_to_num(err) / ERROR_RANGE_MM, 0, 1))[..., :3] * shade(normals)[..., None]
+    colour[~hit] = 1.0
+    gt_mesh = trimesh.Trimesh(*gt, process=False)
+    K = rec.K.cpu().double().numpy()
+    cast = cast_mesh(gt_mesh.vertices, gt_mesh.faces, K, rec.height, rec.width)
+    gt_normals = np.full(hit.shape + (3,), np.nan)
+    seen = cast["face"] >= 0
+    gt_normals[seen] = gt_mesh.face_normals[cast["face"][seen]]
+    fig, axes = plt.subplots(1, 2, figsize=(12.8, 5.2), dpi=100)
+    axes[0].imshow(shade(gt_normals), cmap="gray", vmin=0, vmax=1)
+    axes[0].set_title("ground truth (canonical frame)", fontsize=9)
+    im = axes[1].imshow(colour)
+    axes[1].set_title(title, fontsize=9)
+    for ax in axes:
+        ax.axis("off")
+    sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, ERROR_RANGE_MM))
+    fig.colorbar(sm, ax=axes[1], fraction=0.04, label="distance to ground truth (mm)")
+    del im
+    fig.savefig(path, bbox_inches="tight")
+    plt.close(fig)
+
+
+def run(args) -> dict:
+    """Reconstruct `args.data` into `args.out`; returns the summary (also written as summary.json)."""
+    if args.flow == "model" and args.checkpoint is None:
+        raise ValueError("--flow model needs --checkpoint (a best.pt / last.pt written by python -m fast.train)")
+    if args.flow != "model" and args.checkpoint is not None:
+        raise ValueError(f"--checkpoint is only used with --flow model, not --flow {args.flow}")
+    if args.downsample < 1:
+        raise ValueError(f"--downsample must be >= 1, got {args.downsample}")
+    frames = open_frames(args.data, args.frames)
+    if len(frames) < 2:
+        raise ValueError(f"{args.data}: need at least two frames (a canonical and a live one), got ids {frames.ids}")
+    if args.flow == "oracle" and not frames.has_flow:
+        raise ValueError(f"--flow oracle needs ground-truth flow, but {frames.root} has no flow/ folder")
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          "cpu" if args.device == "auto" else args.device)
+    dtype = getattr(torch, args.dtype)
+    cfg = PipelineConfig(volume=args.volume, voxel_size=args.voxel, trunc_voxels=args.trunc,
+                         refine_iterations=args.refine_iterations, baseline=args.baseline,
+                         baseline_iterations=args.baseline_iterations, icp_max_distance=args.icp_max_distance,
+                         scale=tuple(args.scale) if args.scale else None, npoints=args.npoints, seed=args.seed)
+    model = load_model(args.checkpoint, device, dtype) if args.flow == "model" else None
+    K_full = torch.from_numpy(frames.K)
+
+    def depth_of(i):
+        d = frames.masked_depth(i)
+        if args.max_depth is not None:
+            d = np.where(d <= args.max_depth, d, 0.0)
+        return downsample(torch.from_numpy(d), K_full, args.downsample)
+
+    d0, K = depth_of(frames.ids[0])
+    rec = Reconstruction(K.numpy(), d0.shape[0], d0.shape[1], cfg, dtype=dtype, device=device)
+    rec.first_frame(d0)
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    start = time.perf_counter()
+    bar = tqdm(frames.ids[1:], desc=f"{args.flow} {frames.root.name}", unit="frame", disable=args.no_progress)
+    for n, i in enumerate(bar, start=1):
+        depth, _ = depth_of(i)
+        depth = depth.to(device, dtype)
+        flow_fn = (None if args.flow == "none" else
+                   flownet_flow(model, cfg, frame=n) if args.flow == "model" else
+                   _oracle(frames, i, depth, rec.K, args.downsample))
+        info = rec.process_frame(depth, flow_fn)
+        rows.append({"frame": i, **{k: info[k] for k in CSV_FIELDS if k != "frame"}})
+        bar.set_postfix(icp=f"{info['icp_rmse'] * 1000:.2f}mm", E=f"{info['energy_before']:.3g}->{info['energy_after']:.3g}")
+    elapsed = time.perf_counter() - start
+    with open(args.out / "frames.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    verts, faces = extract_mesh(rec.tsdf, rec.weight, rec.origin, cfg.voxel_size)
+    verts, faces = verts.cpu().double().numpy(), faces.cpu().numpy()
+    if len(faces) == 0:
+        raise ValueError("the fused volume has no surface (is the object inside the volume? try --volume / --voxel)")
+    trimesh.Trimesh(verts, faces, process=False).export(args.out / "canonical.ply")
+    label = {"none": {"killing": "KillingFusion", "sobolev": "SobolevFusion"}[args.baseline],
+             "model": f"KF + {args.checkpoint.parent.name}", "oracle": "ground-truth flow"}[args.flow]
+    render_png(args.out / "render.png", rec, f"{frames.root.name} {frames.ids[0]}-{frames.ids[-1]}: {label}")
+    step_total = {s: float(sum(r[f"time_{s}"] for r in rows)) for s in STEPS}
+    summary = {"command": getattr(args, "command", None), "data": str(args.data), "flow": args.flow, "label": label,
+               "checkpoint": str(args.checkpoint) if args.checkpoint else None, "frames": frames.ids,
+               "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__}, "device": str(device),
+               "dtype": args.dtype, "downsample": args.downsample, "seconds": elapsed,
+               "fps": len(rows) / elapsed, "step_seconds": step_total,
+               "icp_rmse_mm": [r["icp_rmse"] * 1000 for r in rows],
+               "energy_before": [r["energy_before"] for r in rows], "energy_after": [r["energy_after"] for r in rows]}
+    gt = frames.gt_mesh()
+    if gt is not None:
+        err = mesh_error(verts, faces, *gt)
+        per_vertex = trimesh.proximity.closest_point(trimesh.Trimesh(*gt, process=False), verts)[1] * 1000
+        summary["mesh_error_mm"] = {k: v * 1000 for k, v in err.items()}
+        error_png(args.out / "error.png", rec, verts, per_vertex, gt,
+                  f"{label}: mean {err['mean'] * 1000:.3f} mm, median {err['median'] * 1000:.3f} mm")
+        print(f"mean error {err['mean'] * 1000:.3f} mm (median {err['median'] * 1000:.3f} mm, "
+              f"RMSE {err['rmse'] * 1000:.3f} mm) over {len(verts)} vertices")
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"{len(rows)} live frames in {elapsed:.1f} s ({summary['fps']:.3f} frames/s); wrote {args.out}")
+    return summary
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(argv)
+    args.command = "python -m fast.reconstruct " + " ".join(str(a) for a in argv)
+    try:
+        run(args)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
