@@ -225,47 +225,63 @@ def _morton_order(x: torch.Tensor) -> torch.Tensor:
     return torch.sort(code, dim=1, stable=True).indices
 
 
-def _ball_query_slabs(points, centers, radius: float, r2: torch.Tensor, out: torch.Tensor) -> None:
-    """CPU ball query: centres in Z-order chunks of `q`, each against the points of its own box.
+def _box_chunks(points: torch.Tensor, queries: torch.Tensor, grow: torch.Tensor):
+    """CPU spatial chunks: yields `(bi, qi (Q,), q (Q, 3), cand (C,))` covering every query once.
 
-    A chunk of Z-order-consecutive centres has a small bounding box; its balls lie inside that
-    box grown by the radius (and by the rounding bound, so no point the exact rule keeps is
-    outside it). The points sorted by x give the box's x-slab as a contiguous range, filtered by
-    y and z; the survivors, a small fraction of the cloud, are put back in index order and the
-    exact rule applied to them.
+    Queries in Z-order chunks of `Q` have small bounding boxes; `cand` holds, in increasing index
+    order, every point of cloud `bi` inside the chunk's box grown by `grow[bi]` (and by a rounding
+    bound: a point left out has, in floating point, some `|p_a - q_a|` above `grow` and so a
+    squared distance above `grow^2`). The points sorted by x give the box's x-slab as a
+    contiguous range, filtered by y and z.
     """
     b, n, _ = points.shape
-    m = centers.shape[1]
-    nsample = out.shape[-1]
+    m = queries.shape[1]
     eps = torch.finfo(points.dtype).eps
     xs, perm = torch.sort(points[..., 0], dim=1)  # (B, N) each
-    qperm = _morton_order(centers)  # (B, M)
-    q = max(1, min(32, _CHUNK_ELEMENTS // n))  # centres per chunk
+    qperm = _morton_order(queries)  # (B, M)
+    q = max(1, min(32, _CHUNK_ELEMENTS // n))  # queries per chunk
     n_chunks = -(-m // q)
     pad = torch.cat([qperm, qperm[:, -1:].expand(b, n_chunks * q - m)], dim=1)  # (B, J*q)
-    boxes = torch.gather(centers, 1, pad.unsqueeze(-1).expand(b, n_chunks * q, 3)).view(b, n_chunks, q, 3)
+    boxes = torch.gather(queries, 1, pad.unsqueeze(-1).expand(b, n_chunks * q, 3)).view(b, n_chunks, q, 3)
     lo, hi = boxes.amin(dim=2), boxes.amax(dim=2)  # (B, J, 3)
-    lo = lo - (radius * (1 + 8 * eps) + 8 * eps * lo.abs())  # grown by the radius and the rounding bound
-    hi = hi + (radius * (1 + 8 * eps) + 8 * eps * hi.abs())
+    g = grow.view(b, 1, 1) * (1 + 8 * eps)
+    lo = lo - (g + 8 * eps * lo.abs())  # grown, and by the rounding bound
+    hi = hi + (g + 8 * eps * hi.abs())
     start = torch.searchsorted(xs, lo[..., 0].contiguous(), side="left").tolist()  # (B, J): x-slab of each box
     stop = torch.searchsorted(xs, hi[..., 0].contiguous(), side="right").tolist()  # (B, J)
     for bi in range(b):
         for j in range(n_chunks):
-            qi = qperm[bi, j * q:(j + 1) * q]  # (Q,): these centres
-            c = centers[bi, qi]  # (Q, 3)
+            qi = qperm[bi, j * q:(j + 1) * q]  # (Q,): these queries
             slab = perm[bi, start[bi][j]:stop[bi][j]]  # (L,): the box's x-slab
             sp = points[bi, slab]  # (L, 3)
             keep = (sp[:, 1:] >= lo[bi, j, 1:]).all(dim=1) & (sp[:, 1:] <= hi[bi, j, 1:]).all(dim=1)
-            cand = torch.sort(slab[keep]).values  # (C,): in the box, in index order
-            cp = points[bi, cand].T  # (3, C)
-            d2 = (c[:, 0:1] - cp[0]).square_()  # (Q, C): exact, NumPy's order
-            d2.add_((c[:, 1:2] - cp[1]).square_()).add_((c[:, 2:3] - cp[2]).square_())
-            idx, count = _take_first(cand.expand(len(qi), -1), d2 < r2, nsample)  # (Q, S)
-            empty = count == 0
-            if bool(empty.any()):
-                rows = torch.nonzero(empty).squeeze(1)
-                idx[rows] = _nearest(points[bi].expand(len(rows), n, 3), c[rows])
-            out[bi, qi] = idx
+            yield bi, qi, queries[bi, qi], torch.sort(slab[keep]).values
+
+
+def _box_sq_dist(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """Exact squared distances `(Q, C)` of `q (Q, 3)` to `p (C, 3)`, on coordinate planes, NumPy's order."""
+    pt = p.T  # (3, C)
+    d2 = (q[:, 0:1] - pt[0]).square_()  # (Q, C)
+    return d2.add_((q[:, 1:2] - pt[1]).square_()).add_((q[:, 2:3] - pt[2]).square_())
+
+
+def _ball_query_slabs(points, centers, radius: float, r2: torch.Tensor, out: torch.Tensor) -> None:
+    """CPU ball query: each Z-order chunk of centres against the points of its box grown by the radius.
+
+    Every ball lies inside its chunk's grown box (`_box_chunks`); the exact rule is applied to
+    the box's points, which are in index order.
+    """
+    b, n, _ = points.shape
+    nsample = out.shape[-1]
+    grow = torch.full((b,), radius, dtype=points.dtype, device=points.device)
+    for bi, qi, c, cand in _box_chunks(points, centers, grow):
+        d2 = _box_sq_dist(c, points[bi, cand])  # (Q, C)
+        idx, count = _take_first(cand.expand(len(qi), -1), d2 < r2, nsample)  # (Q, S)
+        empty = count == 0
+        if bool(empty.any()):
+            rows = torch.nonzero(empty).squeeze(1)
+            idx[rows] = _nearest(points[bi].expand(len(rows), n, 3), c[rows])
+        out[bi, qi] = idx
 
 
 def _ball_query_dense(points, centers, radius: float, r2: torch.Tensor, out: torch.Tensor) -> None:
