@@ -63,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Eq. 7 steps per frame (default %(default)s, the paper's benchmark setting)")
     p.add_argument("--baseline-iterations", type=int, default=d.baseline_iterations,
                    help="iteration cap of the baseline solver (default %(default)s)")
+    p.add_argument("--baseline-step", type=float, default=d.baseline_step,
+                   help="gradient step of the baseline solver (default %(default)s)")
     p.add_argument("--icp-max-distance", type=float, default=d.icp_max_distance,
                    help="ICP match rejection distance in metres (default %(default)s)")
     p.add_argument("--scale", type=float, nargs=3, metavar=("SX", "SY", "SZ"), default=None,
@@ -173,7 +175,8 @@ def run(args) -> dict:
     dtype = getattr(torch, args.dtype)
     cfg = PipelineConfig(volume=args.volume, voxel_size=args.voxel, trunc_voxels=args.trunc,
                          refine_iterations=args.refine_iterations, baseline=args.baseline,
-                         baseline_iterations=args.baseline_iterations, icp_max_distance=args.icp_max_distance,
+                         baseline_iterations=args.baseline_iterations, baseline_step=args.baseline_step,
+                         icp_max_distance=args.icp_max_distance,
                          scale=tuple(args.scale) if args.scale else None, npoints=args.npoints, seed=args.seed)
     model = load_model(args.checkpoint, device, dtype) if args.flow == "model" else None
     K_full = torch.from_numpy(frames.K)
@@ -210,8 +213,8 @@ def run(args) -> dict:
     if len(faces) == 0:
         raise ValueError("the fused volume has no surface (is the object inside the volume? try --volume / --voxel)")
     trimesh.Trimesh(verts, faces, process=False).export(args.out / "canonical.ply")
-    label = {"none": {"killing": "KillingFusion", "sobolev": "SobolevFusion"}[args.baseline],
-             "model": f"KF + {args.checkpoint.parent.name}", "oracle": "ground-truth flow"}[args.flow]
+    label = ({"killing": "KillingFusion", "sobolev": "SobolevFusion"}[args.baseline] if args.flow == "none" else
+             f"KF + {args.checkpoint.parent.name}" if args.flow == "model" else "ground-truth flow")
     render_png(args.out / "render.png", rec, f"{frames.root.name} {frames.ids[0]}-{frames.ids[-1]}: {label}")
     step_total = {s: float(sum(r[f"time_{s}"] for r in rows)) for s in STEPS}
     summary = {"command": getattr(args, "command", None), "data": str(args.data), "flow": args.flow, "label": label,

@@ -1,0 +1,122 @@
+"""The shape of the paper's Table 3 on generated deforming sequences, and the pipeline's frame rate.
+
+    python benchmarks/reconstruction.py --f3d runs/.../xyz-l2-s0/best.pt --f3dpp runs/.../xyz-l2+pp+cos-s0/best.pt
+
+For each sequence of `fast.sequences` (arm bending, bar twisting, sheet waving) it runs
+`python -m fast.reconstruct` with every flow source and reports the mean distance of the canonical
+mesh to the ground truth (mm): KillingFusion alone, SobolevFusion alone, KF + FlowNet3D,
+KF + FlowNet3D++ (the checkpoints given; a row without one is marked "no checkpoint") and the
+ground-truth flow (the upper bound). Then one timing run of the fast pipeline at `--timing-volume`
+(256^3, the paper's size) gives frames per second and the share of each step. Writes a Markdown
+report (`--out`, default benchmarks/results/reconstruction.md) with the command and the machine,
+and each run's folder (meshes, CSVs, Fig. 4-style error pictures) under `--work`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from fast import reconstruct  # noqa: E402
+from fast.pipeline import STEPS  # noqa: E402
+from fast.sequences import generate_sequence  # noqa: E402
+
+SEQUENCES = (("arm", "bend"), ("bar", "twist"), ("sheet", "wave"))
+
+
+def methods(args) -> list[tuple[str, list[str] | None]]:
+    """(row label, reconstruct arguments or None when its checkpoint is missing)."""
+    model = lambda c: ["--flow", "model", "--checkpoint", str(c)] if c else None  # noqa: E731
+    return [("KillingFusion", ["--flow", "none", "--baseline", "killing"]),
+            ("SobolevFusion", ["--flow", "none", "--baseline", "sobolev"]),
+            ("KF + FlowNet3D", model(args.f3d)), ("KF + FlowNet3D++", model(args.f3dpp)),
+            ("ground-truth flow", ["--flow", "oracle"])]
+
+
+def run_one(data: Path, out: Path, extra: list[str], common: list[str]) -> dict:
+    argv = [str(data), "--out", str(out), "--no-progress", *common, *extra]
+    args = reconstruct.build_parser().parse_args(argv)
+    args.command = "python -m fast.reconstruct " + " ".join(argv)
+    return reconstruct.run(args)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--f3d", type=Path, help="FlowNet3D checkpoint (trained with --loss l2)")
+    p.add_argument("--f3dpp", type=Path, help="FlowNet3D++ checkpoint (trained with --loss l2+pp+cos)")
+    p.add_argument("--frames", type=int, default=6, help="frames per sequence (default 6)")
+    p.add_argument("--sequences", type=int, default=len(SEQUENCES), help="how many of the three sequences")
+    p.add_argument("--volume", type=int, default=128, help="voxels per side for the table (default 128)")
+    p.add_argument("--voxel", type=float, default=0.004, help="voxel size in metres (default 0.004)")
+    p.add_argument("--downsample", type=int, default=2, help="pixel step for the table (default 2)")
+    p.add_argument("--baseline-step", type=float, default=None, help="override the baselines' step")
+    p.add_argument("--timing-volume", type=int, default=256, help="volume of the timing run (0: skip)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--work", type=Path, default=ROOT / "runs" / "reconstruction-benchmark")
+    p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "reconstruction.md")
+    a = p.parse_args(argv)
+    common = ["--volume", str(a.volume), "--voxel", str(a.voxel), "--downsample", str(a.downsample)]
+    if a.baseline_step is not None:
+        common += ["--baseline-step", str(a.baseline_step)]
+    table, started = {}, time.time()
+    for shape, motion in SEQUENCES[:a.sequences]:
+        name = f"{shape}-{motion}"
+        data = a.work / "data" / f"{name}-s{a.seed}-f{a.frames}"
+        if not (data / "sequence.json").is_file():
+            generate_sequence(data, shape, motion, frames=a.frames, seed=a.seed)
+        for label, extra in methods(a):
+            if extra is None:
+                table[(name, label)] = None
+                continue
+            out = a.work / name / label.replace(" ", "").replace("+", "_")
+            summary = run_one(data, out, extra, common)
+            table[(name, label)] = summary
+            print(f"{name:12s} {label:20s} mean {summary['mesh_error_mm']['mean']:.3f} mm", flush=True)
+    timing = None
+    if a.timing_volume:
+        data = a.work / "data" / f"arm-bend-s{a.seed}-f{a.frames}"
+        timing = run_one(data, a.work / f"timing-{a.timing_volume}", ["--flow", "oracle", "--frames", "0:2"],
+                         ["--volume", str(a.timing_volume), "--voxel", "0.003"])
+    write_report(a, table, timing, time.time() - started, argv if argv is not None else sys.argv[1:])
+    return 0
+
+
+def write_report(a, table, timing, seconds, argv) -> None:
+    names = sorted({n for n, _ in table}, key=[f"{s}-{m}" for s, m in SEQUENCES].index)
+    labels = [label for label, _ in methods(a)]
+    lines = ["# Dynamic reconstruction: the shape of the paper's Table 3", "",
+             f"Command: `python benchmarks/reconstruction.py {' '.join(map(str, argv))}` "
+             f"({seconds / 60:.1f} min)", "",
+             f"Machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, "
+             f"torch {torch.__version__}, {'CUDA ' + torch.cuda.get_device_name() if torch.cuda.is_available() else 'CPU only'}", "",
+             f"Sequences: `fast.sequences`, {a.frames} frames each, seed {a.seed}, 640x480 Snoopy camera, "
+             f"every {a.downsample}. pixel; volume {a.volume}^3 at {a.voxel * 1000:g} mm; 30 refinement "
+             "iterations; baselines to their stopping rule (max update < 0.1 voxel, at most 100 iterations).", "",
+             "Mean distance of the canonical mesh's vertices to the ground-truth surface (mm):", "",
+             "| sequence | " + " | ".join(labels) + " |", "|---" * (len(labels) + 1) + "|"]
+    for n in names:
+        cells = [f"{table[(n, l)]['mesh_error_mm']['mean']:.3f}" if table[(n, l)] else "no checkpoint" for l in labels]
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    if timing:
+        total = sum(timing["step_seconds"].values())
+        share = ", ".join(f"{s} {100 * timing['step_seconds'][s] / total:.0f} %" for s in STEPS)
+        lines += ["", f"Speed (fast pipeline, {timing['device']}, {timing['dtype']}, "
+                      f"{timing['config']['volume']}^3 at 3 mm, 640x480, ground-truth flow): "
+                      f"{timing['fps']:.3f} frames/s; share of each step: {share}."]
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text("\n".join(lines) + "\n")
+    (a.out.with_suffix(".json")).write_text(json.dumps({f"{n}|{l}": (s["mesh_error_mm"] if s else None)
+                                                        for (n, l), s in table.items()}, indent=2) + "\n")
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

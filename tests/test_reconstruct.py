@@ -1,0 +1,62 @@
+"""`python -m fast.reconstruct`: outputs, the printed mesh error, and clear errors for bad requests."""
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import torch
+
+from fast import reconstruct
+from fast.model import FlowNet3D, FlowNet3DConfig
+from fast.sequences import generate_sequence
+from tests.conftest import shared_data_path
+
+SMALL = ["--volume", "24", "--voxel", "0.016", "--downsample", "8", "--no-progress", "--baseline-iterations", "2"]
+
+
+@pytest.fixture(scope="module")
+def bar(tmp_path_factory):
+    return generate_sequence(tmp_path_factory.mktemp("bar") / "bar", "bar", "twist", frames=3, seed=0)
+
+
+def test_oracle_run_writes_mesh_csv_pictures_and_prints_the_error(bar, tmp_path, capsys):
+    out = tmp_path / "oracle"
+    assert reconstruct.main([str(bar), "--flow", "oracle", "--out", str(out), *SMALL]) == 0
+    printed = capsys.readouterr().out
+    assert "mean error" in printed and " mm" in printed
+    for name in ("canonical.ply", "frames.csv", "render.png", "error.png", "summary.json"):
+        assert (out / name).is_file(), name
+    rows = list(csv.DictReader(open(out / "frames.csv")))
+    assert [int(r["frame"]) for r in rows] == [1, 2]
+    assert all(float(r["energy_after"]) < float(r["energy_before"]) for r in rows)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["mesh_error_mm"]["mean"] < 16.0                    # within a voxel of the truth
+    assert summary["command"].startswith("python -m fast.reconstruct")
+
+
+def test_model_run_reads_a_training_checkpoint(bar, tmp_path):
+    cfg = FlowNet3DConfig(features="xyz", sa_npoints=(256, 128, 32, 8))
+    ckpt = tmp_path / "best.pt"
+    torch.save({"model": FlowNet3D(cfg).state_dict(), "model_config": cfg.to_dict()}, ckpt)
+    out = tmp_path / "model"
+    assert reconstruct.main([str(bar), "--flow", "model", "--checkpoint", str(ckpt), "--out", str(out),
+                             "--frames", "0:1", "--npoints", "256", *SMALL]) == 0
+    rows = list(csv.DictReader(open(out / "frames.csv")))
+    assert len(rows) == 1 and float(rows[0]["flow_mean"]) > 0
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--flow", "model"], "needs --checkpoint"),
+    (["--flow", "oracle", "--frames", "2:2"], "at least two frames"),
+    (["--flow", "none", "--downsample", "0"], "--downsample"),
+])
+def test_bad_requests_are_reported(bar, tmp_path, capsys, argv, message):
+    assert reconstruct.main([str(bar), "--out", str(tmp_path / "x"), *argv]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_oracle_on_data_without_flow_is_an_error(tmp_path, capsys):
+    snoopy = shared_data_path("snoopy")
+    assert reconstruct.main([str(snoopy), "--flow", "oracle", "--out", str(tmp_path), *SMALL]) == 2
+    assert "no flow/ folder" in capsys.readouterr().err
