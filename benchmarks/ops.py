@@ -236,7 +236,7 @@ def main(argv=None) -> None:
         got = fn()
         same = sum(bool(np.array_equal(g, v)) for g, v in zip(got, fps_peer))
         rows.append((f"  (info) fpsample.bucket_fps_kdline h={h}", None, median_time(fn, args.repeats),
-                     "not the peer: start_idx=0 not honoured", None,
+                     "bucket variant: not the peer (not exact FPS from index 0)", None,
                      f"equals vanilla in {same}/{B} clouds; first index {int(got[0][0])}"))
 
     # ball query: 1024 FPS centres, r = 0.5, nsample 16, in 8192 points
@@ -354,8 +354,12 @@ def write(args, rows, rc, load_before, load_after, dev) -> None:
         "| --- | ---: | ---: | ---: | --- | ---: | ---: | --- |",
     ]
     for op, tf, tp, pname, tr, check in rows:
+        check = check.replace("|", "\\|")  # a literal bar would end the cell
         lines.append(f"| {op} | {fmt(tf)} | {fmt(tp)} | {ratio(tf, tp)} | {pname} | {fmt(tr)} | {ratio(tf, tr)} | {check} |")
+    slower = [f"{op} (x{tf / tp:.2f})" for op, tf, tp, *_ in rows if tf is not None and tp is not None and tf > tp]
     lines += [
+        "",
+        "Slower than the best peer in this run: " + (", ".join(slower) if slower else "none") + ".",
         "",
         "Notes: the cKDTree ball query counts `d <= r` (the kernel's rule is `d^2 < r^2`: they differ only on the "
         "sphere); cKDTree kNN breaks distance ties in tree order, `fast`/reference towards the lower index. "
