@@ -106,6 +106,13 @@ def evaluate(run_dir: Path, data: Path, fmt: str, tag: str) -> dict:
     return {"model": rows[label], "zero": next((v for k, v in rows.items() if "zero" in k.lower()), None)}
 
 
+def run_config(dirs: dict) -> str:
+    """The settings the runs share, read back from one run's config.json."""
+    cfg = json.loads((next(iter(dirs.values())) / "config.json").read_text())
+    keys = ("npoints", "sa_npoints", "embedding_k", "batch_size", "lr", "lr_decay", "lr_decay_epochs", "input")
+    return ", ".join(f"{k} {cfg[k]}" for k in keys if k in cfg) + " (the paper's layer widths and radii)"
+
+
 def mean_std(values) -> str:
     v = np.asarray(values, dtype=float)
     return f"{v.mean():.4f} ± {v.std(ddof=1) if len(v) > 1 else 0.0:.4f}"
@@ -187,8 +194,8 @@ def main(argv=None) -> None:
         f"Wall time: {wall / 60:.1f} min for {len(jobs)} runs ({args.jobs} at a time, one thread each; "
         "the machine was shared with other work, so the times are loose)  ",
         f"Data: built-in procedural FT3D-format set, {args.n_train} training / {args.n_test} held-out pairs "
-        f"(seed 0), {args.npoints} points per frame; seeds {args.seeds}; {args.epochs} epochs per run "
-        "(`--preset quick`: the paper's layer widths, point hierarchy 4x thinner, learning-rate steps every 4 epochs).",
+        f"(seed 0), {args.npoints} points per frame; seeds {args.seeds}; {args.epochs} epochs per run; "
+        f"model and schedule (from the runs' config.json): {run_config(dirs)}.",
         "",
         "Scaled down from the paper (2048 points, ~20k FlyingThings3D pairs, 150 epochs) to fit one 2-core session: "
         "the absolute numbers are not comparable with the paper's, only the differences between losses.",

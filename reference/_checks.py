@@ -73,3 +73,19 @@ def as_positive(v, name: str, allow_zero: bool = False) -> float:
 def same_length(a: np.ndarray, b: np.ndarray, name_a: str, name_b: str) -> None:
     if a.shape[0] != b.shape[0]:
         raise ValueError(f"{name_b} has {b.shape[0]} rows but {name_a} has {a.shape[0]}; they must match")
+
+
+def as_matching_points(x, like: np.ndarray, name: str, like_name: str) -> np.ndarray:
+    """A point array of the same shape as `like` (e.g. `gt` beside `pred`)."""
+    arr = as_points(x, name)
+    if arr.shape != like.shape:
+        raise ValueError(f"{name} has shape {arr.shape} but {like_name} has {like.shape}; they must match")
+    return arr
+
+
+def as_nonempty_mask(mask, n: int, name: str = "mask") -> np.ndarray:
+    """`as_mask`, and it must select at least one point (a mean over nothing is undefined)."""
+    m = as_mask(mask, n, name)
+    if not m.any():
+        raise ValueError(f"{name} selects no points: the mean over valid points is undefined")
+    return m

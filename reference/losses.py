@@ -10,19 +10,13 @@ come back as a silent NaN.
 from __future__ import annotations
 
 import numpy as np
-from ._checks import as_mask, as_points, as_positive
+from ._checks import as_matching_points, as_nonempty_mask, as_points, as_positive
 from .neighbours import knn
 
 
 def _flow_pair(pred, gt, mask):
     p = as_points(pred, "pred")
-    g = as_points(gt, "gt")
-    if g.shape != p.shape:
-        raise ValueError(f"gt has shape {g.shape} but pred has {p.shape}; they must match")
-    m = as_mask(mask, p.shape[0])
-    if not m.any():
-        raise ValueError("mask selects no points: the mean over valid points is undefined")
-    return p, g, m
+    return p, as_matching_points(gt, p, "gt", "pred"), as_nonempty_mask(mask, p.shape[0])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -76,26 +70,17 @@ def squared_l2_loss_grad(pred, gt, mask=None) -> np.ndarray:
 def _point_to_plane_terms(pc1, pred, pc2, normals2, mask, anchor, gt):
     """Validated inputs and, per point, the warped source `w_i`, its match `j` and the normal `n_j`."""
     x1 = as_points(pc1, "pc1")
-    p = as_points(pred, "pred")
-    if p.shape != x1.shape:
-        raise ValueError(f"pred has shape {p.shape} but pc1 has {x1.shape}; they must match")
+    p = as_matching_points(pred, x1, "pred", "pc1")
     x2 = as_points(pc2, "pc2")
-    n2 = as_points(normals2, "normals2")
-    if n2.shape != x2.shape:
-        raise ValueError(f"normals2 has shape {n2.shape} but pc2 has {x2.shape}; they must match")
-    m = as_mask(mask, x1.shape[0])
-    if not m.any():
-        raise ValueError("mask selects no points: the mean over valid points is undefined")
+    n2 = as_matching_points(normals2, x2, "normals2", "pc2")
+    m = as_nonempty_mask(mask, x1.shape[0])
     w = x1 + p                                             # w_i = x_i + v_i, the warped source
     if anchor == "pred":
         a = w
     elif anchor == "gt":
         if gt is None:
             raise ValueError("gt is required when anchor='gt'")
-        g = as_points(gt, "gt")
-        if g.shape != x1.shape:
-            raise ValueError(f"gt has shape {g.shape} but pc1 has {x1.shape}; they must match")
-        a = x1 + g
+        a = x1 + as_matching_points(gt, x1, "gt", "pc1")
     else:
         raise ValueError(f"anchor must be 'pred' or 'gt', got {anchor!r}")
     # j(i): the nearest neighbour in pc2 of the anchor (ties: lower index); a selection, no gradient

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._checks import as_mask, as_points
+from ._checks import as_matching_points, as_nonempty_mask, as_points
 
 PROTOCOLS = ("flownet3d", "hpl")
 EPS = 1e-8
@@ -56,12 +56,8 @@ def scene_flow_metrics(pred, gt, mask=None, protocol: str = "flownet3d") -> dict
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
     p = as_points(pred, "pred")
-    g = as_points(gt, "gt")
-    if g.shape != p.shape:
-        raise ValueError(f"gt has shape {g.shape} but pred has {p.shape}; they must match")
-    m = as_mask(mask, p.shape[0])
-    if not m.any():
-        raise ValueError("mask selects no points: the metrics are undefined")
+    g = as_matching_points(gt, p, "gt", "pred")
+    m = as_nonempty_mask(mask, p.shape[0])
     p, g = p[m], g[m]
     err = np.linalg.norm(p - g, axis=1)                     # e_i
     g_norm = np.linalg.norm(g, axis=1)
