@@ -156,7 +156,7 @@ def test_config_validation_and_round_trip():
     assert cfg.run_name() == (f"synthetic{QUICK['synthetic_train']}-xyz-sql2+cos-n{QUICK['npoints']}"
                               f"-b{QUICK['batch_size']}-e{QUICK['epochs']}-s0")
     assert cfg.model_config().sa_npoints == QUICK["sa_npoints"] and cfg.model_config().in_channels == 0
-    assert cfg.model_config().sa_radii == QUICK["sa_radii"]
+    assert cfg.model_config().sa_radii == (0.5, 1.0, 2.0, 4.0)
 
 
 def test_schedules_follow_flownet3d():
