@@ -58,6 +58,8 @@ def parse_args(argv=None):
     p.add_argument("--jobs", type=int, default=2, help="training processes at once (one thread each)")
     p.add_argument("--runs-dir", type=Path, default=ROOT / "runs" / "ablation")
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    p.add_argument("--report-only", action="store_true",
+                   help="train nothing: report on the runs that have finished all their epochs")
     p.add_argument("--extra", default="", help="extra options passed to fast.train, e.g. '--lr-decay-epochs 4'")
     return p.parse_args(argv)
 
@@ -170,8 +172,16 @@ def main(argv=None) -> None:
             run([sys.executable, "-m", "fast.prepare_kitti", str(KITTI_RAW), str(kitti)])
     jobs = [(loss, seed) for seed in args.seeds for loss in args.losses]
     print(f"{len(jobs)} runs on {data}", flush=True)
-    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        dirs = dict(zip(jobs, pool.map(lambda j: train_one(args, data, *j), jobs)))
+    if args.report_only:
+        finished = lambda d: (d / "metrics.csv").exists() and len(read_csv(d / "metrics.csv")) >= args.epochs  # noqa: E731
+        dirs = {j: args.runs_dir / f"{args.input}-{j[0]}-s{j[1]}" for j in jobs}
+        dirs = {j: d for j, d in dirs.items() if finished(d)}
+        args.seeds = sorted({s for _, s in dirs})
+        if not dirs:
+            raise SystemExit("no finished runs to report on")
+    else:
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            dirs = dict(zip(jobs, pool.map(lambda j: train_one(args, data, *j), jobs)))
 
     table, kitti_table, curves, epochs_to = {}, {}, {}, {}
     for (loss, seed), d in dirs.items():

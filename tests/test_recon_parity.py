@@ -18,6 +18,10 @@ import reference
 from recon_scenes import camera, pose, sphere_depth, sphere_tsdf
 
 TOL = {torch.float64: 1e-8, torch.float32: 2e-4}
+#: The iterative solvers run tens of steps of trilinear sampling and stencils; float32 rounding
+#: (~1e-7 per operation) compounds over the iterations, so their float32 bound is 10x looser (the
+#: float64 comparison stays at 1e-8 and pins the algorithm down).
+F32_ITERATIVE_TOL = {"killing_fusion": 2e-3, "sobolev_fusion": 2e-3}
 
 
 @pytest.fixture(autouse=True)
@@ -203,7 +207,8 @@ def test_fast_matches_reference(name, build, float32, seed):
     want = getattr(reference, name)(**args, **kwargs)
     for dtype in (torch.float64, torch.float32) if float32 else (torch.float64,):
         got = getattr(fast, name)(**{k: _to_fast(v, dtype) for k, v in args.items()}, **kwargs)
-        _compare(name, got, want, TOL[dtype])
+        tol = F32_ITERATIVE_TOL.get(name, TOL[dtype]) if dtype == torch.float32 else TOL[dtype]
+        _compare(name, got, want, tol)
 
 
 @settings(max_examples=4)
