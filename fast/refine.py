@@ -129,5 +129,5 @@ def fuse(phi_g, w_g, phi_l, w_l, max_weight=math.inf):
     w_g, w_l = w_g.to(phi_g.device, phi_g.dtype), w_l.to(phi_g.device, phi_g.dtype)
     total = w_g + w_l
     phi = torch.where(total > 0, (w_g * phi_g + w_l * phi_l) / total.clamp(min=torch.finfo(total.dtype).tiny),
-                      torch.ones_like(phi_g))
+                      torch.ones_like(phi_g)).clamp(-1.0, 1.0)   # convex combination: clip rounding past +-1
     return phi, total.clamp(max=max_weight)

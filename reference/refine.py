@@ -130,6 +130,7 @@ def fuse(phi_g, w_g, phi_l, w_l, max_weight=np.inf):
     seen = total > 0
     phi = np.ones_like(phi_g)
     phi[seen] = (w_g[seen] * phi_g[seen] + w_l[seen] * phi_l[seen]) / total[seen]
+    np.clip(phi, -1.0, 1.0, out=phi)       # a convex combination; clip the last-ulp rounding past +-1
     return phi, np.minimum(total, max_weight)
 
 

@@ -316,3 +316,17 @@ def test_baselines_reduce_the_misalignment(impl, solver):
     assert info["iterations"] == 40 and after < 0.5 * before
     near = np.abs(phi_global) < 0.5                               # within 2 voxels of the surface
     assert u[near][:, 0].mean() > 0.2 and np.abs(u[near][:, 1:].mean(axis=0)).max() < 0.02
+
+
+@path
+def test_fuse_stays_within_the_normalised_range(impl):
+    """A weighted average of values in [-1, 1] must stay in [-1, 1], last-ulp rounding included."""
+    call = PATHS[impl]
+    rng = np.random.default_rng(5)
+    phi_g = np.where(rng.uniform(size=(8, 8, 8)) < 0.5, 1.0, np.nextafter(1.0, 0.0))
+    phi_g[0] = -1.0
+    phi_l = np.where(rng.uniform(size=(8, 8, 8)) < 0.5, 1.0, np.nextafter(1.0, 0.0))
+    phi_l[0] = np.nextafter(-1.0, 0.0)
+    w_g, w_l = rng.uniform(0.1, 7.0, size=(8, 8, 8)), rng.uniform(0.1, 3.0, size=(8, 8, 8))
+    phi, w = call("fuse", phi_g, w_g, phi_l, w_l)
+    assert np.abs(phi).max() <= 1.0 and np.allclose(w, w_g + w_l)
