@@ -7,6 +7,8 @@ argument (depth or points); K and the pose are validated in float64 and cast to 
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ._checks import as_int, as_tensor, check_finite
@@ -53,8 +55,10 @@ def check_depth(depth, name: str = "depth") -> torch.Tensor:
     depth = as_tensor(depth, name)
     if depth.dim() != 2 or depth.numel() == 0:
         raise ValueError(f"{name} must be a non-empty (H, W) depth map, got shape {tuple(depth.shape)}")
-    check_finite(depth, name)
-    if bool((depth < 0).any()):
+    lo, hi = (float(e) for e in torch.aminmax(depth.detach()))  # one pass; NaN and inf reach the extremes
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        check_finite(depth, name)
+    if lo < 0:
         bad = torch.nonzero(depth < 0)[0].tolist()
         raise ValueError(f"{name} has a negative depth {depth[tuple(bad)].item()} at pixel {tuple(bad)}; "
                          "depth is in metres and 0 means no measurement")

@@ -28,27 +28,43 @@ def empty_volume(shape, dtype=torch.float32, device=None) -> tuple[torch.Tensor,
     return (torch.ones(shape, dtype=dtype, device=device), torch.zeros(shape, dtype=dtype, device=device))
 
 
-def check_volume(volume, name: str, channels: bool = False) -> torch.Tensor:
-    """A finite floating `(X, Y, Z)` (or `(X, Y, Z, C)`) tensor with every side at least 2."""
+def finite_range(x: torch.Tensor, name: str) -> tuple[float, float]:
+    """(min, max) of a tensor in one pass (NaN and inf reach the extremes, so both are finite exactly
+    when every element is); a non-finite one re-scans to name the first bad element and raises."""
+    lo, hi = (float(e) for e in torch.aminmax(x.detach()))
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        check_finite(x, name)
+    return lo, hi
+
+
+def _shaped_volume(volume, name: str, channels: bool = False) -> torch.Tensor:
     vol = as_tensor(volume, name)
     if vol.dim() != (4 if channels else 3) or min(vol.shape[:3]) < 2:
         want = "(X, Y, Z, C)" if channels else "(X, Y, Z)"
         raise ValueError(f"{name} must have shape {want} with sides >= 2, got {tuple(vol.shape)}")
-    check_finite(vol, name)
+    return vol
+
+
+def check_volume(volume, name: str, channels: bool = False) -> torch.Tensor:
+    """A finite floating `(X, Y, Z)` (or `(X, Y, Z, C)`) tensor with every side at least 2."""
+    vol = _shaped_volume(volume, name, channels)
+    finite_range(vol, name)
     return vol
 
 
 def check_tsdf(tsdf, weight) -> tuple[torch.Tensor, torch.Tensor]:
-    tsdf = check_volume(tsdf, "tsdf")
-    weight = check_volume(weight, "weight")
+    tsdf = _shaped_volume(tsdf, "tsdf")
+    t_lo, t_hi = finite_range(tsdf, "tsdf")
+    weight = _shaped_volume(weight, "weight")
+    w_lo, _ = finite_range(weight, "weight")
     if weight.shape != tsdf.shape:
         raise ValueError(f"weight has shape {tuple(weight.shape)} but tsdf has {tuple(tsdf.shape)}; they must match")
     if weight.dtype != tsdf.dtype or weight.device != tsdf.device:
         raise ValueError(f"weight ({weight.dtype}, {weight.device}) must match tsdf ({tsdf.dtype}, {tsdf.device})")
-    if bool((tsdf.abs() > 1).any()):
-        raise ValueError(f"tsdf must be normalised to [-1, 1], got values up to {tsdf.abs().max().item():.6g} in magnitude")
-    if bool((weight < 0).any()):
-        raise ValueError(f"weight must be >= 0, got {weight.min().item():.6g}")
+    if t_lo < -1 or t_hi > 1:
+        raise ValueError(f"tsdf must be normalised to [-1, 1], got values up to {max(-t_lo, t_hi):.6g} in magnitude")
+    if w_lo < 0:
+        raise ValueError(f"weight must be >= 0, got {w_lo:.6g}")
     return tsdf, weight
 
 
@@ -69,44 +85,254 @@ def check_max_weight(max_weight) -> float:
 
 
 # --- integration -----------------------------------------------------------------------------------
+#
+# The update is elementwise in the voxels, so the volume can be visited in any order and pieces of it
+# skipped where the outcome is known in advance. Three facts make that cheap and exact:
+#
+# 1. Camera coordinates are affine in the voxel index: with p = R^T (origin + vs (i, j, k) - t) and
+#    M = K + 1.5 (e_0 + e_1) e_2^T, the numerators (n_u, n_v) = (M p)_{0,1} and the depth z = p_2 are
+#    c_0 + i c_i + j c_j + k c_k. Per voxel they cost one broadcast add of an (X, Y) and a (Z,) table,
+#    and the rounded pixel is floor(n_u / z) = floor(u + 0.5) + 1: a column of the depth map padded by
+#    one pixel of "no depth" on each side, so off-image voxels need no test of their own.
+# 2. "No depth" is stored as -inf in the padded map, so eta = D - z is -inf there and the single test
+#    eta >= -mu (done as sign(eta + mu) >= 0, exact in IEEE arithmetic) decides every update.
+# 3. Over a box of voxels z is affine, so its extremes are at corners, and (when z > 0 on the box) the
+#    pixels it projects to lie in the rectangle spanned by the 8 corner projections. With the minimum
+#    and maximum depth over that rectangle (a sparse table over 4x4-pixel tiles of the depth map) a
+#    box is provably skipped (every voxel off-image, without depth or more than mu behind the surface),
+#    free (every voxel on a measured pixel and at least mu in front of it: d = 1 exactly), or has to be
+#    computed voxel by voxel. The tests use float64 bounds widened by 64 machine epsilons of the
+#    volume's dtype times the magnitudes involved (depths, table sums, pixel coordinates), far more than
+#    the rounding of the per-voxel arithmetic, so a culled box gets exactly what the per-voxel path
+#    would have computed (tests/test_recon_properties.py checks this bit for bit).
+# The validation of the inputs is one aminmax pass per volume (isfinite().all() costs 10x more).
 
-def integrate_tsdf(tsdf, weight, depth, K, cam_to_world, origin, voxel_size, trunc_voxels=4, max_weight=math.inf):
-    """KinectFusion projective update with a capped running average; returns new `(tsdf, weight)`."""
+_CHUNK = 1 << 16          # voxels per elementwise pass: the ~8 temporaries (256 KiB each) stay in the L2 cache
+_CULL_BLOCK = (16, 16, 8)  # voxels per culling block (i, j, k)
+_CULL_TILE = (1, 1)       # blocks per box column (i, j): boxes are 16 x 16 voxels wide, runs along k
+_DEPTH_TILE = 4           # pixels per side of the depth-map tiles of the min / max tables
+SKIP, FREE, FULL, BEHIND = 0, 1, 2, 3  # box kinds; BEHIND: some voxels may have z <= 0
+
+
+class _Projection:
+    """Voxel -> (padded pixel numerators, depth) tables of one camera, and the padded depth map."""
+
+    def __init__(self, depth, K, T, origin, voxel_size, shape, dtype, device):
+        R, t = T[:3, :3], T[:3, 3]
+        M = K.clone()
+        M[0, 2] += 1.5
+        M[1, 2] += 1.5
+        # rows: constant, per i, per j, per k; columns: n_u, n_v, z (float64)
+        self.C = torch.stack([M @ (R.T @ (origin - t))] + [voxel_size * (M @ R[a]) for a in range(3)])
+        ar = [torch.arange(n, dtype=torch.float64) for n in shape]
+        ij = self.C[0] + ar[0][:, None, None] * self.C[1] + ar[1][None, :, None] * self.C[2]   # (X, Y, 3)
+        self.ij = ij.permute(2, 0, 1).to(device, dtype).contiguous()                           # (3, X, Y)
+        self.k = (ar[2][None, :] * self.C[3][:, None]).to(device, dtype).contiguous()         # (3, Z)
+        height, width = depth.shape
+        self.height, self.width = height, width
+        padded = torch.full((height + 2, width + 2), -math.inf, dtype=dtype, device=device)
+        padded[1:-1, 1:-1] = torch.where(depth > 0, depth, -math.inf)
+        self.padded = padded
+        self.flat = padded.reshape(-1)
+        exact = 2.0 / torch.finfo(dtype).eps                  # integers below this are exact in dtype
+        self.float_index = padded.numel() < exact
+
+
+def _full_update(F, Wt, proj: _Projection, box, mu: float, max_weight: float, behind: bool) -> None:
+    """The per-voxel update of one box of views `F`, `Wt` (written in place)."""
+    (i0, i1), (j0, j1), (k0, k1) = box
+    ij, kk = proj.ij[:, i0:i1, j0:j1, None], proj.k[:, None, None, k0:k1]
+    z = ij[2] + kk[2]                                                         # (a, b, c) camera depth
+    u = torch.add(ij[0], kk[0]).div_(z)                                       # u + 1.5
+    v = torch.add(ij[1], kk[1]).div_(z)                                       # v + 1.5
+    if behind:                                                                # z <= 0: read the padding
+        back = z <= 0
+        u.masked_fill_(back, 0.0)
+        v.masked_fill_(back, 0.0)
+    u.clamp_(0, proj.width + 1).floor_()                                      # padded column: 0 and W + 1 are off-image
+    v.clamp_(0, proj.height + 1).floor_()
+    if proj.float_index:
+        pixel = torch.add(u, v, alpha=proj.width + 2).to(torch.int32)
+    else:
+        pixel = u.to(torch.int64).add_(v.to(torch.int64), alpha=proj.width + 2)
+    eta = proj.flat.index_select(0, pixel.reshape(-1)).view_as(z).sub_(z)     # D - z; -inf without depth
+    w = torch.add(eta, mu).sign_().add_(1.0).clamp_(0.0, 1.0)                  # 1 where eta >= -mu, else 0
+    d = eta.div_(mu).clamp_(-2.0, 1.0)                                        # min(1, eta / mu), finite
+    W1 = Wt + 1.0
+    num = torch.addcmul(d, Wt, F).div_(W1)                                    # (W F + d) / (W + 1)
+    torch.lerp(F, num, w, out=F)                                              # exact for w in {0, 1}
+    if max_weight < math.inf:
+        W1.clamp_(max=max_weight)
+    torch.lerp(Wt, W1, w, out=Wt)
+
+
+def _free_update(F, Wt, max_weight: float) -> None:
+    """The update with d = 1 for every voxel (a box in free space in front of measured depth)."""
+    W1 = Wt + 1.0
+    one = torch.ones((), dtype=F.dtype, device=F.device)
+    torch.div(torch.addcmul(one, Wt, F), W1, out=F)                           # same arithmetic as _full_update
+    torch.clamp(W1, max=max_weight, out=Wt)
+
+
+def _axis_blocks(n: int, size: int):
+    """First and last voxel index of each block of `size` along an axis of `n` voxels (float64)."""
+    lo = torch.arange(0, n, size, dtype=torch.float64)
+    return lo, torch.clamp(lo + size - 1, max=n - 1)
+
+
+def _tile_table(proj: _Projection):
+    """Per-tile maximum and minimum of the padded depth map (-inf = no depth), float64 on the CPU."""
+    t = _DEPTH_TILE
+    p = proj.padded
+    h, w = p.shape
+    grid = torch.full((-(-h // t) * t, -(-w // t) * t), -math.inf, dtype=p.dtype, device=p.device)
+    grid[:h, :w] = p
+    hi = torch.nn.functional.max_pool2d(grid[None, None], t)[0, 0]
+    lo = -torch.nn.functional.max_pool2d(-grid[None, None], t)[0, 0]
+    return hi.cpu().double(), lo.cpu().double()
+
+
+def _range_extremes(hi, lo, r0, r1, c0, c1):
+    """Max of `hi` and min of `lo` over the inclusive tile rectangles [r0, r1] x [c0, c1] (sparse tables)."""
+    out_hi = torch.empty(r0.shape, dtype=torch.float64)
+    out_lo = torch.empty(r0.shape, dtype=torch.float64)
+    la = torch.floor(torch.log2((r1 - r0 + 1).double())).long()
+    lb = torch.floor(torch.log2((c1 - c0 + 1).double())).long()
+    pool = torch.nn.functional.max_pool2d
+    level = la * 64 + lb
+    for key in torch.unique(level).tolist():
+        a, b = divmod(key, 64)
+        sel = torch.nonzero(level == key).squeeze(1)
+        size = (1 << a, 1 << b)
+        level_hi = pool(hi[None, None], size, stride=1)[0, 0]                 # max over each 2^a x 2^b window
+        level_lo = -pool(-lo[None, None], size, stride=1)[0, 0]
+        ra, rb = r0[sel], r1[sel] - size[0] + 1                               # two overlapping windows per axis
+        ca, cb = c0[sel], c1[sel] - size[1] + 1
+        out_hi[sel] = torch.stack([level_hi[ra, ca], level_hi[ra, cb], level_hi[rb, ca], level_hi[rb, cb]]).amax(0)
+        out_lo[sel] = torch.stack([level_lo[ra, ca], level_lo[ra, cb], level_lo[rb, ca], level_lo[rb, cb]]).amin(0)
+    return out_hi, out_lo
+
+
+def _classify(proj: _Projection, shape, mu: float, eps: float) -> torch.Tensor:
+    """SKIP / FREE / FULL / BEHIND for each culling block, `(nx, ny, nz)` int64 on the CPU (see above)."""
+    C = proj.C
+    blocks = [_axis_blocks(n, b) for n, b in zip(shape, _CULL_BLOCK)]
+    # corner values of each quantity: per axis (2 corners, blocks) for n_u, n_v, z
+    terms = [torch.stack([blocks[a][0], blocks[a][1]])[..., None] * C[a + 1] for a in range(3)]  # (2, n_a, 3)
+    view = [(2, -1, 1, 1, 3), (2, 1, -1, 1, 3), (2, 1, 1, -1, 3)]
+    corner = (C[0] + terms[0].reshape(view[0])[:, None, None] + terms[1].reshape(view[1])[None, :, None]
+              + terms[2].reshape(view[2])[None, None, :])                     # (2, 2, 2, nx, ny, nz, 3)
+    corner = corner.reshape(8, *corner.shape[3:])                             # (8, nx, ny, nz, 3)
+    z_lo, z_hi = corner[..., 2].amin(0), corner[..., 2].amax(0)
+    scale = C[0].abs() + sum((n - 1) * C[a + 1].abs() for a, n in enumerate(shape))   # bounds |table sums|: (3,)
+    z_scale = float(scale[2])
+    d_max = float(proj.padded.max().clamp(min=0.0))
+    margin = 64 * eps * (z_scale + d_max + mu)                                # >> rounding of the per-voxel path
+    kind = torch.full(z_lo.shape, FULL, dtype=torch.int64)
+    kind[z_lo <= margin] = BEHIND
+    kind[z_hi < -margin] = SKIP
+    front = torch.nonzero(kind == FULL, as_tuple=True)
+    if front[0].numel():
+        c = corner[:, front[0], front[1], front[2]]                           # (8, N, 3)
+        u, v = c[..., 0] / c[..., 2], c[..., 1] / c[..., 2]                   # padded, unrounded pixel (+1.5)
+        # >> the float rounding of the per-voxel u, v (table entries, sums and the division)
+        spread = 0.25 + 64 * eps * (torch.maximum(u.abs().amax(0), v.abs().amax(0)) + scale[:2].amax() / c[..., 2].amin(0))
+        H, W = proj.height, proj.width
+        c0 = torch.floor(u.amin(0) - spread).clamp(0, W + 1).long() // _DEPTH_TILE
+        c1 = torch.floor(u.amax(0) + spread).clamp(0, W + 1).long() // _DEPTH_TILE
+        r0 = torch.floor(v.amin(0) - spread).clamp(0, H + 1).long() // _DEPTH_TILE
+        r1 = torch.floor(v.amax(0) + spread).clamp(0, H + 1).long() // _DEPTH_TILE
+        d_hi, d_lo = _range_extremes(*_tile_table(proj), r0, r1, c0, c1)
+        zl, zh = z_lo[front], z_hi[front]
+        sub = torch.full(zl.shape, FULL, dtype=torch.int64)
+        sub[(d_lo > -math.inf) & (d_lo - zh >= mu + margin)] = FREE          # on measured pixels, >= mu in front
+        sub[(d_hi == -math.inf) | (zl - d_hi > mu + margin)] = SKIP          # no depth, or > mu behind all of it
+        kind[front] = sub
+    return kind
+
+
+def _boxes(kind: torch.Tensor, shape):
+    """`(kind, ((i0, i1), (j0, j1), (k0, k1)))` for the work to do: the blocks grouped into columns of
+    _CULL_TILE blocks, each column cut along k into runs of layers of one kind. A layer is SKIP or
+    FREE only when all its blocks are, BEHIND when any block is, FULL otherwise."""
+    ti, tj = _CULL_TILE
+    nx, ny, nz = kind.shape
+    px, py = -(-nx // ti) * ti, -(-ny // tj) * tj
+    padded = torch.full((px, py, nz), -1, dtype=torch.int64)                  # -1: outside the volume
+    padded[:nx, :ny] = kind
+    layers = padded.reshape(px // ti, ti, py // tj, tj, nz).permute(0, 2, 4, 1, 3).reshape(px // ti, py // tj, nz, -1)
+    inside = (layers >= 0).sum(-1)
+    layer = torch.full(inside.shape, FULL, dtype=torch.int64)
+    layer[(layers == FREE).sum(-1) == inside] = FREE
+    layer[(layers == SKIP).sum(-1) == inside] = SKIP
+    layer[(layers == BEHIND).any(-1)] = BEHIND
+    bi, bj, bk = _CULL_BLOCK
+    X, Y, Z = shape
+    out = []
+    for a, b in torch.nonzero((layer != SKIP).any(-1)).tolist():
+        row = layer[a, b].tolist()
+        i = (a * ti * bi, min(X, (a + 1) * ti * bi))
+        j = (b * tj * bj, min(Y, (b + 1) * tj * bj))
+        start = 0
+        for c in range(1, nz + 1):
+            if c == nz or row[c] != row[start]:
+                if row[start] != SKIP:
+                    out.append((row[start], (i, j, (start * bk, min(Z, c * bk)))))
+                start = c
+    return out
+
+
+def _chunks(box):
+    """Split a box into pieces of at most about _CHUNK voxels (along i, then j)."""
+    (i0, i1), (j0, j1), (k0, k1) = box
+    plane = (j1 - j0) * (k1 - k0)
+    if plane <= _CHUNK:
+        step = max(1, _CHUNK // plane)
+        return [((a, min(i1, a + step)), (j0, j1), (k0, k1)) for a in range(i0, i1, step)]
+    step = max(1, _CHUNK // (k1 - k0))
+    return [((a, a + 1), (b, min(j1, b + step)), (k0, k1)) for a in range(i0, i1) for b in range(j0, j1, step)]
+
+
+def integrate_tsdf(tsdf, weight, depth, K, cam_to_world, origin, voxel_size, trunc_voxels=4, max_weight=math.inf,
+                   inplace=False, cull=True):
+    """KinectFusion projective update with a capped running average; returns new `(tsdf, weight)`
+    (`inplace=True`: updates and returns the given tensors, as Open3D's `integrate` does).
+
+    Same result as reference.integrate_tsdf (nearest pixel, skip off-image / no depth / z <= 0 /
+    eta < -mu, d = min(1, eta / mu), weight capped). The work is done box by box (see the comment
+    above): boxes provably untouched are skipped, boxes provably in free space get d = 1 without
+    projecting, the rest are projected voxel by voxel in cache-sized chunks; `cull=False` projects
+    every voxel (the check of the culling: same result, bit for bit)."""
     tsdf, weight = check_tsdf(tsdf, weight)
     depth = check_depth(depth).to(tsdf.device, tsdf.dtype)
-    K = check_intrinsics(K, like=tsdf)
-    T = check_pose(cam_to_world, like=tsdf)
-    origin, voxel_size = check_grid(origin, voxel_size, tsdf)
+    K = check_intrinsics(K).detach().to("cpu", torch.float64)
+    T = check_pose(cam_to_world).detach().to("cpu", torch.float64)
+    origin, voxel_size = check_grid(origin, voxel_size, torch.zeros((), dtype=torch.float64))
     mu = as_positive(trunc_voxels, "trunc_voxels") * voxel_size
     max_weight = check_max_weight(max_weight)
-    X, Y, Z = tsdf.shape
-    height, width = depth.shape
-    R, t = T[:3, :3], T[:3, 3]
-    # camera coordinates are affine in (i, j, k): p = R^T (origin - t) + voxel_size * (i R^T e_x + j R^T e_y + k R^T e_z)
-    base = (origin - t) @ R                                                   # (3,)
-    axes = voxel_size * R                                                     # (3 world axes, 3 camera coords)
-    ar = [torch.arange(n, device=tsdf.device, dtype=tsdf.dtype) for n in (X, Y, Z)]
-    ij = [base[c] + ar[0][:, None] * axes[0, c] + ar[1][None, :] * axes[1, c] for c in range(3)]  # (X, Y) each
-    kz = [ar[2] * axes[2, c] for c in range(3)]                               # (Z,) each
-    depth_flat = depth.reshape(-1)
-    new_tsdf, new_weight = torch.empty_like(tsdf), torch.empty_like(weight)
-    slab = max(1, (1 << 20) // (Y * Z))  # ~1M voxels at a time: the temporaries stay in cache
-    for i0 in range(0, X, slab):
-        i1 = min(X, i0 + slab)
-        px, py, pz = (ij[c][i0:i1, :, None] + kz[c] for c in range(3))        # (S, Y, Z) each
-        inv_z = torch.reciprocal(pz)
-        col = torch.floor((K[0, 0] * px + K[0, 1] * py) * inv_z + (K[0, 2] + 0.5))   # nearest pixel column
-        row = torch.floor(K[1, 1] * py * inv_z + (K[1, 2] + 0.5))
-        on_image = (pz > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
-        pixel = torch.where(on_image, row * width + col, 0.0).long()          # (z <= 0 gives inf / NaN: masked)
-        measured = depth_flat[pixel]                                          # meaningful where on_image
-        eta = measured - pz
-        update = on_image & (measured > 0) & (eta >= -mu)
-        d = torch.clamp(eta / mu, max=1.0)
-        F, W = tsdf[i0:i1], weight[i0:i1]
-        new_tsdf[i0:i1] = torch.where(update, (W * F + d) / (W + 1), F)
-        new_weight[i0:i1] = torch.where(update, torch.clamp(W + 1, max=max_weight), W)
-    return new_tsdf, new_weight
+    for flag, name in ((inplace, "inplace"), (cull, "cull")):
+        if not isinstance(flag, bool):
+            raise ValueError(f"{name} must be True or False, got {flag!r}")
+    if inplace and tsdf.data_ptr() == weight.data_ptr():
+        raise ValueError("inplace=True needs tsdf and weight to be different tensors")
+    if not inplace:
+        tsdf, weight = tsdf.clone(), weight.clone()
+    shape = tuple(tsdf.shape)
+    proj = _Projection(depth, K, T, origin, voxel_size, shape, tsdf.dtype, tsdf.device)
+    mu = float(torch.tensor(mu, dtype=tsdf.dtype))                            # mu as the volume's dtype rounds it
+    if cull:
+        boxes = _boxes(_classify(proj, shape, mu, torch.finfo(tsdf.dtype).eps), shape)
+    else:
+        boxes = [(BEHIND, tuple((0, n) for n in shape))]
+    with torch.no_grad():
+        for kind, box in boxes:
+            for (i0, i1), (j0, j1), (k0, k1) in _chunks(box):
+                F, Wt = tsdf[i0:i1, j0:j1, k0:k1], weight[i0:i1, j0:j1, k0:k1]
+                if kind == FREE:
+                    _free_update(F, Wt, max_weight)
+                else:
+                    _full_update(F, Wt, proj, ((i0, i1), (j0, j1), (k0, k1)), mu, max_weight, kind == BEHIND)
+    return tsdf, weight
 
 
 # --- interpolation and gradients -------------------------------------------------------------------

@@ -95,6 +95,53 @@ def test_plane_tsdf_zero_level_and_values(impl):
     assert (~seen & clear).sum() >= 2
 
 
+@pytest.mark.parametrize("block", [None, (4, 4, 4), (5, 3, 7)])
+@settings(max_examples=6)
+@given(seed=st.integers(0, 2**32 - 1), float32=st.booleans())
+def test_culled_integration_equals_the_per_voxel_pass_bit_for_bit(block, seed, float32):
+    """fast.integrate_tsdf skips boxes it proves untouched and gives boxes in free space d = 1 without
+    projecting them; that must change nothing: the same bits as projecting every voxel (cull=False),
+    on scenes whose volume reaches behind the camera, past the image border and beyond the surface,
+    with odd sizes (partial blocks), prior weights above the cap, and in place or not."""
+    import fast.tsdf as tsdf_module
+    rng = np.random.default_rng(seed)
+    dtype = torch.float32 if float32 else torch.float64
+    shape = tuple(int(s) for s in rng.integers(17, 41, size=3))
+    vs = float(rng.uniform(0.005, 0.02))
+    K = camera(48, 64, f=float(rng.uniform(40, 80)))
+    T = pose(rng.normal(size=3), rng.uniform(0, 0.4), rng.uniform(-0.1, 0.1, 3))
+    centre = T[:3, :3] @ np.array([0.0, 0.0, rng.uniform(0.3, 0.6)]) + T[:3, 3]
+    depth = sphere_depth(K, T, 48, 64, centre, rng.uniform(0.05, 0.2))
+    depth = np.where(depth > 0, depth, plane_depth(K, 48, 64, z=rng.uniform(0.4, 1.0), tilt=rng.uniform(-0.3, 0.3)))
+    depth[rng.uniform(size=depth.shape) < 0.02] = 0.0                     # holes
+    origin = centre - np.asarray(shape) * vs * rng.uniform(0.2, 0.8, 3)   # often straddles the camera
+    tsdf = torch.from_numpy(rng.uniform(-1, 1, size=shape)).to(dtype)
+    weight = torch.from_numpy(rng.integers(0, 4, size=shape).astype(float)).to(dtype)
+    cap = float(rng.choice([np.inf, 2.0]))
+    args = (torch.from_numpy(depth).to(dtype), K, T, origin, vs)
+    want = fast.integrate_tsdf(tsdf, weight, *args, max_weight=cap, cull=False)
+    saved = tsdf_module._CULL_BLOCK
+    tsdf_module._CULL_BLOCK = block or saved                              # small blocks: many boxes of each kind
+    try:
+        got = fast.integrate_tsdf(tsdf, weight, *args, max_weight=cap)
+        F, W = tsdf.clone(), weight.clone()
+        out = fast.integrate_tsdf(F, W, *args, max_weight=cap, inplace=True)
+    finally:
+        tsdf_module._CULL_BLOCK = saved
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+    assert out[0] is F and out[1] is W and torch.equal(F, want[0]) and torch.equal(W, want[1])
+
+
+def test_integration_flags_are_checked():
+    F, W = fast.empty_volume((4, 4, 4))
+    K = camera(8, 8, f=8.0)
+    for name, bad in (("inplace", 1), ("cull", "yes")):
+        with pytest.raises(ValueError, match=name):
+            fast.integrate_tsdf(F, W, torch.ones(8, 8), K, np.eye(4), np.zeros(3), 0.1, **{name: bad})
+    with pytest.raises(ValueError, match="inplace"):
+        fast.integrate_tsdf(F, F, torch.ones(8, 8), K, np.eye(4), np.zeros(3), 0.1, inplace=True)
+
+
 @path
 def test_sphere_tsdf_zero_level_lies_on_the_sphere(impl):
     call = PATHS[impl]
