@@ -1,11 +1,13 @@
 """Point-to-plane ICP in torch (twin of reference/icp.py, paper Eq. 1).
 
-The nearest-neighbour search is exact and radius-limited, on uniform grids built once per call (cell
-sides max_distance, max_distance / 2, ..., down to about two points per occupied cell). A query
-searches the 27 cells around it, finest grid first; a neighbour found within one cell side is
-certainly the nearest (any closer point lies in those 27 cells), and the queries a level cannot
-certify go on to the next, coarser one, the last of which settles every match within max_distance.
-No KD-tree, no compiled code; CPU and CUDA.
+Two exact, radius-limited nearest-neighbour searches, both built once per call on `dst`:
+- `KDTreeSearch` (the CPU default): SciPy's cKDTree, queried again only for the points whose match the
+  triangle inequality cannot prove unchanged since their last query (see its docstring).
+- `HashGrid` / `nearest_within` (any device, pure torch): uniform grids of cell sides max_distance,
+  max_distance / 2, ..., down to about two points per occupied cell. A query searches the 27 cells
+  around it, finest grid first; a neighbour found within one cell side is certainly the nearest (any
+  closer point lies in those 27 cells), and the queries a level cannot certify go on to the next,
+  coarser one, the last of which settles every match within max_distance.
 """
 from __future__ import annotations
 
@@ -143,22 +145,56 @@ def _points(x, name: str) -> torch.Tensor:
 
 
 class KDTreeSearch:
-    """The CPU correspondence search: SciPy's cKDTree over `dst`, built once, queried with torch's thread count.
-    Exact like `HashGrid`; on a 2-core CPU it is several times faster than any torch formulation tried
-    (benchmarks/results/recon.md). Ties between equidistant points are broken by the tree."""
+    """The CPU correspondence search: SciPy's cKDTree over `dst`, built once, with certified reuse.
 
-    def __init__(self, dst: torch.Tensor):
+    ICP moves the source a little per iteration, so most nearest neighbours do not change, and that can
+    be proved without searching. An exact query at position p0 (k = 2, up to `bound` = 2 max_distance)
+    gives the nearest distance r1 (index j) and the second one r2 (or `bound` when there is none
+    nearer). At the next position p, |p - p0| = delta, the triangle inequality gives
+    |p - y_j| <= r1 + delta and |p - y_k| >= r2 - delta for every other k: if r1 + 2 delta < r2, j is
+    still the unique nearest point, no query needed; if nothing lay within `bound` of p0 and
+    delta < bound - max_distance, nothing lies within max_distance of p. Only the other points are
+    queried again (and become the new p0). The result is exactly that of querying every point every
+    iteration; on 7-Scenes (20k points, 30 iterations) about 2% of the queries are left after
+    iteration 5. A tie at a query (r1 = r2) goes to the lower of the two indices returned (so the
+    lower index of any two-way tie; the tree picks the two among three or more)."""
+
+    def __init__(self, dst: torch.Tensor, max_distance: float):
         from scipy.spatial import cKDTree  # SciPy is a dependency of the project; no torch kernel here
-        self.tree = cKDTree(dst.detach().cpu().double().numpy())
+        self.points = dst.detach().cpu().double().numpy()
+        self.tree = cKDTree(self.points)
         self.workers = torch.get_num_threads()                                # the same cores torch may use
+        self.bound = 2.0 * max_distance
+        self.ref = None                                                       # p0 of each query, (N, 3)
+
+    def _query(self, p: np.ndarray, rows: np.ndarray) -> None:
+        d, j = self.tree.query(p[rows], k=2, distance_upper_bound=self.bound, workers=self.workers)
+        tie = np.isfinite(d[:, 0]) & (d[:, 0] == d[:, 1])
+        self.index[rows] = np.where(tie, np.minimum(j[:, 0], j[:, 1]), j[:, 0])  # n where none within bound
+        self.first[rows] = d[:, 0]
+        self.second[rows] = np.minimum(d[:, 1], self.bound)                   # a lower bound when not found
+        self.ref[rows] = p[rows]
 
     def __call__(self, queries: torch.Tensor, max_distance: float):
-        dist, index = self.tree.query(queries.detach().cpu().double().numpy(), k=1,
-                                      distance_upper_bound=max_distance, workers=self.workers)
-        index = torch.from_numpy(index).to(queries.device)
-        found = torch.from_numpy(np.isfinite(dist)).to(queries.device)
-        return (torch.from_numpy(dist).to(queries.device, queries.dtype),
-                torch.where(found, index, torch.full_like(index, -1)))
+        p = queries.detach().cpu().double().numpy()
+        n = len(self.points)
+        if self.ref is None or self.ref.shape != p.shape:
+            self.ref = np.empty_like(p)
+            self.first, self.second = np.empty(len(p)), np.empty(len(p))
+            self.index = np.empty(len(p), dtype=np.int64)
+            self._query(p, np.arange(len(p)))
+        else:
+            moved = np.sqrt(((p - self.ref) ** 2).sum(axis=1))
+            kept = np.where(np.isfinite(self.first), self.first + 2 * moved < self.second * (1 - 1e-12),
+                            moved < (self.bound - max_distance) * (1 - 1e-12))
+            rows = np.nonzero(~kept)[0]
+            if rows.size:
+                self._query(p, rows)
+        found = self.index < n
+        dist = np.full(len(p), np.inf)
+        dist[found] = np.sqrt(((p[found] - self.points[self.index[found]]) ** 2).sum(axis=1))
+        index = np.where(dist <= max_distance, self.index, -1)
+        return (torch.from_numpy(dist).to(queries.device, queries.dtype), torch.from_numpy(index).to(queries.device))
 
 
 def point_to_plane_icp(src, dst, dst_normals, init=None, iterations=20, max_distance=0.05,
@@ -182,7 +218,7 @@ def point_to_plane_icp(src, dst, dst_normals, init=None, iterations=20, max_dist
     if search not in ("auto", "grid", "kdtree"):
         raise ValueError(f"search must be 'auto', 'grid' or 'kdtree', got {search!r}")
     if search == "kdtree" or (search == "auto" and src.device.type == "cpu"):
-        match = KDTreeSearch(dst)
+        match = KDTreeSearch(dst, max_distance)
     else:
         grids = _grids(dst, max_distance)
 

@@ -236,3 +236,27 @@ def test_grid_nearest_is_exact_within_the_radius(seed, radius):
     assert np.array_equal(i.numpy()[~near], np.full((~near).sum(), -1))
     np.testing.assert_allclose(d.numpy()[near], dist.min(axis=1)[near], atol=1e-12)
     assert np.array_equal(i.numpy()[near], want[near])
+
+
+@settings(max_examples=6)
+@given(seed=st.integers(0, 2**32 - 1), radius=st.floats(0.02, 0.3))
+def test_kdtree_search_with_certified_reuse_is_exact_at_every_step(seed, radius):
+    """KDTreeSearch keeps a match without searching when the triangle inequality proves it unchanged;
+    along a sequence of moves (small ones and jumps) every answer equals brute force: the nearest point
+    within `radius` (ties between duplicated points to the lower index), -1 when there is none."""
+    from fast.icp import KDTreeSearch
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(0, 1, size=(int(rng.integers(5, 400)), 3))
+    dup = rng.choice(len(pts), size=len(pts) // 10, replace=False)
+    pts = np.concatenate([pts, pts[dup]])                                     # exact two-way ties
+    search = KDTreeSearch(torch.from_numpy(pts), radius)
+    queries = rng.uniform(-0.2, 1.2, size=(60, 3))
+    for step in range(8):
+        scale = 0.3 if step == 4 else radius * 10.0 ** -rng.uniform(0, 3)
+        queries = queries + rng.normal(scale=scale, size=queries.shape) * (rng.uniform(size=(60, 1)) < 0.7)
+        d, i = search(torch.from_numpy(queries), radius)
+        dist = np.linalg.norm(queries[:, None] - pts[None], axis=2)
+        near = dist.min(axis=1) <= radius
+        assert np.array_equal(i.numpy()[~near], np.full((~near).sum(), -1))
+        assert np.array_equal(i.numpy()[near], np.argmin(dist, axis=1)[near])
+        np.testing.assert_allclose(d.numpy()[near], dist.min(axis=1)[near], atol=1e-12)
