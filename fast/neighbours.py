@@ -25,6 +25,8 @@ from ._checks import as_batched, as_int, as_positive, same_batch
 
 _CHUNK_ELEMENTS = 1 << 19  # distances per chunk: 2 MiB in float32, fits in L2 with its scratch buffer
 _FPS_GROUP = 256  # FPS argmax in two levels: groups of this many points
+_BALL_BLOCK, _BALL_CHUNK = 16, 32  # CPU ball query: points per Z-order block, centres per chunk
+_KNN_BLOCK, _KNN_CHUNK = 16, 16  # CPU kNN: the same (measured on FT3D-like clouds, benchmarks/ops.py)
 
 
 def _like(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
@@ -215,73 +217,231 @@ def _nearest(points: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
     return _sq_dist(queries.unsqueeze(1), points).argmin(dim=-1, keepdim=True)  # argmin returns the first
 
 
-def _morton_order(x: torch.Tensor) -> torch.Tensor:
-    """Permutation `(B, M)` putting `x (B, M, 3)` in Z-order (10 bits per axis over each cloud's box)."""
-    lo, hi = x.amin(dim=1, keepdim=True), x.amax(dim=1, keepdim=True)
-    v = ((x - lo) / (hi - lo).clamp_min(torch.finfo(x.dtype).tiny) * 1023).long().clamp_(0, 1023)  # (B, M, 3)
-    for shift, mask in ((16, 0x030000FF), (8, 0x0300F00F), (4, 0x030C30C3), (2, 0x09249249)):
+_SPREAD = ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F00F00F00F),
+           (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249))  # 21-bit Morton spreading, 64-bit masks
+
+
+def _morton_codes(x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """Z-order codes `(B, M)` int64 of `x (B, M, 3)`: 21 bits per axis over the box `[lo, hi] (B, 1, 3)`.
+
+    Computed in float64 and clamped, so points outside the box (queries) get the nearest code.
+    Codes only order the work; no decision depends on them.
+    """
+    span = (hi - lo).double().clamp_min(torch.finfo(torch.float64).tiny)
+    v = ((x.double() - lo.double()) * ((2 ** 21 - 1) / span)).clamp_(0, 2 ** 21 - 1).long()  # (B, M, 3)
+    for shift, mask in _SPREAD:
         v = (v | (v << shift)) & mask  # spread each coordinate's bits three apart
-    code = (v[..., 0] << 2) | (v[..., 1] << 1) | v[..., 2]  # (B, M)
-    return torch.sort(code, dim=1, stable=True).indices
+    return (v[..., 0] << 2) | (v[..., 1] << 1) | v[..., 2]
 
 
-def _box_chunks(points: torch.Tensor, queries: torch.Tensor, grow: torch.Tensor):
-    """CPU spatial chunks: yields `(bi, qi (Q,), q (Q, 3), cand (C,))` covering every query once.
+def _gap_sq(alo: torch.Tensor, ahi: torch.Tensor, blo: torch.Tensor, bhi: torch.Tensor) -> torch.Tensor:
+    """Lower bound on every computed squared distance between the boxes `[alo, ahi]` and `[blo, bhi]` (broadcast).
 
-    Queries in Z-order chunks of `Q` have small bounding boxes; `cand` holds, in increasing index
-    order, every point of cloud `bi` inside the chunk's box grown by `grow[bi]` (and by a rounding
-    bound: a point left out has, in floating point, some `|p_a - q_a|` above `grow` and so a
-    squared distance above `grow^2`). The points sorted by x give the box's x-slab as a
-    contiguous range, filtered by y and z.
+    The per-axis gap `max(blo - ahi, alo - bhi, 0)` is at most `|a - b|` for any members, and
+    rounding is monotone (`fl(x) <= fl(y)` when `x <= y`), so the gap computed in floating point,
+    squared and summed in NumPy's order, is at most the computed `_sq_dist` of any pair: exact,
+    with no margin. A point is its own box (`alo = ahi`).
+    """
+    g = torch.maximum(blo - ahi, alo - bhi).clamp_min_(0)  # (..., 3)
+    g = g * g
+    return (g[..., 0] + g[..., 1]) + g[..., 2]
+
+
+def _compact(mask: torch.Tensor, values: torch.Tensor, fill: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """`values (R, W)` where `mask (R, W)` is True, left-aligned per row: `(R, max count)` (`fill` past a
+    row's count, width at least 1) and the count per row `(R,)`."""
+    r = mask.shape[0]
+    rows, cols = mask.nonzero(as_tuple=True)  # row-major: each row's entries in column order
+    per_row = torch.bincount(rows, minlength=r)  # (R,)
+    width = max(1, int(per_row.max())) if rows.numel() else 1
+    slot = torch.arange(rows.numel(), device=mask.device) - (torch.cumsum(per_row, 0) - per_row)[rows]
+    out = torch.full((r, width), fill, dtype=values.dtype, device=mask.device)  # (R, width)
+    out[rows, slot] = values[rows, cols]
+    return out, per_row
+
+
+class _Blocks:
+    """The points of a batch of clouds in Z-order blocks of `size`, each with its bounding box.
+
+    Blocks are consecutive points in Morton order (an adaptive partition: `size` points each,
+    whatever the density). `planes (3, B*NB + 1, size)` holds their coordinates axis by axis and
+    `idx (B*NB + 1, size)` their original indices; padding slots of a cloud's last block, and the
+    trailing dummy block `dummy` that pads block lists, are `inf` points with index `N`
+    (infinite squared distance, so never selected). `lo`, `hi (B, NB, 3)` are the exact boxes of
+    the real points; `flo`, `fhi` the same flattened with an `inf` box for the dummy.
+    """
+
+    def __init__(self, points: torch.Tensor, size: int):
+        b, n, _ = points.shape
+        dev, dt = points.device, points.dtype
+        self.box = points.amin(dim=1, keepdim=True), points.amax(dim=1, keepdim=True)  # (B, 1, 3) each
+        self.code, perm = torch.sort(_morton_codes(points, *self.box), dim=1)  # (B, N) each
+        nb = -(-n // size)
+        pad = nb * size - n
+        full = torch.cat([perm, perm[:, -1:].expand(b, pad)], dim=1)  # (B, NB*size): pad repeats the last
+        xs = torch.gather(points, 1, full.unsqueeze(-1).expand(b, nb * size, 3)).view(b, nb, size, 3)
+        self.sorted = xs.view(b, nb * size, 3)[:, :n]  # (B, N, 3): Morton order
+        self.lo, self.hi = xs.amin(dim=2), xs.amax(dim=2)  # (B, NB, 3): padding repeats a real point
+        planes = xs.permute(3, 0, 1, 2).contiguous()  # (3, B, NB, size)
+        idx = full.view(b, nb, size).clone()  # (B, NB, size)
+        if pad:
+            planes[:, :, -1, size - pad:] = float("inf")
+            idx[:, -1, size - pad:] = n
+        inf = torch.full((3, 1, size), float("inf"), dtype=dt, device=dev)
+        self.planes = torch.cat([planes.view(3, b * nb, size), inf], dim=1)  # (3, B*NB + 1, size)
+        self.idx = torch.cat([idx.view(b * nb, size), torch.full((1, size), n, dtype=torch.int64, device=dev)])
+        self.flo = torch.cat([self.lo.reshape(-1, 3), inf[:, 0, :1].T])  # (B*NB + 1, 3)
+        self.fhi = torch.cat([self.hi.reshape(-1, 3), inf[:, 0, :1].T])
+        self.b, self.n, self.nb, self.size, self.dummy = b, n, nb, size, b * nb
+
+    def sq_dist(self, q: torch.Tensor, blocks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Exact squared distances `(R, W*size)` of `q (R, 3)` to the points of `blocks (R, W)`, and their indices."""
+        r, w = blocks.shape
+        p = torch.index_select(self.planes, 1, blocks.reshape(-1)).view(3, r, w * self.size)  # (3, R, C)
+        d2 = (q[:, 0:1] - p[0]).square_()  # (R, C): ((dx^2 + dy^2) + dz^2), NumPy's order
+        d2.add_((q[:, 1:2] - p[1]).square_()).add_((q[:, 2:3] - p[2]).square_())
+        return d2, torch.index_select(self.idx, 0, blocks.reshape(-1)).view(r, w * self.size)
+
+
+def _seed_bound(blocks: _Blocks, chunks: torch.Tensor, mid: torch.Tensor, k: int) -> torch.Tensor:
+    """Upper bounds `(B, J*Q)` on each query's k-th smallest computed squared distance.
+
+    `chunks (B, J, Q, 3)` are Morton-consecutive queries, `mid (B, J)` a code of each chunk. The
+    `S = 2 ceil(k / size)` blocks around the chunk's place in the points' Morton order get exact
+    distances; per query, the `ceil(k / size)`-th smallest block maximum `t` has `ceil(k / size)`
+    whole blocks (at least `k` real points: a padded block's maximum is `inf`) within `t`, so the
+    k-th smallest distance over all points is `<= t`.
+    """
+    b, nj, q, _ = chunks.shape
+    size, nb = blocks.size, blocks.nb
+    kb = -(-k // size)
+    s = min(nb, 2 * kb)
+    home = torch.searchsorted(blocks.code, mid.contiguous()) // size  # (B, J)
+    first = (home - s // 2).clamp_(0, nb - s) + (torch.arange(b, device=mid.device) * nb).unsqueeze(1)
+    seed = (first.unsqueeze(-1) + torch.arange(s, device=mid.device)).view(b * nj, s)  # (B*J, S)
+    out = torch.empty(b * nj, q, dtype=chunks.dtype, device=chunks.device)  # (B*J, Q)
+    flat = chunks.reshape(b * nj, q, 3)
+    step = max(1, _CHUNK_ELEMENTS // (q * s * size))
+    for c0 in range(0, b * nj, step):
+        c1 = min(b * nj, c0 + step)
+        qq = flat[c0:c1].reshape(-1, 3)  # (G*Q, 3)
+        d2, _ = blocks.sq_dist(qq, seed[c0:c1].repeat_interleave(q, 0))  # (G*Q, S*size)
+        bmax = d2.view(-1, s, size).amax(dim=-1)  # (G*Q, S)
+        t = torch.kthvalue(bmax, kb, dim=-1).values if kb < s else bmax.amax(dim=-1)
+        out[c0:c1] = t.view(c1 - c0, q)
+    return out.view(b, nj * q)
+
+
+def _block_search(points: torch.Tensor, queries: torch.Tensor, size: int, q: int,
+                  k: int | None = None, r2: torch.Tensor | None = None):
+    """CPU candidate search: yields `(rows (R,), d2 (R, C), idx (R, C))` covering every query.
+
+    `rows` are flat query ids `b * M + m` (a query may come twice, with equal results), `d2` the
+    exact squared distances of its candidates and `idx` their indices (`N` for padding, at
+    `d2 = inf`). The candidates of a query hold every point that can matter:
+
+    - ball query (`r2`): every point with computed `d2 < r2`;
+    - kNN (`k`): every point with computed `d2 <= tau_q`, `tau_q` an upper bound on the query's
+      k-th smallest computed distance (`_seed_bound`), hence the k nearest with all their ties.
+
+    Points are in Z-order blocks (`_Blocks`), queries in Z-order chunks of `q`. A block is
+    skipped for a whole chunk when the gap between the chunk's box and the block's box exceeds
+    the chunk's largest bound, then per query when the gap to the query does (`_gap_sq`: the gap
+    bounds every computed distance from below, so no needed point is skipped). Chunks are taken
+    by increasing candidate count and queries by increasing width, in groups of about
+    `_CHUNK_ELEMENTS` distances, so padding stays small and memory bounded.
     """
     b, n, _ = points.shape
     m = queries.shape[1]
-    eps = torch.finfo(points.dtype).eps
-    xs, perm = torch.sort(points[..., 0], dim=1)  # (B, N) each
-    qperm = _morton_order(queries)  # (B, M)
-    q = max(1, min(32, _CHUNK_ELEMENTS // n))  # queries per chunk
-    n_chunks = -(-m // q)
-    pad = torch.cat([qperm, qperm[:, -1:].expand(b, n_chunks * q - m)], dim=1)  # (B, J*q)
-    boxes = torch.gather(queries, 1, pad.unsqueeze(-1).expand(b, n_chunks * q, 3)).view(b, n_chunks, q, 3)
-    lo, hi = boxes.amin(dim=2), boxes.amax(dim=2)  # (B, J, 3)
-    g = grow.view(b, 1, 1) * (1 + 8 * eps)
-    lo = lo - (g + 8 * eps * lo.abs())  # grown, and by the rounding bound
-    hi = hi + (g + 8 * eps * hi.abs())
-    start = torch.searchsorted(xs, lo[..., 0].contiguous(), side="left").tolist()  # (B, J): x-slab of each box
-    stop = torch.searchsorted(xs, hi[..., 0].contiguous(), side="right").tolist()  # (B, J)
-    for bi in range(b):
-        for j in range(n_chunks):
-            qi = qperm[bi, j * q:(j + 1) * q]  # (Q,): these queries
-            slab = perm[bi, start[bi][j]:stop[bi][j]]  # (L,): the box's x-slab
-            sp = points[bi, slab]  # (L, 3)
-            keep = (sp[:, 1:] >= lo[bi, j, 1:]).all(dim=1) & (sp[:, 1:] <= hi[bi, j, 1:]).all(dim=1)
-            yield bi, qi, queries[bi, qi], torch.sort(slab[keep]).values
-
-
-def _box_sq_dist(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-    """Exact squared distances `(Q, C)` of `q (Q, 3)` to `p (C, 3)`, on coordinate planes, NumPy's order."""
-    pt = p.T  # (3, C)
-    d2 = (q[:, 0:1] - pt[0]).square_()  # (Q, C)
-    return d2.add_((q[:, 1:2] - pt[1]).square_()).add_((q[:, 2:3] - pt[2]).square_())
+    dev = points.device
+    blocks = _Blocks(points, size)
+    qcode, qperm = torch.sort(_morton_codes(queries, *blocks.box), dim=1)  # (B, M)
+    nj = -(-m // q)
+    qpad = nj * q - m
+    qperm = torch.cat([qperm, qperm[:, -1:].expand(b, qpad)], dim=1)  # (B, J*Q): pad repeats the last
+    qcode = torch.cat([qcode, qcode[:, -1:].expand(b, qpad)], dim=1)
+    qs = torch.gather(queries, 1, qperm.unsqueeze(-1).expand(b, nj * q, 3))  # (B, J*Q, 3)
+    chunks = qs.view(b, nj, q, 3)
+    if k is not None:
+        tau = _seed_bound(blocks, chunks, qcode.view(b, nj, q)[:, :, q // 2], k)  # (B, J*Q)
+        keep = torch.le  # a block is needed if its gap is <= tau
+    else:
+        tau = r2.expand(b, nj * q)
+        keep = torch.lt  # ... or < r2
+    clo, chi = chunks.amin(dim=2), chunks.amax(dim=2)  # (B, J, 3)
+    tchunk = tau.view(b, nj, q).amax(dim=-1)  # (B, J)
+    cmask = torch.empty(b, nj, blocks.nb, dtype=torch.bool, device=dev)  # (B, J, NB)
+    step = max(1, _CHUNK_ELEMENTS // (3 * b * blocks.nb))
+    for j0 in range(0, nj, step):
+        j1 = min(nj, j0 + step)
+        gap = _gap_sq(clo[:, j0:j1, None], chi[:, j0:j1, None], blocks.lo[:, None], blocks.hi[:, None])
+        cmask[:, j0:j1] = keep(gap, tchunk[:, j0:j1, None])
+    cmask = cmask.view(b * nj, blocks.nb)
+    count = cmask.sum(dim=1)  # (B*J,)
+    order = torch.argsort(count)
+    counts = count[order].tolist()
+    qid = (qperm + (torch.arange(b, device=dev) * m).unsqueeze(1)).view(b * nj, q)  # (B*J, Q): flat ids
+    qs, tau = qs.view(b * nj, q, 3), tau.view(b * nj, q)
+    block_id = torch.arange(blocks.nb, device=dev) + (torch.arange(b, device=dev) * blocks.nb).repeat_interleave(nj).unsqueeze(1)
+    s, total = 0, b * nj
+    while s < total:
+        if counts[s] == 0:  # no candidate for any query of the chunk (ball query only)
+            s += 1
+            continue
+        e = s + 1
+        while e < total and (e + 1 - s) * q * counts[e] <= _CHUNK_ELEMENTS // 4:
+            e += 1
+        ch = order[s:e]  # (G,): these chunks
+        g = ch.numel()
+        cand, _ = _compact(cmask[ch], block_id[ch], blocks.dummy)  # (G, W): the chunks' blocks
+        qq = qs[ch]  # (G, Q, 3)
+        gap = _gap_sq(qq[:, :, None], qq[:, :, None], blocks.flo[cand][:, None], blocks.fhi[cand][:, None])  # (G, Q, W)
+        mine, width = _compact(keep(gap, tau[ch, :, None]).view(g * q, -1), cand.repeat_interleave(q, 0), blocks.dummy)
+        by_width = torch.argsort(width)  # (G*Q,)
+        widths = width[by_width].tolist()
+        ids, qq = qid[ch].view(-1), qq.view(g * q, 3)
+        r0 = 0
+        while r0 < g * q:
+            if widths[r0] == 0:
+                r0 += 1
+                continue
+            r1 = r0 + 1  # rows of similar width (within 25 %), about _CHUNK_ELEMENTS distances
+            while r1 < g * q and widths[r1] <= 1.25 * widths[r0] + 1 and (r1 + 1 - r0) * widths[r1] * size <= _CHUNK_ELEMENTS:
+                r1 += 1
+            rows = by_width[r0:r1]
+            d2, idx = blocks.sq_dist(qq[rows], mine[rows, :widths[r1 - 1]])  # (R, C)
+            yield ids[rows], d2, idx
+            r0 = r1
+        s = e
 
 
 def _ball_query_slabs(points, centers, radius: float, r2: torch.Tensor, out: torch.Tensor) -> None:
-    """CPU ball query: each Z-order chunk of centres against the points of its box grown by the radius.
+    """CPU ball query on Z-order blocks (`_block_search`): the exact rule on each ball's candidates.
 
-    Every ball lies inside its chunk's grown box (`_box_chunks`); the exact rule is applied to
-    the box's points, which are in index order.
+    Per centre, the candidates' indices where `d2 < r2` (others: `N`) and the `nsample` smallest
+    of them (`topk`) are the first `nsample` inside the ball in increasing index order; empty
+    balls take the nearest point (`_knn_blocks` with k = 1: ties to the lower index).
     """
     b, n, _ = points.shape
+    m = centers.shape[1]
     nsample = out.shape[-1]
-    grow = torch.full((b,), radius, dtype=points.dtype, device=points.device)
-    for bi, qi, c, cand in _box_chunks(points, centers, grow):
-        d2 = _box_sq_dist(c, points[bi, cand])  # (Q, C)
-        idx, count = _take_first(cand.expand(len(qi), -1), d2 < r2, nsample)  # (Q, S)
-        empty = count == 0
-        if bool(empty.any()):
-            rows = torch.nonzero(empty).squeeze(1)
-            idx[rows] = _nearest(points[bi].expand(len(rows), n, 3), c[rows])
-        out[bi, qi] = idx
+    flat = out.view(b * m, nsample)
+    slot = torch.arange(nsample, device=points.device)
+    found = torch.zeros(b * m, dtype=torch.bool, device=points.device)  # (B*M,): a point inside the ball
+    for rows, d2, idx in _block_search(points, centers, _BALL_BLOCK, _BALL_CHUNK, r2=r2):
+        key = torch.where(d2 < r2, idx, n)  # (R, C): inside -> index, outside -> N
+        take = min(nsample, key.shape[1])
+        first = torch.topk(key, take, dim=1, largest=False).values  # (R, take): ascending
+        count = (first < n).sum(dim=1, keepdim=True)  # (R, 1)
+        if take < nsample:
+            first = torch.cat([first, first[:, :1].expand(-1, nsample - take)], dim=1)
+        flat[rows] = torch.where(slot < count, first, first[:, :1])  # pad with the first found
+        found[rows[count.squeeze(1) > 0]] = True
+    missing = torch.nonzero(~found).squeeze(1)  # empty balls (searched or not)
+    for bi in torch.unique(missing // m).tolist():
+        rows = missing[missing // m == bi]
+        _, idx = _knn_blocks(points[bi:bi + 1], centers[bi:bi + 1, rows - bi * m], 1)  # (1, E, 1)
+        flat[rows] = idx[0].expand(-1, nsample)
 
 
 def _ball_query_dense(points, centers, radius: float, r2: torch.Tensor, out: torch.Tensor) -> None:
@@ -350,8 +510,37 @@ def _knn(points: torch.Tensor, queries: torch.Tensor, k: int) -> tuple[torch.Ten
     return dist, idx
 
 
+def _knn_blocks(points: torch.Tensor, queries: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """CPU kNN selection on Z-order blocks (`_block_search`): `(dist, idx)`, each `(B, M, k)`.
+
+    Each query's candidates hold its k nearest with all their ties. Ranking is by (computed `d2`,
+    index): in float32 one int64 key per candidate, `d2`'s bits (monotone for `d2 >= 0`) above the
+    index, and `topk` of the k smallest keys; otherwise the candidates are put in index order and
+    a stable sort by `d2` keeps the lower index first on ties.
+    """
+    b, n, _ = points.shape
+    m = queries.shape[1]
+    dist = torch.empty(b * m, k, dtype=points.dtype, device=points.device)  # (B*M, k)
+    index = torch.empty(b * m, k, dtype=torch.int64, device=points.device)
+    for rows, d2, idx in _block_search(points, queries, _KNN_BLOCK, _KNN_CHUNK, k=k):
+        if d2.dtype == torch.float32:
+            key = (d2.view(torch.int32).long() << 32) | idx  # (R, C): (d2, index) in one integer
+            top = torch.topk(key, k, dim=1, largest=False).values  # (R, k): ascending
+            dist[rows] = (top >> 32).int().view(torch.float32).sqrt()
+            index[rows] = top & 0xFFFFFFFF
+        else:
+            by_index = torch.sort(idx, dim=1).indices  # (R, C)
+            idx, d2 = torch.gather(idx, 1, by_index), torch.gather(d2, 1, by_index)
+            d2, order = torch.sort(d2, dim=1, stable=True)  # ascending; ties keep index order
+            dist[rows] = d2[:, :k].sqrt()
+            index[rows] = torch.gather(idx, 1, order[:, :k])
+    return dist.view(b, m, k), index.view(b, m, k)
+
+
 def _knn_select(points: torch.Tensor, queries: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The selection of `knn` (see there), chunk by chunk of queries."""
+    """The selection of `knn` (see there): Z-order blocks on CPU, chunks of queries elsewhere."""
+    if points.device.type == "cpu":
+        return _knn_blocks(points, queries, k)
     b, n, _ = points.shape
     m = queries.shape[1]
     pre = _Prefilter(points, queries)
