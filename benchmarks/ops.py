@@ -29,6 +29,7 @@ average before and after is written beside the table.
 
     python benchmarks/ops.py                      # writes benchmarks/results/ops.md
     python benchmarks/ops.py --repeats 3 --out /tmp/ops.md
+    python benchmarks/ops.py --only knn,normals --out /tmp/ops.md   # a subset
 """
 from __future__ import annotations
 
@@ -185,8 +186,15 @@ def main(argv=None) -> None:
                     help="threads of the peers (cKDTree workers, fpsample pool); -1: all cores")
     ap.add_argument("--device", default="cpu", help="device of the fast path (peers and reference: CPU)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--only", default="", help="comma-separated subset of fps,ball_query,knn,three_nn,normals,losses "
+                    "(default: all; ball_query and three_nn use the FPS picks, computed either way)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "ops.md")
     args = ap.parse_args(argv)
+    only = {w.strip() for w in args.only.split(",") if w.strip()}
+    unknown = only - {"fps", "ball_query", "knn", "three_nn", "normals", "losses"}
+    if unknown:
+        ap.error(f"--only: unknown op(s) {sorted(unknown)}")
+    want = lambda op: not only or op in only  # noqa: E731
     global WORKERS
     WORKERS = args.peer_workers
     pool_size = os.cpu_count() if args.peer_workers == -1 else args.peer_workers
@@ -218,97 +226,103 @@ def main(argv=None) -> None:
     # FPS 8192 -> 1024
     x8 = t(pc1_8k)
     fps_fast = fast.farthest_point_sample(x8, 1024).cpu().numpy()
-    fps_ref = np.stack([reference.farthest_point_sample(p, 1024) for p in pc1_8k[:rc]])
-    import fpsample
-    p32 = np.ascontiguousarray(pc1_8k, dtype=np.float32)
-    fps_peer = [fpsample.fps_sampling(p, 1024, start_idx=0) for p in p32]
-    peers = {"fpsample.fps_sampling (1 thread)": peer_fps(p32, 1024, 1)}
-    if (pool_size or 1) > 1:
-        peers[f"fpsample.fps_sampling ({pool_size} threads, one cloud each)"] = peer_fps(p32, 1024, pool_size)
-    peer_times = {name: median_time(fn, args.repeats) for name, fn in peers.items()}
-    best = min(peer_times, key=peer_times.get)
-    check = (agree_idx(fps_fast[:rc], fps_ref) + f"; fpsample = ref "
-             f"{100.0 * float(np.mean(np.stack(fps_peer)[:rc].astype(np.int64) == fps_ref)):.2f} %")
-    add("farthest_point_sample 8192->1024", lambda: fast.farthest_point_sample(x8, 1024), peers[best], best,
-        lambda: [reference.farthest_point_sample(p, 1024) for p in pc1_8k[:rc]], check)
-    for h in (3, 5, 7):
-        fn = lambda h=h: [fpsample.bucket_fps_kdline_sampling(p, 1024, h=h, start_idx=0) for p in p32]  # noqa: E731
-        got = fn()
-        same = sum(bool(np.array_equal(g, v)) for g, v in zip(got, fps_peer))
-        rows.append((f"  (info) fpsample.bucket_fps_kdline h={h}", None, median_time(fn, args.repeats),
-                     "bucket variant: not the peer (not exact FPS from index 0)", None,
-                     f"equals vanilla in {same}/{B} clouds; first index {int(got[0][0])}"))
+    x2 = t(pc1_2k)
+    if want("fps"):
+        fps_ref = np.stack([reference.farthest_point_sample(p, 1024) for p in pc1_8k[:rc]])
+        import fpsample
+        p32 = np.ascontiguousarray(pc1_8k, dtype=np.float32)
+        fps_peer = [fpsample.fps_sampling(p, 1024, start_idx=0) for p in p32]
+        peers = {"fpsample.fps_sampling (1 thread)": peer_fps(p32, 1024, 1)}
+        if (pool_size or 1) > 1:
+            peers[f"fpsample.fps_sampling ({pool_size} threads, one cloud each)"] = peer_fps(p32, 1024, pool_size)
+        peer_times = {name: median_time(fn, args.repeats) for name, fn in peers.items()}
+        best = min(peer_times, key=peer_times.get)
+        check = (agree_idx(fps_fast[:rc], fps_ref) + f"; fpsample = ref "
+                 f"{100.0 * float(np.mean(np.stack(fps_peer)[:rc].astype(np.int64) == fps_ref)):.2f} %")
+        add("farthest_point_sample 8192->1024", lambda: fast.farthest_point_sample(x8, 1024), peers[best], best,
+            lambda: [reference.farthest_point_sample(p, 1024) for p in pc1_8k[:rc]], check)
+        for h in (3, 5, 7):
+            fn = lambda h=h: [fpsample.bucket_fps_kdline_sampling(p, 1024, h=h, start_idx=0) for p in p32]  # noqa: E731
+            got = fn()
+            same = sum(bool(np.array_equal(g, v)) for g, v in zip(got, fps_peer))
+            rows.append((f"  (info) fpsample.bucket_fps_kdline h={h}", None, median_time(fn, args.repeats),
+                         "bucket variant: not the peer (not exact FPS from index 0)", None,
+                         f"equals vanilla in {same}/{B} clouds; first index {int(got[0][0])}"))
 
     # ball query: 1024 FPS centres, r = 0.5, nsample 16, in 8192 points
-    centers = np.take_along_axis(pc1_8k, fps_fast[..., None], axis=1)  # (B, 1024, 3)
-    c8 = t(centers)
-    bq_fast = fast.ball_query(x8, c8, 0.5, 16).cpu().numpy()
-    bq_ref = np.stack([reference.ball_query(pc1_8k[b], centers[b], 0.5, 16) for b in range(rc)])
-    fill = float(np.mean([len(np.unique(r)) for r in bq_fast.reshape(-1, 16)]))
-    add("ball_query 1024 x 16 in 8192, r=0.5", lambda: fast.ball_query(x8, c8, 0.5, 16),
-        peer_ball_query(pc1_8k, centers, 0.5, 16), "cKDTree.query_ball_point + first-16/pad",
-        lambda: [reference.ball_query(pc1_8k[b], centers[b], 0.5, 16) for b in range(rc)],
-        agree_idx(bq_fast[:rc], bq_ref) + f"; {fill:.1f} distinct of 16 per ball")
+    if want('ball_query'):
+        centers = np.take_along_axis(pc1_8k, fps_fast[..., None], axis=1)  # (B, 1024, 3)
+        c8 = t(centers)
+        bq_fast = fast.ball_query(x8, c8, 0.5, 16).cpu().numpy()
+        bq_ref = np.stack([reference.ball_query(pc1_8k[b], centers[b], 0.5, 16) for b in range(rc)])
+        fill = float(np.mean([len(np.unique(r)) for r in bq_fast.reshape(-1, 16)]))
+        add("ball_query 1024 x 16 in 8192, r=0.5", lambda: fast.ball_query(x8, c8, 0.5, 16),
+            peer_ball_query(pc1_8k, centers, 0.5, 16), "cKDTree.query_ball_point + first-16/pad",
+            lambda: [reference.ball_query(pc1_8k[b], centers[b], 0.5, 16) for b in range(rc)],
+            agree_idx(bq_fast[:rc], bq_ref) + f"; {fill:.1f} distinct of 16 per ball")
 
     # kNN k = 64, 2048 in 2048
-    x2 = t(pc1_2k)
-    _, kn_fast = fast.knn(x2, x2, 64)
-    kn_ref = np.stack([reference.knn(pc1_2k[b], pc1_2k[b], 64)[1] for b in range(rc)])
-    add("knn k=64, 2048 in 2048", lambda: fast.knn(x2, x2, 64), peer_knn(pc1_2k, pc1_2k, 64),
-        "cKDTree.query (build + query)", lambda: [reference.knn(p, p, 64) for p in pc1_2k[:rc]],
-        agree_idx(kn_fast.cpu().numpy()[:rc], kn_ref))
+    if want('knn'):
+        _, kn_fast = fast.knn(x2, x2, 64)
+        kn_ref = np.stack([reference.knn(pc1_2k[b], pc1_2k[b], 64)[1] for b in range(rc)])
+        add("knn k=64, 2048 in 2048", lambda: fast.knn(x2, x2, 64), peer_knn(pc1_2k, pc1_2k, 64),
+            "cKDTree.query (build + query)", lambda: [reference.knn(p, p, 64) for p in pc1_2k[:rc]],
+            agree_idx(kn_fast.cpu().numpy()[:rc], kn_ref))
 
     # three-NN interpolation: the 1024 FPS points of the 2048 (sa1), 256 features -> 2048
-    fps_2k = fast.farthest_point_sample(x2, 1024).cpu().numpy()
-    known = np.take_along_axis(pc1_2k, fps_2k[..., None], axis=1)  # (B, 1024, 3)
-    feats = rng.standard_normal((B, known.shape[1], 256))
-    kt, ft = t(known), t(feats)
-    i_fast = fast.interpolate_three_nn(kt, ft, x2).cpu().numpy()
-    i_ref = np.stack([reference.interpolate_three_nn(known[b], feats[b], pc1_2k[b]) for b in range(rc)])
-    add(f"interpolate_three_nn {known.shape[1]}x256 -> 2048", lambda: fast.interpolate_three_nn(kt, ft, x2),
-        peer_three_nn(known, feats, pc1_2k), "cKDTree.query k=3 + NumPy weights",
-        lambda: [reference.interpolate_three_nn(known[b], feats[b], pc1_2k[b]) for b in range(rc)],
-        f"max |fast - ref| {float(np.abs(i_fast[:rc] - i_ref).max()):.1e}")
+    if want('three_nn'):
+        fps_2k = fast.farthest_point_sample(x2, 1024).cpu().numpy()
+        known = np.take_along_axis(pc1_2k, fps_2k[..., None], axis=1)  # (B, 1024, 3)
+        feats = rng.standard_normal((B, known.shape[1], 256))
+        kt, ft = t(known), t(feats)
+        i_fast = fast.interpolate_three_nn(kt, ft, x2).cpu().numpy()
+        i_ref = np.stack([reference.interpolate_three_nn(known[b], feats[b], pc1_2k[b]) for b in range(rc)])
+        add(f"interpolate_three_nn {known.shape[1]}x256 -> 2048", lambda: fast.interpolate_three_nn(kt, ft, x2),
+            peer_three_nn(known, feats, pc1_2k), "cKDTree.query k=3 + NumPy weights",
+            lambda: [reference.interpolate_three_nn(known[b], feats[b], pc1_2k[b]) for b in range(rc)],
+            f"max |fast - ref| {float(np.abs(i_fast[:rc] - i_ref).max()):.1e}")
 
     # normals k = 16 on 8192 points
-    n_fast = fast.estimate_normals(x8, 16).cpu().numpy()
-    n_ref = np.stack([reference.estimate_normals(pc1_8k[b], 16) for b in range(rc)])
-    cos = np.abs(np.sum(n_fast[:rc] * n_ref, axis=-1))
-    add("estimate_normals k=16, 8192 points", lambda: fast.estimate_normals(x8, 16), peer_normals(pc1_8k, 16),
-        "Open3D estimate_normals + orient", lambda: [reference.estimate_normals(p, 16) for p in pc1_8k[:rc]],
-        f"|cos(fast, ref)| > 0.999 for {100.0 * float(np.mean(cos > 0.999)):.2f} %")
+    if want('normals'):
+        n_fast = fast.estimate_normals(x8, 16).cpu().numpy()
+        n_ref = np.stack([reference.estimate_normals(pc1_8k[b], 16) for b in range(rc)])
+        cos = np.abs(np.sum(n_fast[:rc] * n_ref, axis=-1))
+        add("estimate_normals k=16, 8192 points", lambda: fast.estimate_normals(x8, 16), peer_normals(pc1_8k, 16),
+            "Open3D estimate_normals + orient", lambda: [reference.estimate_normals(p, 16) for p in pc1_8k[:rc]],
+            f"|cos(fast, ref)| > 0.999 for {100.0 * float(np.mean(cos > 0.999)):.2f} %")
 
     # losses, forward + backward at 2048 points
-    n2 = np.stack([reference.estimate_normals(p, 16) for p in pc2_2k])
-    pred_np = gt_2k + rng.normal(scale=0.1, size=gt_2k.shape)
-    a1, a2, ag, an = t(pc1_2k), t(pc2_2k), t(gt_2k), t(n2)
-    pred = t(pred_np).requires_grad_()
+    if want('losses'):
+        n2 = np.stack([reference.estimate_normals(p, 16) for p in pc2_2k])
+        pred_np = gt_2k + rng.normal(scale=0.1, size=gt_2k.shape)
+        a1, a2, ag, an = t(pc1_2k), t(pc2_2k), t(gt_2k), t(n2)
+        pred = t(pred_np).requires_grad_()
 
-    def fwd_bwd(fn):
-        def run():
-            pred.grad = None
-            fn().backward()
-        return run
+        def fwd_bwd(fn):
+            def run():
+                pred.grad = None
+                fn().backward()
+            return run
 
-    losses = {
-        "l2_loss": (lambda: fast.l2_loss(pred, ag), lambda b: (reference.l2_loss(pred_np[b], gt_2k[b]), reference.l2_loss_grad(pred_np[b], gt_2k[b]))),
-        "squared_l2_loss": (lambda: fast.squared_l2_loss(pred, ag), lambda b: (reference.squared_l2_loss(pred_np[b], gt_2k[b]), reference.squared_l2_loss_grad(pred_np[b], gt_2k[b]))),
-        "point_to_plane_loss": (lambda: fast.point_to_plane_loss(a1, pred, a2, an),
-                                lambda b: (reference.point_to_plane_loss(pc1_2k[b], pred_np[b], pc2_2k[b], n2[b]),
-                                           reference.point_to_plane_loss_grad(pc1_2k[b], pred_np[b], pc2_2k[b], n2[b]))),
-        "cosine_loss": (lambda: fast.cosine_loss(pred, ag), lambda b: (reference.cosine_loss(pred_np[b], gt_2k[b]), reference.cosine_loss_grad(pred_np[b], gt_2k[b]))),
-        "combined_loss": (lambda: fast.combined_loss(a1, pred, ag, a2, an),
-                          lambda b: (reference.combined_loss(pc1_2k[b], pred_np[b], gt_2k[b], pc2_2k[b], n2[b]),
-                                     reference.combined_loss_grad(pc1_2k[b], pred_np[b], gt_2k[b], pc2_2k[b], n2[b]))),
-    }
-    for name, (fast_fn, ref_fn) in losses.items():
-        single = getattr(fast, name)
-        args1 = {"point_to_plane_loss": (a1[:1], pred[:1].detach(), a2[:1], an[:1]),
-                 "combined_loss": (a1[:1], pred[:1].detach(), ag[:1], a2[:1], an[:1])}.get(name, (pred[:1].detach(), ag[:1]))
-        got = float(single(*args1))
-        want = float(ref_fn(0)[0])
-        add(f"{name} fwd+bwd, 2048 points", fwd_bwd(fast_fn), None, "-",
-            lambda: [ref_fn(b) for b in range(rc)], f"cloud 0: |fast - ref| / ref {abs(got - want) / abs(want):.1e}")
+        losses = {
+            "l2_loss": (lambda: fast.l2_loss(pred, ag), lambda b: (reference.l2_loss(pred_np[b], gt_2k[b]), reference.l2_loss_grad(pred_np[b], gt_2k[b]))),
+            "squared_l2_loss": (lambda: fast.squared_l2_loss(pred, ag), lambda b: (reference.squared_l2_loss(pred_np[b], gt_2k[b]), reference.squared_l2_loss_grad(pred_np[b], gt_2k[b]))),
+            "point_to_plane_loss": (lambda: fast.point_to_plane_loss(a1, pred, a2, an),
+                                    lambda b: (reference.point_to_plane_loss(pc1_2k[b], pred_np[b], pc2_2k[b], n2[b]),
+                                               reference.point_to_plane_loss_grad(pc1_2k[b], pred_np[b], pc2_2k[b], n2[b]))),
+            "cosine_loss": (lambda: fast.cosine_loss(pred, ag), lambda b: (reference.cosine_loss(pred_np[b], gt_2k[b]), reference.cosine_loss_grad(pred_np[b], gt_2k[b]))),
+            "combined_loss": (lambda: fast.combined_loss(a1, pred, ag, a2, an),
+                              lambda b: (reference.combined_loss(pc1_2k[b], pred_np[b], gt_2k[b], pc2_2k[b], n2[b]),
+                                         reference.combined_loss_grad(pc1_2k[b], pred_np[b], gt_2k[b], pc2_2k[b], n2[b]))),
+        }
+        for name, (fast_fn, ref_fn) in losses.items():
+            single = getattr(fast, name)
+            args1 = {"point_to_plane_loss": (a1[:1], pred[:1].detach(), a2[:1], an[:1]),
+                     "combined_loss": (a1[:1], pred[:1].detach(), ag[:1], a2[:1], an[:1])}.get(name, (pred[:1].detach(), ag[:1]))
+            got = float(single(*args1))
+            want = float(ref_fn(0)[0])
+            add(f"{name} fwd+bwd, 2048 points", fwd_bwd(fast_fn), None, "-",
+                lambda: [ref_fn(b) for b in range(rc)], f"cloud 0: |fast - ref| / ref {abs(got - want) / abs(want):.1e}")
 
     load_after = os.getloadavg()
     write(args, rows, rc, load_before, load_after, dev)

@@ -10,12 +10,19 @@ multiply-add), the order NumPy sums the three squares in; in float64 they are th
 The fast matrix-product form `|p|^2 - 2 q.p` only prefilters: it is widened by a bound on its
 rounding error (`_Prefilter`), so it never drops a point the exact rule would keep.
 
-Memory. Distances are never held for the whole problem: queries are processed in chunks of about
-`_CHUNK_ELEMENTS` distances (`# (B, m, N)` per chunk), so memory is bounded whatever `M` is.
+CPU search (ball query, kNN, and so three-NN, normals and the point-to-plane loss): points in
+Z-order blocks of 8-16 with exact bounding boxes, queries in Z-order chunks; a block is skipped for
+a chunk, then for a query, when the floating-point gap between their boxes exceeds the bound (`r^2`
+for the ball query; for kNN an upper bound on the k-th distance from the blocks near the query in
+Z-order). Rounding is monotone, so a computed gap never exceeds a computed distance: nothing
+needed is skipped, and the survivors are decided on exact distances (`_block_search`). Selection
+is one `topk` per query row (ball query: the smallest indices inside; kNN in float32: one int64
+key per candidate, `d2`'s bits above the index). Work is grouped into about `_CHUNK_ELEMENTS`
+distances, so memory is bounded whatever `M` is (plus one bool per chunk and block).
 
-Speed on CPU: one matrix product per chunk instead of eight elementwise passes; compaction by
-`nonzero` instead of a sort; no `torch.topk`/`torch.argmax` over long rows (scalar loops on CPU,
-ten times slower than the vectorised `amin`/`amax`); see `_first_argmax`, `ball_query`, `knn`.
+Accelerators: one matrix product per chunk of queries (`# (B, m, N)`, about `_CHUNK_ELEMENTS`
+distances), prefiltered as above and compacted by `nonzero`. No `torch.topk`/`torch.argmax` over
+long rows (scalar loops on CPU): see `_first_argmax` for FPS.
 """
 from __future__ import annotations
 
@@ -26,7 +33,8 @@ from ._checks import as_batched, as_int, as_positive, same_batch
 _CHUNK_ELEMENTS = 1 << 19  # distances per chunk: 2 MiB in float32, fits in L2 with its scratch buffer
 _FPS_GROUP = 256  # FPS argmax in two levels: groups of this many points
 _BALL_BLOCK, _BALL_CHUNK = 16, 32  # CPU ball query: points per Z-order block, centres per chunk
-_KNN_BLOCK, _KNN_CHUNK = 16, 16  # CPU kNN: the same (measured on FT3D-like clouds, benchmarks/ops.py)
+_KNN_BLOCK, _KNN_CHUNK = 16, 16  # CPU kNN: the same, k >= 16 (measured on FT3D-like clouds, benchmarks/ops.py)
+_KNN_SMALL_BLOCK = 8  # CPU kNN with k < 16: smaller blocks, tighter candidate sets
 
 
 def _like(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
@@ -474,12 +482,13 @@ def knn(points, queries, k):
     `dist` is Euclidean, ascending along the last axis; equal distances keep the lower index first.
     `1 <= k <= N`.
 
-    Selection without `topk` over whole rows: per query, strided groups of `g` points give
-    `G = N // g >= 4k` group minima of the matrix-product distances (`_Prefilter`, one vectorised
-    `amin`); the k-th smallest of those, `t`, bounds the k-th nearest squared distance from above
-    (k groups each hold a point within `t`). The candidates within `t` plus twice the rounding
-    bound (about `1.2 k` of them) get exact distances, in index order, and a stable sort ranks
-    them by distance with ties to the lower index: the exact answer.
+    On CPU the Z-order block search (`_knn_blocks`). Elsewhere, selection without `topk` over
+    whole rows: per query, strided groups of `g` points give `G = N // g >= 4k` group minima of the
+    matrix-product distances (`_Prefilter`, one vectorised `amin`); the k-th smallest of those, `t`,
+    bounds the k-th nearest squared distance from above (k groups each hold a point within `t`).
+    The candidates within `t` plus twice the rounding bound (about `1.2 k` of them) get exact
+    distances, in index order, and a stable sort ranks them by distance with ties to the lower
+    index: the exact answer.
     """
     points, unbatched = as_batched(points, "points")
     queries, q_unbatched = as_batched(queries, "queries")
@@ -522,7 +531,8 @@ def _knn_blocks(points: torch.Tensor, queries: torch.Tensor, k: int) -> tuple[to
     m = queries.shape[1]
     dist = torch.empty(b * m, k, dtype=points.dtype, device=points.device)  # (B*M, k)
     index = torch.empty(b * m, k, dtype=torch.int64, device=points.device)
-    for rows, d2, idx in _block_search(points, queries, _KNN_BLOCK, _KNN_CHUNK, k=k):
+    size = _KNN_BLOCK if k >= 16 else _KNN_SMALL_BLOCK
+    for rows, d2, idx in _block_search(points, queries, size, _KNN_CHUNK, k=k):
         if d2.dtype == torch.float32:
             key = (d2.view(torch.int32).long() << 32) | idx  # (R, C): (d2, index) in one integer
             top = torch.topk(key, k, dim=1, largest=False).values  # (R, k): ascending

@@ -187,3 +187,33 @@ def test_normals_of_a_plane_face_the_viewpoint_and_degenerate_cases_are_unit(pat
         np.testing.assert_allclose(np.linalg.norm(nd, axis=1), 1.0, rtol=1e-9)
     nl = as_np(mod.estimate_normals(line, k=5))
     np.testing.assert_allclose(nl[:, 0], 0.0, atol=1e-9)               # perpendicular to the line
+
+
+def _block_edge_clouds():
+    """Clouds that stress the CPU Z-order block search: ties on a grid, one repeated point, two clusters
+    far apart relative to the radius (huge extent), queries outside the points' box."""
+    rng = np.random.default_rng(5)
+    grid = rng.integers(0, 4, (300, 3)).astype(np.float64) * 0.25              # exact ties and box boundaries
+    same = np.ones((200, 3))
+    far = np.r_[rng.uniform(size=(150, 3)) * 0.1, 1e6 + rng.uniform(size=(150, 3)) * 0.1]
+    out = [(grid, np.r_[grid[:40], rng.uniform(-1, 2, (20, 3))]), (same, np.r_[same[:5], rng.uniform(size=(5, 3))]),
+           (far, np.r_[far[::7], rng.uniform(-5, 5, (10, 3)), 1e6 + rng.uniform(size=(10, 3))])]
+    return out
+
+
+@pytest.mark.parametrize("case", range(3))
+def test_block_search_edge_clouds_match_reference(case):
+    pts, q = _block_edge_clouds()[case]
+    for k in (1, 3, 17, 64):
+        dist, idx = fast.knn(pts, q, k)
+        rd, ri = reference.knn(pts, q, k)
+        np.testing.assert_array_equal(idx.numpy(), ri)
+        np.testing.assert_allclose(dist.numpy(), rd, rtol=1e-14)
+    for radius, nsample in ((0.3, 16), (0.05, 4), (2.0, 40)):
+        np.testing.assert_array_equal(fast.ball_query(pts, q, radius, nsample).numpy(),
+                                      reference.ball_query(pts, q, radius, nsample))
+    # float32: grid coordinates are exact in float32, so ties and radii decide the same way
+    if case == 0:
+        p32, q32 = torch.from_numpy(pts).float(), torch.from_numpy(q).float()
+        np.testing.assert_array_equal(fast.knn(p32, q32, 17)[1].numpy(), reference.knn(pts, q, 17)[1])
+        np.testing.assert_array_equal(fast.ball_query(p32, q32, 0.3, 16).numpy(), reference.ball_query(pts, q, 0.3, 16))
