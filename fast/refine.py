@@ -1,8 +1,10 @@
 """Voxel-based vector field refinement (paper Eq. 6-8), warping and fusion in torch (twin of reference/refine.py).
 
 Fields `v` are `(X, Y, Z, 3)` tensors in voxel units. `refine_field` gathers the band (voxels inside
-both truncation bands, observed in both when weights are given) once and iterates on it alone, so an
-iteration costs O(band), not O(volume).
+both truncation bands, observed in both when weights are given) once, by flat index, and iterates on it
+alone, so an iteration costs O(band), not O(volume); the gradient of phi_live at x + v is interpolated
+from central differences taken on the fly at the cell's corners (`_trilinear_with_gradient`), so no
+(X, Y, Z, 3) gradient volume is built either.
 """
 from __future__ import annotations
 
@@ -11,7 +13,10 @@ import math
 import torch
 
 from ._checks import as_int, as_positive, as_tensor, check_finite
-from .tsdf import _sdf_gradient, _trilinear, check_max_weight, check_volume
+from .tsdf import _shaped_volume, _trilinear, _trilinear_with_gradient, check_max_weight, check_volume, finite_range
+
+_SLAB = 1 << 18        # voxels per pass of the band test (a few MiB of temporaries)
+_BAND_CHUNK = 1 << 13  # band voxels iterated together (their temporaries and phi's cells stay in the L2 cache)
 
 
 def voxel_grid(shape, like: torch.Tensor) -> torch.Tensor:
@@ -25,7 +30,7 @@ def check_field(v, like: torch.Tensor, name: str = "v") -> torch.Tensor:
     if tuple(v.shape) != tuple(like.shape) + (3,):
         raise ValueError(f"{name} has shape {tuple(v.shape)} but the volumes are {tuple(like.shape)}; "
                          f"need {tuple(like.shape) + (3,)}")
-    check_finite(v, name)
+    finite_range(v, name)                                                     # one pass (isfinite().all() is 10x slower)
     return v.to(like.device, like.dtype)
 
 
@@ -39,15 +44,54 @@ def check_pair(a, b, names=("phi_live", "phi_global")) -> tuple[torch.Tensor, to
 
 def band_mask(phi_live, phi_global, weight_live=None, weight_global=None) -> torch.Tensor:
     """|phi_live| < 1 and |phi_global| < 1 (and weight > 0 in both where weights are given), `(X, Y, Z)` bool."""
-    phi_live, phi_global = check_pair(phi_live, phi_global)
-    mask = (phi_live.abs() < 1) & (phi_global.abs() < 1)
+    return _checked_band(phi_live, phi_global, weight_live, weight_global)[0]
+
+
+def _checked_band(phi_live, phi_global, weight_live=None, weight_global=None):
+    """The band mask and the validated `(phi_live, phi_global)`, in one pass over the volumes.
+
+    Slab by slab (each read once from memory, then worked on in cache) it takes each volume's extremes
+    (the finiteness check: NaN and inf reach them) and the band test in floating point:
+    max(|phi_l|, |phi_g|) - 1 < 0 and -min(w_l, w_g) < 0, folded into max(max|phi| - 1, -min w) < 0,
+    which is exact (t - 1 < 0 iff t < 1 for floats) and cheaper than boolean ops on the CPU."""
+    names = ["phi_live", "phi_global"]
+    vols = [_shaped_volume(phi_live, "phi_live"), _shaped_volume(phi_global, "phi_global")]
+    if vols[1].shape != vols[0].shape:
+        raise ValueError(f"phi_global has shape {tuple(vols[1].shape)} but phi_live has {tuple(vols[0].shape)}; "
+                         "they must match")
+    vols[1] = vols[1].to(vols[0].device, vols[0].dtype)
     for w, name in ((weight_live, "weight_live"), (weight_global, "weight_global")):
         if w is not None:
-            w = check_volume(w, name)
-            if w.shape != phi_live.shape:
-                raise ValueError(f"{name} has shape {tuple(w.shape)} but phi_live has {tuple(phi_live.shape)}; they must match")
-            mask &= w.to(phi_live.device) > 0
-    return mask
+            w = _shaped_volume(w, name)
+            if w.shape != vols[0].shape:
+                raise ValueError(f"{name} has shape {tuple(w.shape)} but phi_live has {tuple(vols[0].shape)}; "
+                                 "they must match")
+            vols.append(w.to(vols[0].device))
+            names.append(name)
+    X, Y, Z = vols[0].shape
+    mask = torch.empty((X, Y, Z), dtype=torch.bool, device=vols[0].device)
+    extremes = []
+    slab = max(1, _SLAB // (Y * Z))
+    for i in range(0, X, slab):
+        s = [v[i:i + slab] for v in vols]
+        extremes.append(torch.stack([torch.stack(torch.aminmax(v)).to(torch.float64) for v in s]))  # (V, 2)
+        t = torch.maximum(s[0].abs(), s[1].abs()).sub_(1.0)                   # max |phi| - 1
+        if len(s) > 2:
+            w = torch.minimum(s[2], s[3]) if len(s) == 4 else s[2].clone()
+            t = torch.maximum(t, w.neg_().to(t.dtype))
+        torch.lt(t, 0, out=mask[i:i + slab])
+    finite = torch.isfinite(torch.stack(extremes)).all(dim=0).all(dim=1).tolist()
+    for ok, v, name in zip(finite, vols, names):
+        if not ok:
+            check_finite(v, name)                                             # names the first bad element
+    return mask, vols[0], vols[1]
+
+
+def _band(mask: torch.Tensor):
+    """Flat indices `(M,)` of the True voxels of an `(X, Y, Z)` mask and their voxel coordinates `(3, M)` (int64)."""
+    flat = torch.nonzero(mask.reshape(-1)).squeeze(1)
+    _, Y, Z = mask.shape
+    return flat, torch.stack([flat // (Y * Z), (flat // Z) % Y, flat % Z])
 
 
 def _check_mask(mask, like: torch.Tensor) -> torch.Tensor:
@@ -63,9 +107,9 @@ def refine_energy(phi_live, phi_global, v, mask=None) -> torch.Tensor:
     """Eq. 6: 0.5 * sum over `mask` of (phi_live(x + v) - phi_global(x))^2 (a 0-d tensor)."""
     phi_live, phi_global = check_pair(phi_live, phi_global)
     v = check_field(v, phi_live)
-    mask = _check_mask(mask, phi_live)
-    x = voxel_grid(phi_live.shape, phi_live)[mask] + v[mask]                  # (M, 3)
-    residual = _trilinear(phi_live[..., None], x)[:, 0] - phi_global[mask]
+    flat, idx = _band(_check_mask(mask, phi_live))
+    x = idx.T.to(v.dtype) + v.reshape(-1, 3).index_select(0, flat)           # (M, 3)
+    residual = _trilinear(phi_live[..., None], x)[:, 0] - phi_global.reshape(-1).index_select(0, flat)
     return 0.5 * (residual ** 2).sum()
 
 
@@ -74,37 +118,38 @@ def refine_energy_grad(phi_live, phi_global, v, mask=None) -> torch.Tensor:
     trilinearly; `(X, Y, Z, 3)`, zero outside `mask`."""
     phi_live, phi_global = check_pair(phi_live, phi_global)
     v = check_field(v, phi_live)
-    mask = _check_mask(mask, phi_live)
-    idx = torch.nonzero(mask)                                                 # (M, 3)
-    out = torch.zeros_like(v)
-    out[mask] = _band_grad(phi_live[..., None], _sdf_gradient(phi_live), phi_global[mask], idx.to(v.dtype), v[mask])
+    flat, x = _band(_check_mask(mask, phi_live))
+    out = torch.zeros(v.shape, dtype=v.dtype, device=v.device)
+    grad = _band_grad(phi_live, phi_global.reshape(-1).index_select(0, flat), x.to(v.dtype),
+                      v.reshape(-1, 3).index_select(0, flat).T)
+    out.view(-1, 3).index_copy_(0, flat, grad.T)
     return out
 
 
-def _band_grad(live: torch.Tensor, grad_live: torch.Tensor, target: torch.Tensor, x: torch.Tensor,
-               v: torch.Tensor) -> torch.Tensor:
-    """Eq. 8 on M band voxels: x (M, 3) voxel coordinates, v (M, 3), target (M,) -> (M, 3)."""
-    p = x + v
-    residual = _trilinear(live, p)[:, 0] - target                             # (M,)
-    return residual[:, None] * _trilinear(grad_live, p)                       # (M, 3)
+def _band_grad(live: torch.Tensor, target: torch.Tensor, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Eq. 8 on M band voxels: live (X, Y, Z), x (3, M) voxel coordinates, v (3, M), target (M,) -> (3, M)."""
+    value, grad = _trilinear_with_gradient(live, x + v)                       # phi_live(x + v), grad phi_live(x + v)
+    return (value - target) * grad                                            # (3, M)
 
 
 def refine_field(phi_live, phi_global, v0, iterations=30, step=0.1, weight_live=None, weight_global=None):
     """Eq. 7: v <- v - step * E'(v), a fixed number of iterations over the band; returns the new field."""
-    phi_live, phi_global = check_pair(phi_live, phi_global)
-    v = check_field(v0, phi_live, "v0").clone()
+    mask, phi_live, phi_global = _checked_band(phi_live, phi_global, weight_live, weight_global)
+    v = check_field(v0, phi_live, "v0").clone(memory_format=torch.contiguous_format)
     iterations = as_int(iterations, "iterations", low=0)
     step = as_positive(step, "step")
-    mask = band_mask(phi_live, phi_global, weight_live, weight_global)
-    idx = torch.nonzero(mask)                                                 # (M, 3) band voxels
-    x = idx.to(phi_live.dtype)
-    target = phi_global[mask]                                                 # (M,)
-    live = phi_live[..., None]
-    grad_live = _sdf_gradient(phi_live)                                       # (X, Y, Z, 3), fixed
-    vb = v[mask]                                                              # (M, 3)
-    for _ in range(iterations):
-        vb = vb - step * _band_grad(live, grad_live, target, x, vb)
-    v[mask] = vb
+    flat, x = _band(mask)                                                     # (M,), (3, M) band voxels
+    x = x.to(phi_live.dtype)
+    target = phi_global.reshape(-1).index_select(0, flat)                     # (M,)
+    rows = v.view(-1, 3)
+    vb = rows.index_select(0, flat).T.contiguous()                            # (3, M): points along the last axis
+    for c in range(0, flat.numel(), _BAND_CHUNK):                             # voxels evolve independently: all the
+        s = slice(c, c + _BAND_CHUNK)                                         # iterations of a cache-sized chunk
+        xc, tc, vc = x[:, s], target[s], vb[:, s]                             # at a time
+        for _ in range(iterations):
+            vc = vc - step * _band_grad(phi_live, tc, xc, vc)
+        vb[:, s] = vc
+    rows.index_copy_(0, flat, vb.T)
     return v
 
 

@@ -363,6 +363,55 @@ def _trilinear(volume: torch.Tensor, coords: torch.Tensor, derivative: bool = Fa
     return torch.stack(out, dim=-1)                                           # (N, C, 3)
 
 
+def _trilinear_with_gradient(phi: torch.Tensor, coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """`_trilinear(phi, p)[:, 0]` and `_trilinear(_sdf_gradient(phi), p).T` at the points p = `coords.T`
+    of an `(X, Y, Z)` volume, `coords` `(3, N)`: `(N,)` and `(3, N)`, without the `(X, Y, Z, 3)`
+    gradient volume. Points along the last axis, so every elementwise step runs over N contiguous values.
+
+    The gradient volume holds at voxel c, along axis a, (phi[hi] - phi[lo]) / (hi - lo) with
+    lo = max(c - 1, 0), hi = min(c + 1, n - 1): the central difference, one-sided at the border. At
+    the two corner layers L and L + 1 of a point's cell along a (L <= n - 2) these are
+    (phi[L + 1] - phi[max(L - 1, 0)]) / den_0 and (phi[min(L + 2, n - 1)] - phi[L]) / den_1: each
+    needs the 4 samples of phi on a line along a through the cell, at L - 1 .. L + 2 (clamped), for
+    each of the cell's 2 x 2 positions across a. So one gather of 3 axes x 4 samples x 4 lines per
+    point gives every corner value interpolation needs (the cell's own 8 values are on the lines).
+    The corner values are the gradient volume's to the bit; the weighted sums run in another order,
+    so the results agree to rounding (tests/test_recon_parity.py compares refine_field with the
+    reference)."""
+    X, Y, Z = phi.shape
+    dev, dt = coords.device, coords.dtype
+    size = torch.tensor([[X], [Y], [Z]], dtype=dt, device=dev)
+    clamped = torch.minimum(torch.clamp(coords, min=0.0), size - 1)           # (3, N), as _trilinear
+    lower = torch.minimum(torch.floor(clamped), size - 2)
+    f = clamped - lower                                                       # (3, N) in [0, 1]
+    L = lower.long()
+    index_dtype = torch.int32 if phi.numel() < 2 ** 31 else torch.int64
+    stride = (Y * Z, Z, 1)
+    base = (L[0] * stride[0] + L[1] * stride[1] + L[2]).to(index_dtype)      # (N,) the cell's first corner
+    offsets = []
+    for a in range(3):
+        o1, o2 = [ax for ax in range(3) if ax != a]
+        across = [b * stride[o1] + c * stride[o2] for b in (0, 1) for c in (0, 1)]
+        offsets.append([[p * stride[a] + q for q in across] for p in (-1, 0, 1, 2)])
+    offsets = torch.tensor(offsets, dtype=index_dtype, device=dev).reshape(48, 1)
+    lines = (offsets + base).view(3, 4, 4, -1)                               # (axis, sample, line across, N)
+    at_low = L == 0                                                           # sample L - 1 clamps to L
+    at_high = L == size.long() - 2                                            # sample L + 2 clamps to L + 1
+    steps = torch.tensor([[s] for s in stride], dtype=index_dtype, device=dev)
+    lines[:, 0] += (steps * at_low)[:, None]
+    lines[:, 3] -= (steps * at_high)[:, None]
+    s = phi.reshape(-1).index_select(0, lines.reshape(-1)).view(3, 4, 4, -1)
+    g0 = (s[:, 2] - s[:, 0]) / (2 - at_low.to(dt))[:, None]                  # (3, 4, N) gradient at layer L
+    g1 = (s[:, 3] - s[:, 1]) / (2 - at_high.to(dt))[:, None]                 # at layer L + 1
+    w0, w1 = 1 - f, f                                                         # (3, N) weights of layers L, L + 1
+    pair = torch.stack([w0, w1], dim=1)                                       # (3, 2, N)
+    across = torch.stack([(pair[o1][:, None] * pair[o2][None, :]).reshape(4, -1)
+                          for o1, o2 in ((1, 2), (0, 2), (0, 1))])           # (3, 4, N) weights across each axis
+    grad = (across * (w0[:, None] * g0 + w1[:, None] * g1)).sum(dim=1)       # (3, N)
+    value = (across[0] * (w0[0] * s[0, 1] + w1[0] * s[0, 2])).sum(dim=0)     # (N,)
+    return value, grad
+
+
 def _coords(coords_vox, like: torch.Tensor) -> torch.Tensor:
     c = as_tensor(coords_vox, "coords_vox")
     if c.dim() != 2 or c.shape[1] != 3 or c.shape[0] == 0:
