@@ -3,7 +3,8 @@
     python benchmarks/recon.py [--repeats 3] [--out benchmarks/results/recon.md]
 
 Tasks (issue 4): integrating one 640x480 depth frame into a 256^3 TSDF (the paper's Snoopy setting,
-3 mm voxels, truncation 4 voxels); one `refine_field` iteration on 256^3, restricted to the band;
+3 mm voxels, truncation 4 voxels; out of place as `fast.integrate_tsdf` returns by default, and in place
+as Open3D works); one `refine_field` iteration on 256^3, restricted to the band;
 point-to-plane ICP on 20k points (7-Scenes frame 2 -> 0, 30 iterations). Each time is the median of
 `--repeats` runs after one warm-up; all on the CPU, torch at its default
 thread count unless `--threads` says otherwise.
@@ -31,13 +32,21 @@ ITERATIONS = 30  # refine_field iterations timed (the paper's fixed count), set-
 
 
 def timed(fn, repeats: int) -> float:
+    """Median wall time of `repeats` runs after one warm-up."""
+    return timed_cpu(fn, repeats)[0]
+
+
+def timed_cpu(fn, repeats: int) -> tuple[float, float]:
+    """Median wall time and median CPU time (all threads of this process) of `repeats` runs after a warm-up:
+    CPU / wall says how many cores the call kept busy."""
     fn()  # warm-up (allocator, caches, lazy imports)
-    times = []
+    walls, cpus = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    return statistics.median(walls), statistics.median(cpus)
 
 
 def snoopy_volume():
@@ -54,10 +63,18 @@ def bench_integrate(repeats, o3d):
     T = np.eye(4)
     F64, W64 = reference.empty_volume((n, n, n))
     F32, W32 = fast.empty_volume((n, n, n), dtype=torch.float32)
+    Fi, Wi = fast.empty_volume((n, n, n), dtype=torch.float32)
     d32 = torch.from_numpy(depths[0]).float()
-    row = {"task": "integrate one 640x480 frame into 256^3 (3 mm voxels)"}
+    task = "integrate one 640x480 frame into 256^3 (3 mm voxels)"
+    row = {"task": task}
     row["reference"] = timed(lambda: reference.integrate_tsdf(F64, W64, depths[0], K, T, origin, vs), max(1, repeats // 2))
-    row["fast"] = timed(lambda: fast.integrate_tsdf(F32, W32, d32, K, T, origin, vs), repeats)
+    row["fast"], fast_cpu = timed_cpu(lambda: fast.integrate_tsdf(F32, W32, d32, K, T, origin, vs), repeats)
+    inplace = {"task": task + ", in place (`inplace=True`, as Open3D updates its volume)", "reference": row["reference"]}
+    # the same frame again and again: weights grow, the work per call does not change
+    inplace["fast"] = timed(lambda: fast.integrate_tsdf(Fi, Wi, d32, K, T, origin, vs, inplace=True), repeats)
+    dense = timed(lambda: fast.integrate_tsdf(F32, W32, d32, K, T, origin, vs, cull=False), 1)
+    row["note"] = (f"fast returns new volumes (two 64 MiB copies included); with `cull=False` (every voxel projected, "
+                   f"no box culling) it takes {dense:.3f} s; fast kept {fast_cpu / row['fast']:.2f} cores busy")
     if o3d is not None:
         volume = o3d.pipelines.integration.UniformTSDFVolume(
             length=n * vs, resolution=n, sdf_trunc=4 * vs,
@@ -67,8 +84,13 @@ def bench_integrate(repeats, o3d):
             o3d.geometry.Image(np.zeros((480, 640, 3), np.uint8)),
             o3d.geometry.Image(np.round(depths[0] * 1000).astype(np.uint16)), depth_scale=1000.0, depth_trunc=10.0,
             convert_rgb_to_intensity=False)
-        row["open3d"] = timed(lambda: volume.integrate(rgbd, intrinsic, np.eye(4)), repeats)
-    return row
+        row["open3d"], o3d_cpu = timed_cpu(lambda: volume.integrate(rgbd, intrinsic, np.eye(4)), repeats)
+        inplace["open3d"] = row["open3d"]
+        row["note"] += (f", Open3D {o3d_cpu / row['open3d']:.2f} (CPU time / wall time). Open3D's `UniformTSDFVolume.integrate` is the same dense 256^3 float32 volume, "
+                        "updated in place: it projects every voxel (no frustum or block culling, no hashing), with "
+                        "the same truncation (4 voxels) and no weight cap; it measures eta along the ray rather "
+                        "than the optical axis (one more multiply per voxel)")
+    return [row, inplace]
 
 
 def bench_refine(repeats):
@@ -93,7 +115,8 @@ def bench_refine(repeats):
     fast_it, fast_one = per_iteration(fast.refine_field, args32, repeats)
     return {"task": f"one refine_field iteration, 256^3, band of {band} voxels (set-up excluded)",
             "reference": ref_it, "fast": fast_it,
-            "note": f"one call with 1 iteration including set-up (band, gradient volume): reference {ref_one:.3f} s, "
+            "note": f"one call with 1 iteration including set-up (validation, band, copy of v0; the reference also "
+                    f"builds the (X, Y, Z, 3) gradient volume, fast does not): reference {ref_one:.3f} s, "
                     f"fast {fast_one:.3f} s"}
 
 
@@ -109,7 +132,8 @@ def bench_icp(repeats, o3d):
     rows = [{"task": "point-to-plane ICP, 20k points, 30 iterations",
              "reference": timed(lambda: reference.point_to_plane_icp(src, dst, normals, **kw), max(1, repeats // 2)),
              "fast": timed(lambda: fast.point_to_plane_icp(s32, d32, n32, **kw), repeats),
-             "note": "fast on CPU searches with SciPy's cKDTree (search='auto')"}]
+             "note": "fast on CPU searches with SciPy's cKDTree (search='auto'), re-querying only the points whose "
+                     "match the triangle inequality cannot prove unchanged"}]
     grid = timed(lambda: fast.point_to_plane_icp(s32, d32, n32, **kw, search="grid"), 1)
     rows[0]["note"] += f"; the torch grid search (search='grid', for accelerators) takes {grid:.3f} s here"
     if o3d is not None:
@@ -121,9 +145,11 @@ def bench_icp(repeats, o3d):
         def run(crit):
             return reg.registration_icp(pcd_src, pcd_dst, 0.05, np.eye(4), reg.TransformationEstimationPointToPlane(),
                                         reg.ICPConvergenceCriteria(*crit))
-        rows[0]["open3d"] = timed(lambda: run((0.0, 0.0, 30)), repeats)
+        rows[0]["open3d"], o3d_cpu = timed_cpu(lambda: run((0.0, 0.0, 30)), repeats)
         converged = timed(lambda: run((1e-6, 1e-6, 30)), repeats)
-        rows[0]["note"] += (f"; Open3D with its default stopping (1e-6, 1e-6, 30) takes {converged:.3f} s "
+        rows[0]["note"] += (f"; Open3D (`registration_icp`, point-to-plane, KD-tree built once per call, float64, "
+                            f"thresholds 0 so exactly 30 iterations) kept {o3d_cpu / rows[0]['open3d']:.2f} cores "
+                            f"busy; with its default stopping (1e-6, 1e-6, 30) it takes {converged:.3f} s "
                             "(it stops early, so that figure is not 30 iterations)")
     return rows
 
@@ -143,7 +169,7 @@ def main(argv=None) -> int:
     except ImportError:  # Open3D is optional: a test/bench extra
         o3d = None
     load_before = os.getloadavg()
-    rows = [bench_integrate(args.repeats, o3d), bench_refine(args.repeats), *bench_icp(args.repeats, o3d)]
+    rows = [*bench_integrate(args.repeats, o3d), bench_refine(args.repeats), *bench_icp(args.repeats, o3d)]
     load_after = os.getloadavg()
     lines = [
         "# Reconstruction core: speed (fast vs reference vs Open3D)", "",

@@ -27,8 +27,8 @@ class HashGrid:
     """Points bucketed into cubic cells of side `cell`, with each cell's 27-cell neighbourhood precomputed.
 
     Built once: the points sorted by cell key, then for every cell within one cell of a point (the only
-    cells whose neighbourhood holds anything) the indices of all points in its 27 neighbours, sorted and
-    padded to a `(cells, L)` table with a sentinel at infinity. A query is then one cell lookup and one
+    cells whose neighbourhood holds anything) the indices of all points in its 27 neighbours, padded to
+    a `(cells, L)` table with a sentinel at infinity. A query is then one cell lookup and one
     `(Q, L)` gather: no per-query ragged expansion.
     """
 
@@ -62,7 +62,8 @@ class HashGrid:
         self.width = int(per_cell.max())
         table = torch.full((near.numel(), self.width), n, dtype=torch.long, device=device)
         table[row, col] = candidate
-        self.table = table.sort(dim=1).values                                 # ascending index; sentinel n last
+        self.table = table                                                    # sentinel n as padding
+        self.n = n
         padded = torch.cat([points, torch.full((1, 3), float("inf"), dtype=points.dtype, device=device)])
         self.coords = padded[self.table]                                      # (D, L, 3): one row copy per query
         self.near = near
@@ -79,8 +80,10 @@ class HashGrid:
         return (cells[..., 0] * self.dims[1] + cells[..., 1]) * self.dims[2] + cells[..., 2]
 
     def nearest(self, queries: torch.Tensor):
-        """Nearest point among the 27 cells around each query: `(dist (Q,), index (Q,))`, inf / -1 if none.
-        The answer is the true nearest neighbour wherever `dist <= cell`; ties go to the lower index."""
+        """Nearest point among the 27 cells around each query and the distance of the next one there:
+        `(dist (Q,), index (Q,), second (Q,))`, inf / -1 / inf if none. The answer is the true nearest
+        neighbour wherever `dist <= cell` (ties go to the lower index), and every point outside the 27
+        cells is at least `cell` away."""
         cells = torch.floor((queries - self.low) / self.cell).long()          # (Q, 3)
         valid = ((cells >= 0) & (cells < self.dims)).all(dim=1)
         key = torch.where(valid, self._key(cells), torch.full_like(cells[:, 0], -1))
@@ -92,27 +95,44 @@ class HashGrid:
         found = slot >= 0
         slot = slot.clamp(min=0)
         d2 = ((self.coords[slot] - queries[:, None]) ** 2).sum(dim=2)        # (Q, L), inf for padding
-        best, arg = d2.min(dim=1)                                             # first minimum: the lower index
-        index = self.table[slot, arg]
+        best = d2.min(dim=1).values
+        rows = self.table[slot]                                               # (Q, L) point indices
+        index, arg = torch.where(d2 == best[:, None], rows, self.n).min(dim=1)   # ties: the lower index
+        second = d2.scatter_(1, arg[:, None], float("inf")).min(dim=1).values  # the next nearest candidate
         inf = torch.full_like(best, float("inf"))
         best = torch.where(found, best, inf)
+        second = torch.where(found, second, inf)
         index = torch.where(found & torch.isfinite(best), index, torch.full_like(index, -1))
-        return best.sqrt(), index
+        return best.sqrt(), index, second.sqrt()
 
 
 def nearest_within(grids: list[HashGrid], queries: torch.Tensor, max_distance: float):
     """Exact nearest neighbour of each query among points within `max_distance`: `(dist, index)`, -1 if none.
     `grids` go from fine to coarse, each level answering the queries the finer ones could not certify;
     the last one's cell must be >= max_distance."""
-    dist, index = grids[0].nearest(queries)
-    for finer, grid in zip(grids, grids[1:]):
-        open_ = torch.nonzero(~(dist <= finer.cell)).squeeze(1)               # not certified yet
-        if open_.numel() == 0:
-            break
-        d, i = grid.nearest(queries[open_])
-        dist[open_], index[open_] = d, i
+    dist, index, _ = _nearest_certain(grids, queries)
     index = torch.where(dist <= max_distance, index, torch.full_like(index, -1))
     return dist, index
+
+
+def _nearest_certain(grids: list[HashGrid], queries: torch.Tensor):
+    """`(first, index, second)` per query: the nearest point and its distance where a level certifies it
+    (first <= that level's cell), else inf / -1; `second` a lower bound on the distance of every other
+    point (of every point where first is inf): the next candidate found, or the level's cell."""
+    first = torch.full((queries.shape[0],), float("inf"), dtype=queries.dtype, device=queries.device)
+    second = first.clone()
+    index = torch.full((queries.shape[0],), -1, dtype=torch.long, device=queries.device)
+    open_ = torch.arange(queries.shape[0], device=queries.device)
+    for grid in grids:
+        d, i, s = grid.nearest(queries[open_])
+        sure = d <= grid.cell
+        rows = open_[sure]
+        first[rows], index[rows], second[rows] = d[sure], i[sure], torch.clamp(s[sure], max=grid.cell)
+        second[open_[~sure]] = torch.clamp(d[~sure], max=grid.cell)           # nothing within reach yet
+        open_ = open_[~sure]
+        if open_.numel() == 0:
+            break
+    return first, index, second
 
 
 def rodrigues(omega: torch.Tensor) -> torch.Tensor:
@@ -144,57 +164,88 @@ def _points(x, name: str) -> torch.Tensor:
     return t
 
 
-class KDTreeSearch:
-    """The CPU correspondence search: SciPy's cKDTree over `dst`, built once, with certified reuse.
+class _ReusingSearch:
+    """Exact nearest neighbours of a fixed `dst` for a sequence of slowly moving queries (ICP), querying
+    again only the points whose answer the triangle inequality cannot prove unchanged.
 
-    ICP moves the source a little per iteration, so most nearest neighbours do not change, and that can
-    be proved without searching. An exact query at position p0 (k = 2, up to `bound` = 2 max_distance)
-    gives the nearest distance r1 (index j) and the second one r2 (or `bound` when there is none
-    nearer). At the next position p, |p - p0| = delta, the triangle inequality gives
-    |p - y_j| <= r1 + delta and |p - y_k| >= r2 - delta for every other k: if r1 + 2 delta < r2, j is
-    still the unique nearest point, no query needed; if nothing lay within `bound` of p0 and
-    delta < bound - max_distance, nothing lies within max_distance of p. Only the other points are
-    queried again (and become the new p0). The result is exactly that of querying every point every
-    iteration; on 7-Scenes (20k points, 30 iterations) about 2% of the queries are left after
-    iteration 5. A tie at a query (r1 = r2) goes to the lower of the two indices returned (so the
-    lower index of any two-way tie; the tree picks the two among three or more)."""
+    An exact query at position p0 gives the nearest distance r1 (index j) and a lower bound r2 on the
+    distance of every other point (the second nearest, or how far the search looked). At the next
+    position p, |p - p0| = delta, the triangle inequality gives |p - y_j| <= r1 + delta and
+    |p - y_k| >= r2 - delta for every other k: while r1 + 2 delta < r2, j is still the unique nearest
+    point, no query needed. Where nothing was found (r2 bounds the distance of every point) and
+    r2 - delta > max_distance, nothing lies within max_distance. The other points are queried again
+    and become the new p0; both tests keep a slack of 64 machine epsilons of the distances' dtype
+    times the coordinates' magnitude, more than the rounding of the distances. So every answer is
+    that of querying every point every iteration; on 7-Scenes (20k points, 30 iterations) about 2%
+    of the queries are left after iteration 5."""
+
+    def __init__(self, dst: torch.Tensor, max_distance: float):
+        self.dst64 = dst.detach().double()
+        self.scale = float(self.dst64.abs().max())
+        self.ref = None                                                       # p0 of each query, (N, 3) float64
+
+    def _query(self, queries: torch.Tensor):
+        """`(first, index, second)` for `queries`: float64 distances, int64 indices (-1: none)."""
+        raise NotImplementedError
+
+    def __call__(self, queries: torch.Tensor, max_distance: float):
+        p = queries.detach().double()
+        if self.ref is None or self.ref.shape != p.shape:
+            self.ref = p.clone()
+            self.first, self.index, self.second = self._query(queries)
+        else:
+            moved = (p - self.ref).norm(dim=1)
+            slack = 64 * torch.finfo(self.eps_dtype).eps * (self.scale + float(p.abs().max()) + max_distance)
+            kept = torch.where(self.index >= 0, self.first + 2 * moved + slack < self.second,
+                               self.second - moved - slack > max_distance)
+            rows = torch.nonzero(~kept).squeeze(1)
+            if rows.numel():
+                first, index, second = self._query(queries[rows])
+                self.first[rows], self.index[rows], self.second[rows], self.ref[rows] = first, index, second, p[rows]
+        dist = (p - self.dst64.index_select(0, self.index.clamp(min=0))).norm(dim=1)
+        dist = torch.where(self.index >= 0, dist, float("inf"))
+        index = torch.where(dist <= max_distance, self.index, torch.full_like(self.index, -1))
+        return dist.to(queries.dtype), index
+
+
+class KDTreeSearch(_ReusingSearch):
+    """The CPU correspondence search: SciPy's cKDTree over `dst` (built once), k = 2 queries up to
+    2 max_distance, with the certified reuse of `_ReusingSearch`. A tie at a query (r1 = r2) goes to
+    the lower of the two indices returned (so the lower index of any two-way tie; the tree picks the
+    two among three or more)."""
+
+    eps_dtype = torch.float64
 
     def __init__(self, dst: torch.Tensor, max_distance: float):
         from scipy.spatial import cKDTree  # SciPy is a dependency of the project; no torch kernel here
-        self.points = dst.detach().cpu().double().numpy()
-        self.tree = cKDTree(self.points)
+        super().__init__(dst, max_distance)
+        self.tree = cKDTree(dst.detach().cpu().double().numpy())
         self.workers = torch.get_num_threads()                                # the same cores torch may use
         self.bound = 2.0 * max_distance
-        self.ref = None                                                       # p0 of each query, (N, 3)
 
-    def _query(self, p: np.ndarray, rows: np.ndarray) -> None:
-        d, j = self.tree.query(p[rows], k=2, distance_upper_bound=self.bound, workers=self.workers)
+    def _query(self, queries: torch.Tensor):
+        d, j = self.tree.query(queries.detach().cpu().double().numpy(), k=2, distance_upper_bound=self.bound,
+                               workers=self.workers)
         tie = np.isfinite(d[:, 0]) & (d[:, 0] == d[:, 1])
-        self.index[rows] = np.where(tie, np.minimum(j[:, 0], j[:, 1]), j[:, 0])  # n where none within bound
-        self.first[rows] = d[:, 0]
-        self.second[rows] = np.minimum(d[:, 1], self.bound)                   # a lower bound when not found
-        self.ref[rows] = p[rows]
+        j = np.where(tie, np.minimum(j[:, 0], j[:, 1]), j[:, 0])
+        j = np.where(np.isfinite(d[:, 0]), j, -1)
+        second = np.minimum(d[:, 1], self.bound)                              # nothing else nearer than the bound
+        dev = queries.device
+        return (torch.from_numpy(d[:, 0]).to(dev), torch.from_numpy(j).to(dev), torch.from_numpy(second).to(dev))
 
-    def __call__(self, queries: torch.Tensor, max_distance: float):
-        p = queries.detach().cpu().double().numpy()
-        n = len(self.points)
-        if self.ref is None or self.ref.shape != p.shape:
-            self.ref = np.empty_like(p)
-            self.first, self.second = np.empty(len(p)), np.empty(len(p))
-            self.index = np.empty(len(p), dtype=np.int64)
-            self._query(p, np.arange(len(p)))
-        else:
-            moved = np.sqrt(((p - self.ref) ** 2).sum(axis=1))
-            kept = np.where(np.isfinite(self.first), self.first + 2 * moved < self.second * (1 - 1e-12),
-                            moved < (self.bound - max_distance) * (1 - 1e-12))
-            rows = np.nonzero(~kept)[0]
-            if rows.size:
-                self._query(p, rows)
-        found = self.index < n
-        dist = np.full(len(p), np.inf)
-        dist[found] = np.sqrt(((p[found] - self.points[self.index[found]]) ** 2).sum(axis=1))
-        index = np.where(dist <= max_distance, self.index, -1)
-        return (torch.from_numpy(dist).to(queries.device, queries.dtype), torch.from_numpy(index).to(queries.device))
+
+class GridSearch(_ReusingSearch):
+    """The torch correspondence search (any device): `HashGrid` levels over `dst`, with the certified
+    reuse of `_ReusingSearch`; distances in the dtype of the points."""
+
+    def __init__(self, dst: torch.Tensor, max_distance: float):
+        super().__init__(dst, max_distance)
+        self.grids = _grids(dst, max_distance)
+        self.eps_dtype = dst.dtype
+
+    def _query(self, queries: torch.Tensor):
+        first, index, second = _nearest_certain(self.grids, queries)
+        return first.double(), index, second.double()
 
 
 def point_to_plane_icp(src, dst, dst_normals, init=None, iterations=20, max_distance=0.05,
@@ -220,10 +271,7 @@ def point_to_plane_icp(src, dst, dst_normals, init=None, iterations=20, max_dist
     if search == "kdtree" or (search == "auto" and src.device.type == "cpu"):
         match = KDTreeSearch(dst, max_distance)
     else:
-        grids = _grids(dst, max_distance)
-
-        def match(queries, radius):
-            return nearest_within(grids, queries, radius)
+        match = GridSearch(dst, max_distance)
     info = {}
     for it in range(1, iterations + 1):
         Tc = T.to(src.dtype)

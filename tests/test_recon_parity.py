@@ -238,18 +238,19 @@ def test_grid_nearest_is_exact_within_the_radius(seed, radius):
     assert np.array_equal(i.numpy()[near], want[near])
 
 
+@pytest.mark.parametrize("kind", ["KDTreeSearch", "GridSearch"])
 @settings(max_examples=6)
 @given(seed=st.integers(0, 2**32 - 1), radius=st.floats(0.02, 0.3))
-def test_kdtree_search_with_certified_reuse_is_exact_at_every_step(seed, radius):
-    """KDTreeSearch keeps a match without searching when the triangle inequality proves it unchanged;
+def test_icp_searches_with_certified_reuse_are_exact_at_every_step(kind, seed, radius):
+    """The ICP searches keep a match without searching when the triangle inequality proves it unchanged;
     along a sequence of moves (small ones and jumps) every answer equals brute force: the nearest point
     within `radius` (ties between duplicated points to the lower index), -1 when there is none."""
-    from fast.icp import KDTreeSearch
+    import fast.icp
     rng = np.random.default_rng(seed)
     pts = rng.uniform(0, 1, size=(int(rng.integers(5, 400)), 3))
     dup = rng.choice(len(pts), size=len(pts) // 10, replace=False)
     pts = np.concatenate([pts, pts[dup]])                                     # exact two-way ties
-    search = KDTreeSearch(torch.from_numpy(pts), radius)
+    search = getattr(fast.icp, kind)(torch.from_numpy(pts), radius)
     queries = rng.uniform(-0.2, 1.2, size=(60, 3))
     for step in range(8):
         scale = 0.3 if step == 4 else radius * 10.0 ** -rng.uniform(0, 3)
@@ -260,3 +261,16 @@ def test_kdtree_search_with_certified_reuse_is_exact_at_every_step(seed, radius)
         assert np.array_equal(i.numpy()[~near], np.full((~near).sum(), -1))
         assert np.array_equal(i.numpy()[near], np.argmin(dist, axis=1)[near])
         np.testing.assert_allclose(d.numpy()[near], dist.min(axis=1)[near], atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["KDTreeSearch", "GridSearch"])
+def test_icp_searches_reuse_most_answers_under_small_moves(kind):
+    import fast.icp
+    rng = np.random.default_rng(0)
+    pts = torch.from_numpy(rng.uniform(0, 1, size=(2000, 3)))
+    search = getattr(fast.icp, kind)(pts, 0.1)
+    queries = pts[:500] + 0.01
+    search(queries, 0.1)
+    moved = queries + 1e-5
+    search(moved, 0.1)
+    assert (search.ref == moved).all(dim=1).float().mean() < 0.05             # at most 5% queried again
