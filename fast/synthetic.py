@@ -299,9 +299,24 @@ def _pixel_rays(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.stack([(u - CX) / FOCAL, -(v - CY) / FOCAL, np.ones_like(u, dtype=np.float64)], axis=1)
 
 
-def _render(scene: Scene, frame: int, n: int, rng: np.random.Generator) -> tuple[dict, np.ndarray]:
-    """`n` of the visible pixels with depth < MAX_DEPTH, uniformly without replacement, in random order."""
-    total = WIDTH * HEIGHT
+def crop_window(crop: float) -> tuple[int, int, int, int]:
+    """The centred pixel window `(u0, v0, width, height)` that keeps the fraction `crop` of each image side.
+
+    `crop = 1` is FlyingThings3D's whole 960 x 540 image. A smaller `crop` keeps the same camera
+    (focal length, principal point) but only the central window: a narrower field of view, so the
+    same number of points samples a smaller part of the scene, `1 / crop^2` times more densely.
+    """
+    if not isinstance(crop, (int, float)) or isinstance(crop, bool) or not 0.0 < crop <= 1.0:
+        raise ValueError(f"crop must be a number in (0, 1], got {crop!r}")
+    w, h = max(1, round(WIDTH * crop)), max(1, round(HEIGHT * crop))
+    return (WIDTH - w) // 2, (HEIGHT - h) // 2, w, h
+
+
+def _render(scene: Scene, frame: int, n: int, rng: np.random.Generator,
+            crop: float = 1.0) -> tuple[dict, np.ndarray]:
+    """`n` of the visible pixels of the crop window with depth < MAX_DEPTH, uniformly without replacement, in random order."""
+    u0, v0, width, height = crop_window(crop)
+    total = width * height
     # A uniform random subset a quarter larger than needed (Floyd's algorithm, cheap), and only if too
     # few of its pixels are closer than MAX_DEPTH, every pixel in random order: either way the first
     # `n` valid pixels are a uniform sample of the valid ones.
@@ -312,7 +327,7 @@ def _render(scene: Scene, frame: int, n: int, rng: np.random.Generator) -> tuple
             if first == total:
                 break
             chunks, pix = [], rng.permutation(total)
-        dirs = _pixel_rays((pix % WIDTH).astype(np.float64), (pix // WIDTH).astype(np.float64))
+        dirs = _pixel_rays((u0 + pix % width).astype(np.float64), (v0 + pix // width).astype(np.float64))
         hits = cast(scene, frame, dirs)
         keep = hits["t"] < MAX_DEPTH
         hits = {k: a[keep] for k, a in hits.items()}
@@ -327,15 +342,18 @@ def _render(scene: Scene, frame: int, n: int, rng: np.random.Generator) -> tuple
     return hits, _albedo_and_shade(scene, hits)
 
 
-def make_pair(rng: np.random.Generator, npoints: int = 8192, scene: Scene | None = None) -> dict:
+def make_pair(rng: np.random.Generator, npoints: int = 8192, scene: Scene | None = None, crop: float = 1.0) -> dict:
     """One frame pair in FlyingThings3D's processed format (float64 arrays, see the module docstring).
 
     `scene` defaults to ``random_scene(rng)``; `rng` then also draws the pixels of both frames.
+    `crop` < 1 keeps only the central window of both images (`crop_window`): "inside frame 2's
+    image" in the validity mask then means inside that window.
     """
-    npoints = as_int(npoints, "npoints", low=1, high=WIDTH * HEIGHT)
+    u0, v0, width, height = crop_window(crop)
+    npoints = as_int(npoints, "npoints", low=1, high=width * height)
     scene = random_scene(rng) if scene is None else scene
-    hits1, color1 = _render(scene, 1, npoints, rng)
-    hits2, color2 = _render(scene, 2, npoints, rng)
+    hits1, color1 = _render(scene, 1, npoints, rng, crop)
+    hits2, color2 = _render(scene, 2, npoints, rng, crop)
     # Where each frame-1 surface point is at frame 2, in camera 2's coordinates.
     world2 = hits1["local"].copy()                                   # planes: world = local, static
     for j, mesh in enumerate(scene.meshes):
@@ -350,7 +368,7 @@ def make_pair(rng: np.random.Generator, npoints: int = 8192, scene: Scene | None
     valid = z > 1e-6
     zs = np.where(valid, z, 1.0)
     u, v = CX + FOCAL * moved[:, 0] / zs, CY - FOCAL * moved[:, 1] / zs
-    valid &= (u >= -0.5) & (u < WIDTH - 0.5) & (v >= -0.5) & (v < HEIGHT - 0.5)
+    valid &= (u >= u0 - 0.5) & (u < u0 + width - 0.5) & (v >= v0 - 0.5) & (v < v0 + height - 0.5)
     rows = np.nonzero(valid)[0]
     hit = cast(scene, 2, moved[rows] / zs[rows, None])["t"]
     valid[rows] = hit >= z[rows] * (1 - 1e-6) - 1e-9
@@ -385,17 +403,19 @@ def _pair_rng(seed: int, split: str, index: int) -> np.random.Generator:
     return np.random.default_rng((seed, {"train": 0, "test": 1}[split], index))
 
 
-def generate(out_dir, n_train: int, n_test: int, seed: int = 0, npoints: int = 8192, progress: bool = False) -> Path:
+def generate(out_dir, n_train: int, n_test: int, seed: int = 0, npoints: int = 8192, progress: bool = False,
+             crop: float = 1.0) -> Path:
     """Write `n_train` pairs to ``out_dir/train/`` and `n_test` to ``out_dir/test/`` (``000000.npz`` ...).
 
     Deterministic: pair `i` of a split is drawn from ``default_rng((seed, split, i))``; the files
     are byte-identical for the same arguments. Points, colours and flow are stored as float32.
-    Returns `out_dir` as a Path.
+    `crop` < 1 renders only the central window of the image (`crop_window`). Returns `out_dir` as a Path.
     """
     n_train = as_int(n_train, "n_train", low=0)
     n_test = as_int(n_test, "n_test", low=0)
     seed = as_int(seed, "seed", low=0)
-    npoints = as_int(npoints, "npoints", low=1, high=WIDTH * HEIGHT)
+    _, _, width, height = crop_window(crop)
+    npoints = as_int(npoints, "npoints", low=1, high=width * height)
     out = Path(out_dir)
     bar = None
     if progress:
@@ -404,7 +424,7 @@ def generate(out_dir, n_train: int, n_test: int, seed: int = 0, npoints: int = 8
     for split, count in (("train", n_train), ("test", n_test)):
         (out / split).mkdir(parents=True, exist_ok=True)
         for i in range(count):
-            pair = make_pair(_pair_rng(seed, split, i), npoints)
+            pair = make_pair(_pair_rng(seed, split, i), npoints, crop=crop)
             arrays = {k: (a if a.dtype == bool else a.astype(np.float32)) for k, a in pair.items()}
             save_npz(out / split / f"{i:06d}.npz", arrays)
             if bar is not None:
@@ -415,20 +435,23 @@ def generate(out_dir, n_train: int, n_test: int, seed: int = 0, npoints: int = 8
 
 
 def builtin_dataset(cache_dir=None, n_train: int = 256, n_test: int = 64, seed: int = 0, npoints: int = 8192,
-                    progress: bool = True) -> Path:
+                    progress: bool = True, crop: float = 1.0) -> Path:
     """The default data set of ``python -m fast.train``: generated once, then reused.
 
     It lives in ``<cache_dir>/synthetic-<hash>`` (cache_dir defaults to ``~/.cache/flownet3dpp``,
     ``$XDG_CACHE_HOME`` respected), the hash taken over the arguments and the generator's format
     version, so other sizes or seeds get their own folder. Generation writes to a temporary folder
     renamed into place when complete, so an interrupted run never leaves a partial data set behind.
+    `crop` < 1: the central window of the image only (`crop_window`; part of the hash).
     Returns the folder (holding ``train/``, ``test/`` and ``params.json``).
     """
     from .data import default_cache_dir
 
     params = {"version": FORMAT_VERSION, "n_train": as_int(n_train, "n_train", low=0),
               "n_test": as_int(n_test, "n_test", low=0), "seed": as_int(seed, "seed", low=0),
-              "npoints": as_int(npoints, "npoints", low=1, high=WIDTH * HEIGHT)}
+              "npoints": as_int(npoints, "npoints", low=1, high=crop_window(crop)[2] * crop_window(crop)[3])}
+    if crop != 1.0:  # the whole image keeps its earlier hash (and cached folders)
+        params["crop"] = float(crop)
     key = hashlib.sha1(json.dumps(params, sort_keys=True).encode()).hexdigest()[:12]
     base = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     final = base / f"synthetic-{key}"
@@ -437,7 +460,8 @@ def builtin_dataset(cache_dir=None, n_train: int = 256, n_test: int = 64, seed: 
     base.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=base, prefix=f".synthetic-{key}-"))
     try:
-        generate(tmp, params["n_train"], params["n_test"], params["seed"], params["npoints"], progress=progress)
+        generate(tmp, params["n_train"], params["n_test"], params["seed"], params["npoints"], progress=progress,
+                 crop=crop)
         (tmp / "params.json").write_text(json.dumps(params, indent=2, sort_keys=True) + "\n")
         try:
             os.replace(tmp, final)
@@ -459,10 +483,13 @@ def main(argv=None) -> int:
     parser.add_argument("--test", type=int, default=64, help="test pairs (default 64)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--npoints", type=int, default=8192, help="points per frame (default 8192, as FlowNet3D)")
+    parser.add_argument("--crop", type=float, default=1.0,
+                        help="keep this fraction of each image side, centred: a narrower field of view, "
+                             "denser points (default 1: FlyingThings3D's whole image)")
     args = parser.parse_args(argv)
     start = time.perf_counter()
     try:
-        generate(args.out, args.train, args.test, args.seed, args.npoints, progress=True)
+        generate(args.out, args.train, args.test, args.seed, args.npoints, progress=True, crop=args.crop)
     except ValueError as exc:
         parser.error(str(exc))
     n = args.train + args.test

@@ -185,3 +185,36 @@ def test_generate_rejects_bad_arguments(tmp_path, kwargs, name):
     args = {"n_train": 1, "n_test": 0, "seed": 0, "npoints": 100} | kwargs
     with pytest.raises(ValueError, match=name):
         synthetic.generate(tmp_path, **args)
+
+
+def _pixels(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    z = points[:, 2]
+    return synthetic.CX + synthetic.FOCAL * points[:, 0] / z, synthetic.CY - synthetic.FOCAL * points[:, 1] / z
+
+
+def test_crop_keeps_the_central_window_of_both_frames_and_its_mask():
+    u0, v0, w, h = synthetic.crop_window(0.5)
+    assert (u0, v0, w, h) == (240, 135, 480, 270)
+    assert synthetic.crop_window(1.0) == (0, 0, synthetic.WIDTH, synthetic.HEIGHT)
+    pair = synthetic.make_pair(np.random.default_rng(3), 2000, crop=0.5)
+    for key in ("points1", "points2"):
+        u, v = _pixels(pair[key])
+        assert (u > u0 - 0.5).all() and (u < u0 + w - 0.5).all()
+        assert (v > v0 - 0.5).all() and (v < v0 + h - 0.5).all()
+    # Valid points land inside the window at frame 2; points that leave it are invalid.
+    u, v = _pixels(pair["points1"] + pair["flow"])
+    inside = (u >= u0 - 0.5) & (u < u0 + w - 0.5) & (v >= v0 - 0.5) & (v < v0 + h - 0.5)
+    assert not (pair["valid_mask1"] & ~inside).any()
+    assert 0.3 < pair["valid_mask1"].mean() < 1.0
+    # A narrower view samples the scene more densely: nearest-neighbour spacing shrinks.
+    from scipy.spatial import cKDTree
+    full = synthetic.make_pair(np.random.default_rng(3), 2000)
+    spacing = {name: np.median(cKDTree(p["points1"]).query(p["points1"], k=2)[0][:, 1])
+               for name, p in (("full", full), ("crop", pair))}
+    assert spacing["crop"] < 0.75 * spacing["full"]
+
+
+@pytest.mark.parametrize("crop", [0.0, -0.5, 1.5, "half", True])
+def test_crop_out_of_range_is_a_value_error(crop):
+    with pytest.raises(ValueError, match="crop"):
+        synthetic.make_pair(np.random.default_rng(0), 100, crop=crop)
