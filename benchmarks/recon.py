@@ -147,10 +147,21 @@ def bench_icp(repeats, o3d):
                                         reg.ICPConvergenceCriteria(*crit))
         rows[0]["open3d"], o3d_cpu = timed_cpu(lambda: run((0.0, 0.0, 30)), repeats)
         converged = timed(lambda: run((1e-6, 1e-6, 30)), repeats)
+        # how many iterations the default stopping ran: the k whose fixed-count result it equals
+        stopped = run((1e-6, 1e-6, 30)).transformation
+        k = next((k for k in range(1, 31) if np.array_equal(run((0.0, 0.0, k)).transformation, stopped)), None)
         rows[0]["note"] += (f"; Open3D (`registration_icp`, point-to-plane, KD-tree built once per call, float64, "
                             f"thresholds 0 so exactly 30 iterations) kept {o3d_cpu / rows[0]['open3d']:.2f} cores "
-                            f"busy; with its default stopping (1e-6, 1e-6, 30) it takes {converged:.3f} s "
-                            "(it stops early, so that figure is not 30 iterations)")
+                            f"busy; with its default stopping (1e-6, 1e-6, 30) it takes {converged:.3f} s")
+        if k is not None:
+            short = timed(lambda: fast.point_to_plane_icp(s32, d32, n32, **{**kw, "iterations": k}), repeats)
+            rows.append({"task": f"point-to-plane ICP, 20k points, {k} iterations (where Open3D's default "
+                                 "stopping ends)",
+                         "reference": timed(lambda: reference.point_to_plane_icp(src, dst, normals,
+                                                                                 **{**kw, "iterations": k}), 1),
+                         "fast": short, "open3d": converged})
+        else:
+            rows[0]["note"] += " (it stops early, so that figure is not 30 iterations)"
     return rows
 
 

@@ -277,15 +277,15 @@ def point_to_plane_icp(src, dst, dst_normals, init=None, iterations=20, max_dist
         Tc = T.to(src.dtype)
         p = src @ Tc[:3, :3].T + Tc[:3, 3]                                    # (N, 3)
         _, j = match(p, max_distance)
-        keep = j >= 0
-        m = int(keep.sum())
+        keep = torch.nonzero(j >= 0).squeeze(1)                               # matched rows (index_select beats masks)
+        m = keep.numel()
         if m < MIN_MATCHES:
             raise ValueError(
                 f"point_to_plane_icp: only {m} of {src.shape[0]} src points have a dst point within "
                 f"max_distance={max_distance} at iteration {it} (need {MIN_MATCHES}); increase max_distance "
                 "or give a better init")
-        jk = j[keep]
-        xi = point_to_plane_step(p[keep], dst[jk], dst_normals[jk])
+        jk = j.index_select(0, keep)
+        xi = point_to_plane_step(p.index_select(0, keep), dst.index_select(0, jk), dst_normals.index_select(0, jk))
         step = torch.eye(4, dtype=torch.float64, device=src.device)
         step[:3, :3] = rodrigues(xi[:3])
         step[:3, 3] = xi[3:]
