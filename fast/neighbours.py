@@ -13,9 +13,9 @@ rounding error (`_Prefilter`), so it never drops a point the exact rule would ke
 CPU search (ball query, kNN, and so three-NN, normals and the point-to-plane loss): points in
 Z-order blocks of 8-16 with exact bounding boxes, queries in Z-order chunks; a block is skipped for
 a chunk, then for a query, when the floating-point gap between their boxes exceeds the bound (`r^2`
-for the ball query; for kNN an upper bound on the k-th distance from the blocks near the query in
-Z-order). Rounding is monotone, so a computed gap never exceeds a computed distance: nothing
-needed is skipped, and the survivors are decided on exact distances (`_block_search`). Selection
+for the ball query; for kNN an upper bound on the k-th distance: the k-th smallest exact distance
+to the `2k` points around the query in Z-order, `_seed_bound`). Rounding is monotone, so a
+computed gap never exceeds a computed distance: nothing needed is skipped, and the survivors are decided on exact distances (`_block_search`). Selection
 is one `topk` per query row (ball query: the smallest indices inside; kNN in float32: one int64
 key per candidate, `d2`'s bits above the index). Work is grouped into about `_CHUNK_ELEMENTS`
 distances, so memory is bounded whatever `M` is (plus one bool per chunk and block).
@@ -33,7 +33,8 @@ from ._checks import as_batched, as_int, as_positive, same_batch
 _CHUNK_ELEMENTS = 1 << 19  # distances per chunk: 2 MiB in float32, fits in L2 with its scratch buffer
 _FPS_GROUP = 256  # FPS argmax in two levels: groups of this many points
 _BALL_BLOCK, _BALL_CHUNK = 16, 32  # CPU ball query: points per Z-order block, centres per chunk
-_KNN_BLOCK, _KNN_CHUNK = 16, 16  # CPU kNN: the same, k >= 16 (measured on FT3D-like clouds, benchmarks/ops.py)
+_KNN_BLOCK, _KNN_CHUNK = 16, 32  # CPU kNN: the same, k >= 16 (measured on FT3D-like clouds, benchmarks/ops.py)
+_SEED_WINDOW = 2  # kNN bound: exact distances to this many times k Morton neighbours per query
 _KNN_SMALL_BLOCK = 8  # CPU kNN with k < 16: smaller blocks, tighter candidate sets
 
 
@@ -289,6 +290,7 @@ class _Blocks:
         full = torch.cat([perm, perm[:, -1:].expand(b, pad)], dim=1)  # (B, NB*size): pad repeats the last
         xs = torch.gather(points, 1, full.unsqueeze(-1).expand(b, nb * size, 3)).view(b, nb, size, 3)
         self.sorted = xs.view(b, nb * size, 3)[:, :n]  # (B, N, 3): Morton order
+        self.splanes = self.sorted.permute(2, 0, 1).reshape(3, b * n)  # (3, B*N): the same, axis by axis
         self.lo, self.hi = xs.amin(dim=2), xs.amax(dim=2)  # (B, NB, 3): padding repeats a real point
         planes = xs.permute(3, 0, 1, 2).contiguous()  # (3, B, NB, size)
         idx = full.view(b, nb, size).clone()  # (B, NB, size)
@@ -311,33 +313,34 @@ class _Blocks:
         return d2, torch.index_select(self.idx, 0, blocks.reshape(-1)).view(r, w * self.size)
 
 
-def _seed_bound(blocks: _Blocks, chunks: torch.Tensor, mid: torch.Tensor, k: int) -> torch.Tensor:
-    """Upper bounds `(B, J*Q)` on each query's k-th smallest computed squared distance.
+def _seed_bound(blocks: _Blocks, qs: torch.Tensor, qcode: torch.Tensor, k: int) -> torch.Tensor:
+    """Upper bounds `(B, M)` on each query's k-th smallest computed squared distance.
 
-    `chunks (B, J, Q, 3)` are Morton-consecutive queries, `mid (B, J)` a code of each chunk. The
-    `S = 2 ceil(k / size)` blocks around the chunk's place in the points' Morton order get exact
-    distances; per query, the `ceil(k / size)`-th smallest block maximum `t` has `ceil(k / size)`
-    whole blocks (at least `k` real points: a padded block's maximum is `inf`) within `t`, so the
-    k-th smallest distance over all points is `<= t`.
+    `qs (B, M, 3)` are queries, `qcode (B, M)` their Morton codes. Each query gets exact
+    distances to the `w = min(N, _SEED_WINDOW * k)` points around its own place in the points'
+    Morton order (a window of `w` distinct real points); the k-th smallest of those, `t`, has `k`
+    points within it, so the k-th smallest distance over all points is `<= t`. Morton order keeps
+    most of a point's near neighbours close in rank, so `t` is typically within a small factor
+    of the true k-th distance (measured on FT3D-like clouds: median 1.0-1.7 x for k = 3-64).
     """
-    b, nj, q, _ = chunks.shape
-    size, nb = blocks.size, blocks.nb
-    kb = -(-k // size)
-    s = min(nb, 2 * kb)
-    home = torch.searchsorted(blocks.code, mid.contiguous()) // size  # (B, J)
-    first = (home - s // 2).clamp_(0, nb - s) + (torch.arange(b, device=mid.device) * nb).unsqueeze(1)
-    seed = (first.unsqueeze(-1) + torch.arange(s, device=mid.device)).view(b * nj, s)  # (B*J, S)
-    out = torch.empty(b * nj, q, dtype=chunks.dtype, device=chunks.device)  # (B*J, Q)
-    flat = chunks.reshape(b * nj, q, 3)
-    step = max(1, _CHUNK_ELEMENTS // (q * s * size))
-    for c0 in range(0, b * nj, step):
-        c1 = min(b * nj, c0 + step)
-        qq = flat[c0:c1].reshape(-1, 3)  # (G*Q, 3)
-        d2, _ = blocks.sq_dist(qq, seed[c0:c1].repeat_interleave(q, 0))  # (G*Q, S*size)
-        bmax = d2.view(-1, s, size).amax(dim=-1)  # (G*Q, S)
-        t = torch.kthvalue(bmax, kb, dim=-1).values if kb < s else bmax.amax(dim=-1)
-        out[c0:c1] = t.view(c1 - c0, q)
-    return out.view(b, nj * q)
+    b, m, _ = qs.shape
+    n = blocks.n
+    w = min(n, _SEED_WINDOW * k)
+    pos = torch.searchsorted(blocks.code, qcode.contiguous())  # (B, M): rank among the points
+    first = (pos - w // 2).clamp_(0, n - w) + (torch.arange(b, device=qs.device) * n).unsqueeze(1)
+    first, flat = first.view(-1), qs.reshape(b * m, 3)
+    out = torch.empty(b * m, dtype=qs.dtype, device=qs.device)  # (B*M,)
+    win = torch.arange(w, device=qs.device)
+    step = max(1, _CHUNK_ELEMENTS // w)
+    for r0 in range(0, b * m, step):
+        r1 = min(b * m, r0 + step)
+        at = (first[r0:r1, None] + win).view(-1)  # (R*w,)
+        p = torch.index_select(blocks.splanes, 1, at).view(3, r1 - r0, w)  # (3, R, w)
+        q = flat[r0:r1]
+        d2 = (q[:, 0:1] - p[0]).square_()  # (R, w): ((dx^2 + dy^2) + dz^2), NumPy's order
+        d2.add_((q[:, 1:2] - p[1]).square_()).add_((q[:, 2:3] - p[2]).square_())
+        out[r0:r1] = torch.kthvalue(d2, k, dim=-1).values if k < w else d2.amax(dim=-1)
+    return out.view(b, m)
 
 
 def _block_search(points: torch.Tensor, queries: torch.Tensor, size: int, q: int,
@@ -371,7 +374,7 @@ def _block_search(points: torch.Tensor, queries: torch.Tensor, size: int, q: int
     qs = torch.gather(queries, 1, qperm.unsqueeze(-1).expand(b, nj * q, 3))  # (B, J*Q, 3)
     chunks = qs.view(b, nj, q, 3)
     if k is not None:
-        tau = _seed_bound(blocks, chunks, qcode.view(b, nj, q)[:, :, q // 2], k)  # (B, J*Q)
+        tau = _seed_bound(blocks, qs, qcode, k)  # (B, J*Q)
         keep = torch.le  # a block is needed if its gap is <= tau
     else:
         tau = r2.expand(b, nj * q)
@@ -519,6 +522,23 @@ def _knn(points: torch.Tensor, queries: torch.Tensor, k: int) -> tuple[torch.Ten
     return dist, idx
 
 
+def _rank(d2: torch.Tensor, idx: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The k smallest `(d2, idx)` pairs of each row of `(R, C)` by (d2, index), ascending: `(dist, idx)`.
+
+    In float32 one int64 key per candidate, `d2`'s bits (monotone for `d2 >= 0`) above the index,
+    and `topk` of the k smallest keys; otherwise the candidates are put in index order and a
+    stable sort by `d2` keeps the lower index first on ties.
+    """
+    if d2.dtype == torch.float32:
+        key = (d2.view(torch.int32).long() << 32) | idx  # (R, C): (d2, index) in one integer
+        top = torch.topk(key, k, dim=1, largest=False).values  # (R, k): ascending
+        return (top >> 32).int().view(torch.float32).sqrt(), top & 0xFFFFFFFF
+    by_index = torch.sort(idx, dim=1).indices  # (R, C)
+    idx, d2 = torch.gather(idx, 1, by_index), torch.gather(d2, 1, by_index)
+    d2, order = torch.sort(d2, dim=1, stable=True)  # ascending; ties keep index order
+    return d2[:, :k].sqrt(), torch.gather(idx, 1, order[:, :k])
+
+
 def _knn_blocks(points: torch.Tensor, queries: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """CPU kNN selection on Z-order blocks (`_block_search`): `(dist, idx)`, each `(B, M, k)`.
 
@@ -533,17 +553,7 @@ def _knn_blocks(points: torch.Tensor, queries: torch.Tensor, k: int) -> tuple[to
     index = torch.empty(b * m, k, dtype=torch.int64, device=points.device)
     size = _KNN_BLOCK if k >= 16 else _KNN_SMALL_BLOCK
     for rows, d2, idx in _block_search(points, queries, size, _KNN_CHUNK, k=k):
-        if d2.dtype == torch.float32:
-            key = (d2.view(torch.int32).long() << 32) | idx  # (R, C): (d2, index) in one integer
-            top = torch.topk(key, k, dim=1, largest=False).values  # (R, k): ascending
-            dist[rows] = (top >> 32).int().view(torch.float32).sqrt()
-            index[rows] = top & 0xFFFFFFFF
-        else:
-            by_index = torch.sort(idx, dim=1).indices  # (R, C)
-            idx, d2 = torch.gather(idx, 1, by_index), torch.gather(d2, 1, by_index)
-            d2, order = torch.sort(d2, dim=1, stable=True)  # ascending; ties keep index order
-            dist[rows] = d2[:, :k].sqrt()
-            index[rows] = torch.gather(idx, 1, order[:, :k])
+        dist[rows], index[rows] = _rank(d2, idx, k)
     return dist.view(b, m, k), index.view(b, m, k)
 
 
