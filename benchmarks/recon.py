@@ -6,8 +6,9 @@ Tasks (issue 4): integrating one 640x480 depth frame into a 256^3 TSDF (the pape
 3 mm voxels, truncation 4 voxels; out of place as `fast.integrate_tsdf` returns by default, and in place
 as Open3D works); one `refine_field` iteration on 256^3, restricted to the band;
 point-to-plane ICP on 20k points (7-Scenes frame 2 -> 0, 30 iterations). Each time is the median of
-`--repeats` runs after one warm-up; all on the CPU, torch at its default
-thread count unless `--threads` says otherwise.
+`--repeats` runs after one warm-up, fast and Open3D timed in interleaved rounds (so that they share the
+machine's spells of load); all on the CPU, torch at its default thread count unless `--threads` says
+otherwise.
 """
 from __future__ import annotations
 
@@ -33,20 +34,24 @@ ITERATIONS = 30  # refine_field iterations timed (the paper's fixed count), set-
 
 def timed(fn, repeats: int) -> float:
     """Median wall time of `repeats` runs after one warm-up."""
-    return timed_cpu(fn, repeats)[0]
+    return timed_rounds({"": fn}, repeats)[""][0]
 
 
-def timed_cpu(fn, repeats: int) -> tuple[float, float]:
-    """Median wall time and median CPU time (all threads of this process) of `repeats` runs after a warm-up:
-    CPU / wall says how many cores the call kept busy."""
-    fn()  # warm-up (allocator, caches, lazy imports)
-    walls, cpus = [], []
+def timed_rounds(fns: dict, repeats: int) -> dict:
+    """Median wall and CPU time (all threads of this process) of each function, after one warm-up each,
+    timed in `repeats` interleaved rounds (f1, f2, ..., f1, f2, ...), so that competitors share the same
+    spells of load on a busy machine; CPU / wall says how many cores a call kept busy."""
+    for fn in fns.values():
+        fn()  # warm-up (allocator, caches, lazy imports)
+    walls = {name: [] for name in fns}
+    cpus = {name: [] for name in fns}
     for _ in range(repeats):
-        t, c = time.perf_counter(), time.process_time()
-        fn()
-        walls.append(time.perf_counter() - t)
-        cpus.append(time.process_time() - c)
-    return statistics.median(walls), statistics.median(cpus)
+        for name, fn in fns.items():
+            t, c = time.perf_counter(), time.process_time()
+            fn()
+            walls[name].append(time.perf_counter() - t)
+            cpus[name].append(time.process_time() - c)
+    return {name: (statistics.median(walls[name]), statistics.median(cpus[name])) for name in fns}
 
 
 def snoopy_volume():
@@ -65,16 +70,9 @@ def bench_integrate(repeats, o3d):
     F32, W32 = fast.empty_volume((n, n, n), dtype=torch.float32)
     Fi, Wi = fast.empty_volume((n, n, n), dtype=torch.float32)
     d32 = torch.from_numpy(depths[0]).float()
-    task = "integrate one 640x480 frame into 256^3 (3 mm voxels)"
-    row = {"task": task}
-    row["reference"] = timed(lambda: reference.integrate_tsdf(F64, W64, depths[0], K, T, origin, vs), max(1, repeats // 2))
-    row["fast"], fast_cpu = timed_cpu(lambda: fast.integrate_tsdf(F32, W32, d32, K, T, origin, vs), repeats)
-    inplace = {"task": task + ", in place (`inplace=True`, as Open3D updates its volume)", "reference": row["reference"]}
-    # the same frame again and again: weights grow, the work per call does not change
-    inplace["fast"] = timed(lambda: fast.integrate_tsdf(Fi, Wi, d32, K, T, origin, vs, inplace=True), repeats)
-    dense = timed(lambda: fast.integrate_tsdf(F32, W32, d32, K, T, origin, vs, cull=False), 1)
-    row["note"] = (f"fast returns new volumes (two 64 MiB copies included); with `cull=False` (every voxel projected, "
-                   f"no box culling) it takes {dense:.3f} s; fast kept {fast_cpu / row['fast']:.2f} cores busy")
+    fns = {"fast": lambda: fast.integrate_tsdf(F32, W32, d32, K, T, origin, vs),
+           # the same frame again and again: weights grow, the work per call does not change
+           "inplace": lambda: fast.integrate_tsdf(Fi, Wi, d32, K, T, origin, vs, inplace=True)}
     if o3d is not None:
         volume = o3d.pipelines.integration.UniformTSDFVolume(
             length=n * vs, resolution=n, sdf_trunc=4 * vs,
@@ -84,12 +82,23 @@ def bench_integrate(repeats, o3d):
             o3d.geometry.Image(np.zeros((480, 640, 3), np.uint8)),
             o3d.geometry.Image(np.round(depths[0] * 1000).astype(np.uint16)), depth_scale=1000.0, depth_trunc=10.0,
             convert_rgb_to_intensity=False)
-        row["open3d"], o3d_cpu = timed_cpu(lambda: volume.integrate(rgbd, intrinsic, np.eye(4)), repeats)
-        inplace["open3d"] = row["open3d"]
-        row["note"] += (f", Open3D {o3d_cpu / row['open3d']:.2f} (CPU time / wall time). Open3D's `UniformTSDFVolume.integrate` is the same dense 256^3 float32 volume, "
-                        "updated in place: it projects every voxel (no frustum or block culling, no hashing), with "
-                        "the same truncation (4 voxels) and no weight cap; it measures eta along the ray rather "
-                        "than the optical axis (one more multiply per voxel)")
+        fns["open3d"] = lambda: volume.integrate(rgbd, intrinsic, np.eye(4))
+    t = timed_rounds(fns, repeats)
+    task = "integrate one 640x480 frame into 256^3 (3 mm voxels)"
+    ref = timed(lambda: reference.integrate_tsdf(F64, W64, depths[0], K, T, origin, vs), max(1, repeats // 2))
+    row = {"task": task, "reference": ref, "fast": t["fast"][0]}
+    inplace = {"task": task + ", in place (`inplace=True`, as Open3D updates its volume)", "reference": ref,
+               "fast": t["inplace"][0]}
+    dense = timed(lambda: fast.integrate_tsdf(F32, W32, d32, K, T, origin, vs, cull=False), 1)
+    row["note"] = (f"fast returns new volumes (two 64 MiB copies included); with `cull=False` (every voxel projected, "
+                   f"no box culling) it takes {dense:.3f} s. CPU seconds per call: fast {t['fast'][1]:.3f}, "
+                   f"in place {t['inplace'][1]:.3f}")
+    if o3d is not None:
+        row["open3d"] = inplace["open3d"] = t["open3d"][0]
+        row["note"] += (f", Open3D {t['open3d'][1]:.3f}. Open3D's `UniformTSDFVolume.integrate` is the same dense "
+                        "256^3 float32 volume, updated in place: it projects every voxel (no frustum or block "
+                        "culling, no hashing), with the same truncation (4 voxels) and no weight cap; it measures "
+                        "eta along the ray rather than the optical axis (one more multiply per voxel)")
     return [row, inplace]
 
 
@@ -129,13 +138,7 @@ def bench_icp(repeats, o3d):
     normals = fast.estimate_normals(torch.from_numpy(dst), k=16).numpy()
     s32, d32, n32 = (torch.from_numpy(x).float() for x in (src, dst, normals))
     kw = dict(iterations=30, max_distance=0.05, tolerance=0.0)
-    rows = [{"task": "point-to-plane ICP, 20k points, 30 iterations",
-             "reference": timed(lambda: reference.point_to_plane_icp(src, dst, normals, **kw), max(1, repeats // 2)),
-             "fast": timed(lambda: fast.point_to_plane_icp(s32, d32, n32, **kw), repeats),
-             "note": "fast on CPU searches with SciPy's cKDTree (search='auto'), re-querying only the points whose "
-                     "match the triangle inequality cannot prove unchanged"}]
-    grid = timed(lambda: fast.point_to_plane_icp(s32, d32, n32, **kw, search="grid"), 1)
-    rows[0]["note"] += f"; the torch grid search (search='grid', for accelerators) takes {grid:.3f} s here"
+    fns = {"fast": lambda: fast.point_to_plane_icp(s32, d32, n32, **kw)}
     if o3d is not None:
         reg = o3d.pipelines.registration
         pcd_src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
@@ -145,21 +148,32 @@ def bench_icp(repeats, o3d):
         def run(crit):
             return reg.registration_icp(pcd_src, pcd_dst, 0.05, np.eye(4), reg.TransformationEstimationPointToPlane(),
                                         reg.ICPConvergenceCriteria(*crit))
-        rows[0]["open3d"], o3d_cpu = timed_cpu(lambda: run((0.0, 0.0, 30)), repeats)
-        converged = timed(lambda: run((1e-6, 1e-6, 30)), repeats)
+        fns["open3d"] = lambda: run((0.0, 0.0, 30))
+        fns["open3d default"] = lambda: run((1e-6, 1e-6, 30))
         # how many iterations the default stopping ran: the k whose fixed-count result it equals
         stopped = run((1e-6, 1e-6, 30)).transformation
         k = next((k for k in range(1, 31) if np.array_equal(run((0.0, 0.0, k)).transformation, stopped)), None)
-        rows[0]["note"] += (f"; Open3D (`registration_icp`, point-to-plane, KD-tree built once per call, float64, "
-                            f"thresholds 0 so exactly 30 iterations) kept {o3d_cpu / rows[0]['open3d']:.2f} cores "
-                            f"busy; with its default stopping (1e-6, 1e-6, 30) it takes {converged:.3f} s")
         if k is not None:
-            short = timed(lambda: fast.point_to_plane_icp(s32, d32, n32, **{**kw, "iterations": k}), repeats)
+            fns["fast k"] = lambda: fast.point_to_plane_icp(s32, d32, n32, **{**kw, "iterations": k})
+    t = timed_rounds(fns, repeats)
+    rows = [{"task": "point-to-plane ICP, 20k points, 30 iterations",
+             "reference": timed(lambda: reference.point_to_plane_icp(src, dst, normals, **kw), max(1, repeats // 2)),
+             "fast": t["fast"][0],
+             "note": "fast on CPU searches with SciPy's cKDTree (search='auto'), re-querying only the points whose "
+                     f"match the triangle inequality cannot prove unchanged (CPU seconds per call {t['fast'][1]:.3f})"}]
+    grid = timed(lambda: fast.point_to_plane_icp(s32, d32, n32, **kw, search="grid"), 1)
+    rows[0]["note"] += f"; the torch grid search (search='grid', for accelerators) takes {grid:.3f} s here"
+    if o3d is not None:
+        rows[0]["open3d"] = t["open3d"][0]
+        rows[0]["note"] += (f"; Open3D (`registration_icp`, point-to-plane, KD-tree built once per call, float64, "
+                            f"thresholds 0 so exactly 30 iterations; CPU seconds per call {t['open3d'][1]:.3f}); "
+                            f"with its default stopping (1e-6, 1e-6, 30) it takes {t['open3d default'][0]:.3f} s")
+        if k is not None:
             rows.append({"task": f"point-to-plane ICP, 20k points, {k} iterations (where Open3D's default "
                                  "stopping ends)",
                          "reference": timed(lambda: reference.point_to_plane_icp(src, dst, normals,
                                                                                  **{**kw, "iterations": k}), 1),
-                         "fast": short, "open3d": converged})
+                         "fast": t["fast k"][0], "open3d": t["open3d default"][0]})
         else:
             rows[0]["note"] += " (it stops early, so that figure is not 30 iterations)"
     return rows
@@ -186,7 +200,7 @@ def main(argv=None) -> int:
         "# Reconstruction core: speed (fast vs reference vs Open3D)", "",
         f"Command: `python benchmarks/recon.py --repeats {args.repeats}"
         + (f" --threads {args.threads}" if args.threads is not None else "")
-        + f"` (median of {args.repeats} runs after a warm-up).",
+        + f"` (median of {args.repeats} runs after a warm-up; fast and Open3D interleaved, round by round).",
         f"Machine: {platform.platform()}, {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores; "
         f"Python {platform.python_version()}, torch {torch.__version__} ({torch.get_num_threads()} threads), "
         f"NumPy {np.__version__}" + (f", Open3D {o3d.__version__}" if o3d is not None else ", Open3D absent") + ".",
