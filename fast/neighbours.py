@@ -31,6 +31,7 @@ import torch
 from ._checks import as_batched, as_int, as_positive, same_batch
 
 _CHUNK_ELEMENTS = 1 << 19  # distances per chunk: 2 MiB in float32, fits in L2 with its scratch buffer
+_FEAT_ELEMENTS = 1 << 18  # three-NN interpolation: gathered features per chunk (1 MiB in float32)
 _FPS_GROUP = 256  # FPS argmax in two levels: groups of this many points
 _BALL_BLOCK, _BALL_CHUNK = 16, 32  # CPU ball query: points per Z-order block, centres per chunk
 _KNN_BLOCK, _KNN_CHUNK = 16, 32  # CPU kNN: the same, k >= 16 (measured on FT3D-like clouds, benchmarks/ops.py)
@@ -589,7 +590,9 @@ def interpolate_three_nn(known, known_feats, unknown, power=2.0):
 
     Three nearest known points `j` of each unknown point, `w_j = 1 / max(d_j, 1e-10) ** power`
     (Euclidean `d_j`; power 2 is TF FlowNet3D's inverse squared distance), normalised to sum 1.
-    Needs `N >= 3` known points.
+    Needs `N >= 3` known points. The sum `sum_j w_j f_j` is one `bmm` of `(1, 3) x (3, C)` per
+    row; without a gradient it runs over chunks of rows whose gathered features (about
+    `_FEAT_ELEMENTS`) stay in cache (the same per-row products as one `bmm` over all rows).
     """
     known, unbatched = as_batched(known, "known")
     known_feats, _ = as_batched(known_feats, "known_feats", dim=None)
@@ -609,6 +612,16 @@ def interpolate_three_nn(known, known_feats, unknown, power=2.0):
     b, m, _ = idx.shape
     n, c = feats.shape[1], feats.shape[2]
     flat = (idx + (torch.arange(b, device=idx.device) * n).view(b, 1, 1)).reshape(-1)  # (B*M*3,)
-    nb = feats.reshape(b * n, c).index_select(0, flat).view(b * m, 3, c)  # (B*M, 3, C): whole rows
-    out = torch.bmm(w.to(feats.dtype).view(b * m, 1, 3), nb).view(b, m, c)  # (B, M, C): sum_j w_j f_j
+    w = w.to(feats.dtype).view(b * m, 1, 3)
+    table = feats.reshape(b * n, c)
+    if torch.is_grad_enabled() and (w.requires_grad or feats.requires_grad):
+        nb = table.index_select(0, flat).view(b * m, 3, c)  # (B*M, 3, C): whole rows
+        out = torch.bmm(w, nb).view(b, m, c)  # (B, M, C): sum_j w_j f_j
+    else:  # the same products, in row chunks whose gathered features stay in cache
+        out = torch.empty(b * m, 1, c, dtype=feats.dtype, device=feats.device)  # (B*M, 1, C)
+        step = max(1, _FEAT_ELEMENTS // (3 * c))
+        for s in range(0, b * m, step):
+            e = min(b * m, s + step)
+            torch.bmm(w[s:e], table.index_select(0, flat[3 * s:3 * e]).view(e - s, 3, c), out=out[s:e])
+        out = out.view(b, m, c)
     return out[0] if unbatched and u_unbatched else out
