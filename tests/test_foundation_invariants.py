@@ -217,3 +217,55 @@ def test_block_search_edge_clouds_match_reference(case):
         p32, q32 = torch.from_numpy(pts).float(), torch.from_numpy(q).float()
         np.testing.assert_array_equal(fast.knn(p32, q32, 17)[1].numpy(), reference.knn(pts, q, 17)[1])
         np.testing.assert_array_equal(fast.ball_query(p32, q32, 0.3, 16).numpy(), reference.ball_query(pts, q, 0.3, 16))
+
+
+@pytest.mark.parametrize("n", [3, 5, 17, 40])
+def test_knn_seed_window_edges_match_reference(n):
+    """The kNN bound takes the k-th smallest distance to the `2k` Morton neighbours of a query; k near N
+    (window = the whole cloud), batches of unlike clouds and queries far outside the box must still be exact."""
+    rng = np.random.default_rng(n)
+    pts = np.stack([rng.uniform(size=(n, 3)), rng.uniform(size=(n, 3)) * [1e-3, 1, 10] + 5.0])  # (2, n, 3)
+    q = np.concatenate([pts[:, : max(1, n // 2)], rng.uniform(-20, 20, (2, 7, 3))], axis=1)
+    for k in sorted({1, max(1, n // 2), max(1, n // 2 + 1), n - 1, n} - {0}):
+        dist, idx = fast.knn(torch.from_numpy(pts), torch.from_numpy(q), k)
+        for b in range(2):
+            rd, ri = reference.knn(pts[b], q[b], k)
+            np.testing.assert_array_equal(idx[b].numpy(), ri)
+            np.testing.assert_allclose(dist[b].numpy(), rd, rtol=1e-14)
+
+
+def test_knn_across_morton_split_matches_reference():
+    """Two sheets a hair apart across the Morton order's top split plane: a query's neighbours in Z-order
+    rank lie on its own sheet, the true nearest on the other; the bound is loose there but still exact."""
+    rng = np.random.default_rng(11)
+    a = np.c_[0.5 - 1e-4 * rng.uniform(size=400), rng.uniform(size=(400, 2))]
+    b = np.c_[0.5 + 1e-4 * rng.uniform(size=400), rng.uniform(size=(400, 2))]
+    pts = np.r_[np.c_[[0.0], [0.0], [0.0]], a, b, np.c_[[1.0], [1.0], [1.0]]]  # box corners fix the split at 0.5
+    q = np.r_[a[::9], b[::9]]
+    for k in (1, 3, 16, 64):
+        for dt in (torch.float64, torch.float32):
+            p_t, q_t = torch.from_numpy(pts).to(dt), torch.from_numpy(q).to(dt)
+            dist, idx = fast.knn(p_t, q_t, k)
+            if dt == torch.float64:
+                rd, ri = reference.knn(pts, q, k)
+                np.testing.assert_array_equal(idx.numpy(), ri)
+            else:  # float32: the exact rule on the float32 coordinates, by brute force
+                d2 = ((q_t[:, None] - p_t[None]) ** 2)
+                d2 = (d2[..., 0] + d2[..., 1]) + d2[..., 2]
+                order = np.lexsort((np.broadcast_to(np.arange(len(pts)), d2.shape), d2.numpy()), axis=-1)[:, :k]
+                np.testing.assert_array_equal(idx.numpy(), order)
+
+
+def test_interpolate_three_nn_chunks_equal_one_product():
+    """Wide features make the no-gradient path run in many row chunks; it must equal the reference and the
+    single product of the gradient path."""
+    rng = np.random.default_rng(3)
+    known, unknown = rng.uniform(size=(2, 60, 3)), rng.uniform(size=(2, 300, 3))
+    feats = rng.standard_normal((2, 60, 1500))
+    got = fast.interpolate_three_nn(torch.from_numpy(known), torch.from_numpy(feats), torch.from_numpy(unknown))
+    for b in range(2):
+        np.testing.assert_allclose(got[b].numpy(), reference.interpolate_three_nn(known[b], feats[b], unknown[b]),
+                                   rtol=1e-10, atol=1e-12)
+    f_grad = torch.from_numpy(feats).requires_grad_()
+    with_grad = fast.interpolate_three_nn(torch.from_numpy(known), f_grad, torch.from_numpy(unknown))
+    assert torch.equal(with_grad.detach(), got)
