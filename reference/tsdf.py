@@ -80,7 +80,9 @@ def integrate_tsdf(tsdf, weight, depth, K, cam_to_world, origin, voxel_size, tru
 
     Voxels off the image, behind the camera (:math:`p_z \le 0`), on pixels without depth, or more than
     :math:`\mu` behind the surface (:math:`\eta < -\mu`) are left unchanged. :math:`\eta` is measured along
-    the optical axis (as KinectFusion's and Open3D's implementations do), not along the ray.
+    the optical axis (as KinectFusion's implementation does), not along the ray. (Open3D's legacy
+    `UniformTSDFVolume` scales it to the distance along the ray, so its TSDF differs from this one
+    away from the image centre; the tests compare meshes, whose zero level is the same.)
     Returns new `(tsdf, weight)` arrays; the inputs are not modified.
     """
     tsdf, weight = check_tsdf(tsdf, weight)
