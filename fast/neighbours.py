@@ -319,10 +319,12 @@ def _seed_bound(blocks: _Blocks, qs: torch.Tensor, qcode: torch.Tensor, k: int) 
 
     `qs (B, M, 3)` are queries, `qcode (B, M)` their Morton codes. Each query gets exact
     distances to the `w = min(N, _SEED_WINDOW * k)` points around its own place in the points'
-    Morton order (a window of `w` distinct real points); the k-th smallest of those, `t`, has `k`
-    points within it, so the k-th smallest distance over all points is `<= t`. Morton order keeps
-    most of a point's near neighbours close in rank, so `t` is typically within a small factor
-    of the true k-th distance (measured on FT3D-like clouds: median 1.0-1.7 x for k = 3-64).
+    Morton order (a window of `w` distinct real points), computed exactly as `_Blocks.sq_dist`
+    computes them (same values, same rounding); the k-th smallest of those, `t`, has `k` points
+    within it, so the k-th smallest computed distance over all points is `<= t`. Morton order
+    keeps most of a point's near neighbours close in rank, so `t` is usually within a small
+    factor of the true k-th squared distance (FT3D-like clouds, k = 3-64: median 1.2-1.7 x,
+    mean 2.9-4.2 x; a query next to a Morton split plane gets a looser bound, never a wrong one).
     """
     b, m, _ = qs.shape
     n = blocks.n
