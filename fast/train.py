@@ -72,6 +72,8 @@ class TrainConfig:
     synthetic_test: int = _opt(200, "built-in data set only: held-out pairs to generate (cached)")
     synthetic_points: int = _opt(8192, "built-in data set only: points per frame stored in each file "
                                        "(FlowNet3D's files: 8192)")
+    synthetic_crop: float = _opt(1.0, "built-in data set only: keep this fraction of each image side, centred "
+                                      "(a narrower view: the same points sample the scene 1/crop^2 times more densely)")
     npoints: int = _opt(2048, "points per frame, drawn at random from each file (FlowNet3D: 2048 of 8192)")
     input: str = _opt("rgb", "network input: rgb = colours as point features (FlowNet3D's model_concat_upsa), "
                              "xyz = coordinates only", choices=("rgb", "xyz"))
@@ -124,6 +126,10 @@ class TrainConfig:
                                  ("lr_decay", False), ("bn_momentum", False), ("bn_momentum_decay", False),
                                  ("bn_momentum_min", True)):
             setattr(self, name, as_positive(getattr(self, name), flag(name), allow_zero=allow_zero))
+        if isinstance(self.synthetic_crop, bool) or not isinstance(self.synthetic_crop, (int, float)) \
+                or not 0 < self.synthetic_crop <= 1:
+            raise ValueError(f"--synthetic-crop must be in (0, 1], got {self.synthetic_crop!r}")
+        self.synthetic_crop = float(self.synthetic_crop)
         for name in ("lr_decay", "bn_momentum", "bn_momentum_decay", "bn_momentum_min"):
             if getattr(self, name) > 1:
                 raise ValueError(f"{flag(name)} must be <= 1, got {getattr(self, name)}")
@@ -192,6 +198,8 @@ class TrainConfig:
         if self.name:
             return self.name
         data = Path(self.data).name if self.data else f"synthetic{self.synthetic_train}"
+        if not self.data and self.synthetic_crop != 1.0:
+            data += f"-crop{self.synthetic_crop:g}"
         return f"{data}-{self.input}-{self.loss}-n{self.npoints}-b{self.batch_size}-e{self.epochs}-s{self.seed}"
 
 
@@ -369,7 +377,7 @@ def data_root(cfg: TrainConfig, ctx: Dist) -> Path:
 
     def make():
         return builtin_dataset(n_train=cfg.synthetic_train, n_test=cfg.synthetic_test, seed=0,
-                               npoints=cfg.synthetic_points, progress=ctx.main)
+                               npoints=cfg.synthetic_points, progress=ctx.main, crop=cfg.synthetic_crop)
 
     root = make() if ctx.main else None  # rank 0 generates, the others then find it cached
     if ctx.world > 1:

@@ -138,6 +138,8 @@ def test_resume_refuses_to_change_the_recipe(ft3d, tmp_path, capsys):
     (["--epochs", "1.5"], "--epochs"),
     (["--sa-radii", "0.5", "-1", "2", "4"], "--sa-radii"),
     (["--no-such-option", "3"], "--no-such-option"),
+    (["--synthetic-crop", "0"], "--synthetic-crop"),
+    (["--synthetic-crop", "1.5"], "--synthetic-crop"),
 ])
 def test_bad_options_are_errors_naming_the_option(args, option, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
