@@ -99,12 +99,20 @@ def write_report(a, table, timing, seconds, argv) -> None:
              f"torch {torch.__version__}, {'CUDA ' + torch.cuda.get_device_name() if torch.cuda.is_available() else 'CPU only'}", "",
              f"Sequences: `fast.sequences`, {a.frames} frames each, seed {a.seed}, 640x480 Snoopy camera, "
              f"every {a.downsample}. pixel; volume {a.volume}^3 at {a.voxel * 1000:g} mm; 30 refinement "
-             "iterations; baselines to their stopping rule (max update < 0.1 voxel, at most 100 iterations).", "",
-             "Mean distance of the canonical mesh's vertices to the ground-truth surface (mm):", "",
+             "iterations; baselines to their stopping rule (largest update < 0.01 voxel) or their cap of 100 iterations.", "",
+             "Mean distance of the canonical mesh's vertices to the ground-truth surface (mm; median in "
+             "parentheses; the last row averages the sequences' means):", "",
              "| sequence | " + " | ".join(labels) + " |", "|---" * (len(labels) + 1) + "|"]
     for n in names:
-        cells = [f"{table[(n, l)]['mesh_error_mm']['mean']:.3f}" if table[(n, l)] else "no checkpoint" for l in labels]
+        cells = [f"{table[(n, l)]['mesh_error_mm']['mean']:.3f} ({table[(n, l)]['mesh_error_mm']['median']:.3f})"
+                 if table[(n, l)] else "no checkpoint" for l in labels]
         lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    means = [[table[(n, l)]["mesh_error_mm"]["mean"] for n in names if table[(n, l)]] for l in labels]
+    lines.append("| **mean** | " + " | ".join(f"**{sum(m) / len(m):.3f}**" if len(m) == len(names) else "-"
+                                             for m in means) + " |")
+    lines += ["", "For orientation, the paper's Table 3 (real KillingFusion data, its own trained models; "
+              "no SobolevFusion or oracle rows): Snoopy KF 3.543, KF + FlowNet3D 2.348, KF + FlowNet3D++ 2.297; "
+              "Duck 3.896, 3.012, 2.561 mm."]
     if timing:
         total = sum(timing["step_seconds"].values())
         share = ", ".join(f"{s} {100 * timing['step_seconds'][s] / total:.0f} %" for s in STEPS)
