@@ -4,10 +4,12 @@
 
 For each sequence of `fast.sequences` (arm bending, bar twisting, sheet waving) it runs
 `python -m fast.reconstruct` with every flow source and reports the mean distance of the canonical
-mesh to the ground truth (mm): KillingFusion alone, SobolevFusion alone, KF + FlowNet3D,
-KF + FlowNet3D++ (the checkpoints given; a row without one is marked "no checkpoint") and the
-ground-truth flow (the upper bound). Then one timing run of the fast pipeline at `--timing-volume`
-(256^3, the paper's size) gives frames per second and the share of each step. Writes a Markdown
+mesh to the ground truth (mm): KillingFusion alone, SobolevFusion alone, zero flow + the Eq. 6-8
+refinement (the control: what the model rows owe to the refinement rather than to the flow),
+KF + FlowNet3D, KF + FlowNet3D++ (the checkpoints given; a row without one is marked "no
+checkpoint") and the ground-truth flow (the upper bound); `--reuse` keeps finished runs. Then one
+timing run of the fast pipeline at `--timing-volume` (256^3, the paper's size) gives frames per
+second and the share of each step. Writes a Markdown
 report (`--out`, default benchmarks/results/reconstruction.md) with the command and the machine,
 and each run's folder (meshes, CSVs, Fig. 4-style error pictures) under `--work`.
 """
@@ -37,12 +39,19 @@ def methods(args) -> list[tuple[str, list[str] | None]]:
     model = lambda c: ["--flow", "model", "--checkpoint", str(c)] if c else None  # noqa: E731
     return [("KillingFusion", ["--flow", "none", "--baseline", "killing"]),
             ("SobolevFusion", ["--flow", "none", "--baseline", "sobolev"]),
+            ("zero flow + refinement", ["--flow", "zero"]),
             ("KF + FlowNet3D", model(args.f3d)), ("KF + FlowNet3D++", model(args.f3dpp)),
             ("ground-truth flow", ["--flow", "oracle"])]
 
 
-def run_one(data: Path, out: Path, extra: list[str], common: list[str]) -> dict:
+def run_one(data: Path, out: Path, extra: list[str], common: list[str], reuse: bool = False) -> dict:
+    """One `python -m fast.reconstruct` run; `reuse`: an earlier run's summary in `out` made by the same command."""
     argv = [str(data), "--out", str(out), "--no-progress", *common, *extra]
+    done = out / "summary.json"
+    if reuse and done.is_file():
+        summary = json.loads(done.read_text())
+        if summary.get("command") == "python -m fast.reconstruct " + " ".join(argv):
+            return summary
     args = reconstruct.build_parser().parse_args(argv)
     args.command = "python -m fast.reconstruct " + " ".join(argv)
     return reconstruct.run(args)
@@ -60,6 +69,8 @@ def main(argv=None) -> int:
     p.add_argument("--baseline-step", type=float, default=None, help="override the baselines' step")
     p.add_argument("--timing-volume", type=int, default=256, help="volume of the timing run (0: skip)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--reuse", action="store_true",
+                   help="keep the runs already in --work that were made by the same command (resume an interrupted run)")
     p.add_argument("--work", type=Path, default=ROOT / "runs" / "reconstruction-benchmark")
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "reconstruction.md")
     a = p.parse_args(argv)
@@ -77,14 +88,14 @@ def main(argv=None) -> int:
                 table[(name, label)] = None
                 continue
             out = a.work / name / label.replace(" ", "").replace("+", "_")
-            summary = run_one(data, out, extra, common)
+            summary = run_one(data, out, extra, common, reuse=a.reuse)
             table[(name, label)] = summary
             print(f"{name:12s} {label:20s} mean {summary['mesh_error_mm']['mean']:.3f} mm", flush=True)
     timing = None
     if a.timing_volume:
         data = a.work / "data" / f"arm-bend-s{a.seed}-f{a.frames}"
         timing = run_one(data, a.work / f"timing-{a.timing_volume}", ["--flow", "oracle", "--frames", "0:2"],
-                         ["--volume", str(a.timing_volume), "--voxel", "0.003"])
+                         ["--volume", str(a.timing_volume), "--voxel", "0.003"], reuse=a.reuse)
     write_report(a, table, timing, time.time() - started, argv if argv is not None else sys.argv[1:])
     return 0
 

@@ -50,7 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
     d = PipelineConfig()
     p.add_argument("data", type=Path, help="depth-frame folder")
-    p.add_argument("--flow", choices=("none", "model", "oracle"), required=True, help="scene-flow source")
+    p.add_argument("--flow", choices=("none", "zero", "model", "oracle"), required=True,
+                   help="scene-flow source: none = the variational baseline alone (--baseline); zero = no flow, "
+                        "the Eq. 6-8 refinement alone (the control for model); model = a FlowNet3D checkpoint; "
+                        "oracle = the data's ground-truth flow")
     p.add_argument("--checkpoint", type=Path, help="FlowNet3D checkpoint (best.pt / last.pt) for --flow model")
     p.add_argument("--baseline", choices=("killing", "sobolev"), default=d.baseline,
                    help="variational solver for --flow none (default %(default)s)")
@@ -77,6 +80,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=d.seed, help="seed of the network's point sampling")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
+
+
+def _zero_flow(live_world: torch.Tensor, canonical_world, cam_to_world) -> torch.Tensor:
+    """`--flow zero`: every live point stays where ICP put it; only `refine_field` (Eq. 6-8) deforms."""
+    return torch.zeros_like(live_world)
 
 
 def _oracle(frames: DepthFrames, i: int, depth: torch.Tensor, K: torch.Tensor, step: int):
@@ -197,7 +205,7 @@ def run(args) -> dict:
     for n, i in enumerate(bar, start=1):
         depth, _ = depth_of(i)
         depth = depth.to(device, dtype)
-        flow_fn = (None if args.flow == "none" else
+        flow_fn = (None if args.flow == "none" else _zero_flow if args.flow == "zero" else
                    flownet_flow(model, cfg, frame=n) if args.flow == "model" else
                    _oracle(frames, i, depth, rec.K, args.downsample))
         info = rec.process_frame(depth, flow_fn)
@@ -214,7 +222,8 @@ def run(args) -> dict:
         raise ValueError("the fused volume has no surface (is the object inside the volume? try --volume / --voxel)")
     trimesh.Trimesh(verts, faces, process=False).export(args.out / "canonical.ply")
     label = ({"killing": "KillingFusion", "sobolev": "SobolevFusion"}[args.baseline] if args.flow == "none" else
-             f"KF + {args.checkpoint.parent.name}" if args.flow == "model" else "ground-truth flow")
+             f"KF + {args.checkpoint.parent.name}" if args.flow == "model" else
+             "zero flow + refinement" if args.flow == "zero" else "ground-truth flow")
     render_png(args.out / "render.png", rec, f"{frames.root.name} {frames.ids[0]}-{frames.ids[-1]}: {label}")
     step_total = {s: float(sum(r[f"time_{s}"] for r in rows)) for s in STEPS}
     summary = {"command": getattr(args, "command", None), "data": str(args.data), "flow": args.flow, "label": label,

@@ -35,6 +35,16 @@ def test_oracle_run_writes_mesh_csv_pictures_and_prints_the_error(bar, tmp_path,
     assert summary["command"].startswith("python -m fast.reconstruct")
 
 
+def test_zero_flow_run_refines_without_moving_the_points(bar, tmp_path):
+    out = tmp_path / "zero"
+    assert reconstruct.main([str(bar), "--flow", "zero", "--out", str(out), *SMALL]) == 0
+    rows = list(csv.DictReader(open(out / "frames.csv")))
+    assert [float(r["flow_mean"]) for r in rows] == [0.0, 0.0]
+    assert all(float(r["energy_after"]) < float(r["energy_before"]) for r in rows)
+    assert all(int(r["refine_iterations"]) == 30 for r in rows)       # Eq. 6-8, not the baseline's solver
+    assert json.loads((out / "summary.json").read_text())["label"] == "zero flow + refinement"
+
+
 def test_model_run_reads_a_training_checkpoint(bar, tmp_path):
     cfg = FlowNet3DConfig(features="xyz", sa_npoints=(256, 128, 32, 8))
     ckpt = tmp_path / "best.pt"
