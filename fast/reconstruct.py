@@ -156,8 +156,15 @@ def error_png(path: Path, rec: Reconstruction, verts: np.ndarray, errors_mm: np.
     axes[0].set_title("ground truth (canonical frame)", fontsize=9)
     im = axes[1].imshow(colour)
     axes[1].set_title(title, fontsize=9)
+    rows, cols = np.nonzero(hit | seen)
+    if rows.size:  # both panels zoomed on the object, the same window
+        pad = max(8.0, 0.12 * max(np.ptp(rows), np.ptp(cols)))
+        window = (cols.min() - pad, cols.max() + pad, rows.max() + pad, rows.min() - pad)
     for ax in axes:
         ax.axis("off")
+        if rows.size:
+            ax.set_xlim(window[0], window[1])
+            ax.set_ylim(window[2], window[3])
     sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, ERROR_RANGE_MM))
     fig.colorbar(sm, ax=axes[1], fraction=0.04, label="distance to ground truth (mm)")
     del im
