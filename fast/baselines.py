@@ -107,34 +107,161 @@ def _level_set_grad(phi_live, G, u, omega_s, target):
 
 def _start(phi_live, phi_global, v0, trunc_voxels, iterations, step, min_update):
     phi_live, phi_global = check_pair(phi_live, phi_global)
-    u = torch.zeros(phi_live.shape + (3,), dtype=phi_live.dtype, device=phi_live.device) if v0 is None \
-        else check_field(v0, phi_live, "v0").clone()
+    u = torch.zeros((3,) + phi_live.shape, dtype=phi_live.dtype, device=phi_live.device) if v0 is None \
+        else check_field(v0, phi_live, "v0").permute(3, 0, 1, 2).contiguous()  # (3, X, Y, Z): a copy
     s = as_positive(trunc_voxels, "trunc_voxels")
     return (s * phi_live, s * phi_global, u, as_int(iterations, "iterations", low=0),
             as_positive(step, "step"), as_positive(min_update, "min_update", allow_zero=True))
 
 
+#: voxels per chunk of the fused data + level-set gradient (its ~20 temporaries of 4 channels stay in
+#: the L2 cache; larger chunks only add memory traffic, smaller ones Python overhead)
+_CHUNK = 1 << 13
+
+
+class _Sampler:
+    r"""The data and level-set gradients of the solvers in one pass, component-major fields `(3, X, Y, Z)`.
+
+    Both terms sample at the same points :math:`\mathbf x + \mathbf u` the same trilinear interpolant
+    machinery: :math:`\psi_l` and its exact derivative (data term), :math:`G = \nabla\psi_l` (central
+    differences, `_sdf_gradient`) and its exact derivative H (level-set term). So the four channels
+    :math:`[\psi_l, G_0, G_1, G_2]` are stacked channels-last, `(X Y Z, 4)`, once per solve, and per
+    iteration one int32 gather of the 8 corners of each point's cell fetches all of them; the value
+    and the three axis derivatives of the interpolant come from lerps along z, then y, then x (the
+    same cell, clamping and `inside` mask as `fast.tsdf._trilinear`, so the same functions; the sums
+    run in another order, so they agree to rounding). With :math:`r = \psi_l(\mathbf x + \mathbf u) -
+    \psi_g(\mathbf x)`, :math:`\mathbf g` the interpolated G and
+    :math:`s = \omega_s (|\mathbf g| - 1) / |\mathbf g|` (0 where :math:`|\mathbf g| \le 10^{-12}`),
+    the sum of the two gradients along axis b is
+
+    .. math:: [\text{inside}_b]\, \big(r\, \partial_b \tilde\psi_l + s \textstyle\sum_c g_c\, \partial_b \tilde G_c\big)
+              = [\text{inside}_b] \sum_{ch} w_{ch}\, \partial_b \tilde V_{ch}, \quad w = (r, s\,\mathbf g),
+
+    i.e. `data_energy_grad + level_set_energy_grad`. The points run in chunks of `_CHUNK` whole
+    z-rows so that the temporaries stay in cache.
+    """
+
+    def __init__(self, psi_l, psi_g, omega_s):
+        X, Y, Z = psi_l.shape
+        dev, dt = psi_l.device, psi_l.dtype
+        self.shape = (X, Y, Z)
+        self.omega_s = float(omega_s)
+        self.volume = torch.cat([psi_l[..., None], _sdf_gradient(psi_l)], dim=-1).reshape(-1, 4)  # (N, 4)
+        self.target = psi_g.reshape(X * Y, Z)                                  # (rows, Z)
+        index = torch.int32 if 4 * psi_l.numel() < 2 ** 31 else torch.int64
+        rows = torch.arange(X * Y, device=dev)
+        self.row_coords = (torch.div(rows, Y, rounding_mode="floor").to(dt)[:, None],
+                           (rows % Y).to(dt)[:, None])                         # (rows, 1) each: i and j
+        self.k = torch.arange(Z, device=dev, dtype=dt)                          # (Z,)
+        self.high = torch.tensor([X - 1, Y - 1, Z - 1], device=dev, dtype=dt).view(3, 1, 1)
+        self.index = index
+        self.strides = (Y * Z, Z)
+        self.offsets = torch.tensor([a * Y * Z + b * Z + c for a in (0, 1) for b in (0, 1) for c in (0, 1)],
+                                    dtype=index, device=dev).view(8, 1)
+        self.rows_per_chunk = max(1, _CHUNK // Z)
+
+    def __call__(self, u: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """Writes data + level-set gradient at the field u `(3, X, Y, Z)` into `out` (same shape); returns it."""
+        X, Y, Z = self.shape
+        u_rows, out_rows = u.view(3, X * Y, Z), out.view(3, X * Y, Z)
+        for r0 in range(0, X * Y, self.rows_per_chunk):
+            r1 = min(r0 + self.rows_per_chunk, X * Y)
+            self._chunk(u_rows[:, r0:r1], self.target[r0:r1], self.row_coords[0][r0:r1],
+                        self.row_coords[1][r0:r1], out_rows[:, r0:r1])
+        return out
+
+    def _chunk(self, u, target, ci, cj, out):
+        R, Z = target.shape
+        M = R * Z
+        x = torch.empty((3, R, Z), dtype=u.dtype, device=u.device)
+        torch.add(u[0], ci, out=x[0])                                         # x = voxel + u, as voxel_grid + u
+        torch.add(u[1], cj, out=x[1])
+        torch.add(u[2], self.k, out=x[2])
+        clamped = torch.minimum(x.clamp(min=0.0), self.high)                  # (3, R, Z)
+        lower = torch.minimum(torch.floor(clamped), self.high - 1)
+        f = (clamped - lower).view(3, M, 1).expand(3, M, 4).contiguous()      # (3, M, 4): weights of the upper layer
+        inside = (clamped == x).view(3, M).to(u.dtype)                        # 0 where clamped (derivative 0)
+        L = lower.to(self.index).view(3, M)
+        base = L[0] * self.strides[0]
+        base += L[1] * self.strides[1]
+        base += L[2]
+        corners = self.volume.index_select(0, (base + self.offsets).view(-1)).view(2, 2, 2, M, 4)  # [a, b, c]
+        fx, fy, fz = f[0], f[1], f[2]
+        dz = corners[:, :, 1] - corners[:, :, 0]                              # (2, 2, M, 4) along z
+        cz = torch.addcmul(corners[:, :, 0], fz, dz)                          # lerp along z
+        dy = cz[:, 1] - cz[:, 0]                                              # (2, M, 4)
+        cyz = torch.addcmul(cz[:, 0], fy, dy)
+        dzy = torch.addcmul(dz[:, 0], fy, dz[:, 1] - dz[:, 0])                # d/dz, lerped along y
+        D = torch.empty((3, M, 4), dtype=u.dtype, device=u.device)            # derivatives along x, y, z
+        torch.sub(cyz[1], cyz[0], out=D[0])
+        value = torch.addcmul(cyz[0], fx, D[0])                               # (M, 4): psi_l, g
+        torch.addcmul(dy[0], fx, dy[1] - dy[0], out=D[1])
+        torch.addcmul(dzy[0], fx, dzy[1] - dzy[0], out=D[2])
+        g = value[:, 1:]
+        norm = torch.linalg.vector_norm(g, dim=1)                             # (M,)
+        scale = torch.where(norm > 1e-12, self.omega_s * (norm - 1.0) / norm.clamp(min=1e-12), torch.zeros_like(norm))
+        w = torch.empty((M, 4), dtype=u.dtype, device=u.device)
+        torch.sub(value[:, 0], target.reshape(M), out=w[:, 0])               # residual r
+        torch.mul(g, scale[:, None], out=w[:, 1:])
+        D *= w
+        torch.mul(D.sum(dim=2).view(3, R, Z), inside.view(3, R, Z), out=out)
+        return out
+
+
+def _add_killing_grad(u, out, omega_k, gamma, J):
+    """out += the Killing gradient at u, fields `(3, X, Y, Z)`; `J` a `(3, 3, X, Y, Z)` buffer whose
+    last layer along b in J[a, b] is 0 (the Neumann border), which this keeps.
+
+    2 omega_k sum_b D_b^T (D_b u_a + gamma D_a u_b), in place on slices: D_b^T T only reads T below
+    the last layer along b, where D_b u_a is the forward difference."""
+    for a in range(3):
+        for b in range(3):
+            n = u.shape[1 + b]
+            torch.sub(u[a].narrow(b, 1, n - 1), u[a].narrow(b, 0, n - 1), out=J[a, b].narrow(b, 0, n - 1))
+    c = 2.0 * omega_k
+    for a in range(3):
+        for b in range(3):
+            n = u.shape[1 + b]
+            T = J[a, b].narrow(b, 0, n - 1)
+            if a == b:
+                T = T * (c * (1.0 + gamma))
+            else:
+                T = torch.add(T, J[b, a].narrow(b, 0, n - 1), alpha=gamma).mul_(c)
+            o = out[a]
+            o.narrow(b, 1, n - 1).add_(T)                                     # D_b^T T = T[i - 1] - T[i]
+            o.narrow(b, 0, n - 1).sub_(T)
+    return out
+
+
 def _descend(u, gradient, iterations, step, min_update, return_info):
+    """u <- u - step * gradient(u, out) (component-major `(3, X, Y, Z)`, in place) until the largest
+    per-voxel update is under `min_update` voxels; returns u as `(X, Y, Z, 3)`."""
     it, largest = 0, float("inf")
+    update = torch.empty_like(u)
     for it in range(1, iterations + 1):
-        update = step * gradient(u)
-        u = u - update
-        largest = float(update.norm(dim=-1).max())
+        gradient(u, update)
+        update *= step
+        u -= update
+        largest = float(update.square().sum(dim=0).max().sqrt())
         if largest < min_update:
             break
+    u = u.permute(1, 2, 3, 0).contiguous()
     return (u, {"iterations": it, "max_update": largest}) if return_info else u
 
 
 def killing_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omega_k=0.5, gamma=0.1,
                    omega_s=0.2, trunc_voxels=4, min_update=0.01, return_info=False):
-    """Gradient descent on data + Killing + level-set energies; stops at max update < min_update voxels."""
+    """Gradient descent on data + Killing + level-set energies; stops at max update < min_update voxels.
+
+    Per iteration: the data and level-set gradients from one fused gather (`_Sampler`), the Killing
+    gradient by in-place slicing stencils (`_add_killing_grad`), all on component-major fields."""
     psi_l, psi_g, u, iterations, step, min_update = _start(phi_live, phi_global, v0, trunc_voxels,
                                                            iterations, step, min_update)
-    G = _sdf_gradient(psi_l)
+    sample = _Sampler(psi_l, psi_g, omega_s)
+    J = torch.zeros((3,) + tuple(u.shape), dtype=u.dtype, device=u.device)  # (3, 3, X, Y, Z)
 
-    def gradient(u):
-        return (_data_grad(psi_l, psi_g, u) + _killing_grad(u, omega_k, gamma)
-                + _level_set_grad(psi_l, G, u, omega_s, 1.0))
+    def gradient(u, out):
+        return _add_killing_grad(u, sample(u, out), omega_k, gamma, J)
 
     return _descend(u, gradient, iterations, step, min_update, return_info)
 
@@ -163,14 +290,14 @@ def sobolev_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omeg
     """Sobolev gradient flow: u <- u - step * S * (grad E_data + grad E_level), S the 7^3 kernel."""
     psi_l, psi_g, u, iterations, step, min_update = _start(phi_live, phi_global, v0, trunc_voxels,
                                                            iterations, step, min_update)
-    G = _sdf_gradient(psi_l)
+    sample = _Sampler(psi_l, psi_g, omega_s)
     S = sobolev_kernel(lam, kernel_size, psi_l.dtype, psi_l.device)
     weight = S.expand(3, 1, *S.shape).contiguous()                           # (3, 1, k, k, k): one per component
     r = kernel_size // 2
+    g = torch.empty_like(u)
 
-    def gradient(u):
-        g = _data_grad(psi_l, psi_g, u) + _level_set_grad(psi_l, G, u, omega_s, 1.0)   # (X, Y, Z, 3)
-        g = F.pad(g.permute(3, 0, 1, 2)[None], (r,) * 6, mode="replicate")   # (1, 3, X + 2r, Y + 2r, Z + 2r)
-        return F.conv3d(g, weight, groups=3)[0].permute(1, 2, 3, 0)           # (X, Y, Z, 3)
+    def gradient(u, out):
+        padded = F.pad(sample(u, g)[None], (r,) * 6, mode="replicate")       # (1, 3, X + 2r, Y + 2r, Z + 2r)
+        return out.copy_(F.conv3d(padded, weight, groups=3)[0])               # (3, X, Y, Z)
 
     return _descend(u, gradient, iterations, step, min_update, return_info)
