@@ -66,7 +66,8 @@ class Conv1x1(nn.Linear):
 
 
 class ConvBNReLU(nn.Module):
-    """``relu(BN(x W^T + b))``, TF's ``tf_util.conv2d(..., bn=True)``."""
+    """``relu(BN(x W^T + b))``, TF's ``tf_util.conv2d(..., bn=True)``; the ReLU runs in place on
+    the BatchNorm output (BatchNorm's backward keeps its input, not its output)."""
 
     def __init__(self, c_in: int, c_out: int, eps: float, momentum: float):
         super().__init__()
@@ -74,7 +75,86 @@ class ConvBNReLU(nn.Module):
         self.bn = nn.BatchNorm1d(c_out, eps=eps, momentum=momentum)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:             # (M, C_in) -> (M, C_out)
-        return torch.relu(self.bn(self.conv(x)))
+        return self.bn(self.conv(x)).relu_()
+
+
+def _bn_factor(bn: nn.BatchNorm1d) -> float:
+    """The running-average factor `nn.BatchNorm1d.forward` would use, counting the batch as it does."""
+    if bn.training and bn.track_running_stats:
+        bn.num_batches_tracked.add_(1)
+        if bn.momentum is None:
+            return 1.0 / float(bn.num_batches_tracked)
+    return 0.0 if bn.momentum is None else bn.momentum
+
+
+class _PooledBNReLU(torch.autograd.Function):
+    r""":math:`\max_k \mathrm{relu}(s_c (y_{rkc} - \mu_c) + \beta_c) = \mathrm{relu}(s_c (\hat y_{rc} - \mu_c)
+    + \beta_c)`, :math:`\hat y_{rc} = \max_k y_{rkc}` where :math:`s_c = \gamma_c / \sigma_c \ge 0`
+    and :math:`\min_k` where :math:`s_c < 0` (an affine map with a positive slope and the ReLU are
+    non-decreasing, so they commute with the maximum; a negative slope turns it into the minimum).
+
+    ``y`` ``(R, K, C)``; ``mean``, ``invstd`` ``(C,)`` are the statistics BatchNorm normalises with:
+    over all ``R K`` rows in training (the gradient then flows through them as well, written out
+    in `backward`), the running ones in eval mode. The map only ever touches the ``(R, K, C)``
+    tensor to select, and in `backward` once to write its gradient: BatchNorm's gradient through the
+    batch statistics is an affine function of ``y`` per channel, plus the selected entries' own term.
+    Ties within ``K`` (the ball query's padding repeats a neighbour) send the whole gradient to one
+    of the equal entries, where ``amax`` splits it: equal rows have equal inputs all the way down,
+    so the gradients of the parameters and inputs are the same sums. At a scale of exactly 0 the
+    pooled value is the constant ``relu(beta)`` and the two take different subgradients for gamma.
+    """
+
+    @staticmethod
+    def forward(ctx, y, weight, bias, mean, invstd, training: bool):
+        scale = weight * invstd                                      # (C,) s = gamma / sigma
+        neg = weight < 0
+        if any(ctx.needs_input_grad[:3]):
+            sel, arg = y.max(dim=1)                                  # (R, C), (R, C)
+            if bool(neg.any()):
+                low, arg_low = y.min(dim=1)
+                sel, arg = torch.where(neg, low, sel), torch.where(neg, arg_low, arg)
+        else:                                                        # no gradient: no indices
+            sel = y.amax(dim=1)
+            if bool(neg.any()):
+                sel = torch.where(neg, y.amin(dim=1), sel)
+            arg = None
+        out = torch.addcmul(bias - mean * scale, sel, scale).relu_()  # (R, C)
+        if arg is not None:
+            ctx.save_for_backward(y, sel, arg, out, weight, mean, invstd)
+        ctx.training = training
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        y, sel, arg, out, weight, mean, invstd = ctx.saved_tensors
+        g = grad * (out > 0)                                         # (R, C) through the ReLU
+        d_beta = g.sum(0)                                            # (C,)
+        d_gamma = (g * (sel - mean)).sum(0) * invstd                 # (C,) sum g x_hat
+        d_y = None
+        if ctx.needs_input_grad[0]:
+            scale = weight * invstd
+            if ctx.training:                                         # through mean and variance
+                n = y.shape[0] * y.shape[1]
+                slope = -scale * invstd * d_gamma / n                # (C,) coefficient of y
+                d_y = torch.addcmul(-scale * d_beta / n - slope * mean, y, slope)   # (R, K, C)
+            else:
+                d_y = torch.zeros_like(y)
+            d_y.scatter_add_(1, arg.unsqueeze(1), (g * scale).unsqueeze(1))      # the selected entries
+        return d_y, d_gamma, d_beta, None, None, None
+
+
+def pooled_bn_relu(bn: nn.BatchNorm1d, y: torch.Tensor) -> torch.Tensor:
+    """``relu(bn(y)).amax(dim=1)`` for ``y`` ``(R, K, C)``, pooling first (`_PooledBNReLU`); in
+    training the batch statistics pool all ``R K`` rows and update the running ones as ``bn`` would."""
+    factor = _bn_factor(bn)
+    if bn.training:
+        with torch.no_grad():                                        # statistics only; running update
+            _, mean, invstd = torch.native_batch_norm(y.reshape(-1, y.shape[-1]), None, None,
+                                                      bn.running_mean, bn.running_var, True, factor, bn.eps)
+    else:
+        mean, invstd = bn.running_mean, torch.rsqrt(bn.running_var + bn.eps)
+    return _PooledBNReLU.apply(y, bn.weight, bn.bias, mean, invstd, bn.training)
 
 
 class Grouped(NamedTuple):
@@ -101,7 +181,13 @@ class SharedMLP(nn.Sequential):
         self.out_channels = c_in
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:             # (..., C_in) -> (..., C_out)
-        return self._after_first_conv(self[0].conv(x)) if len(self) else x
+        if not len(self):
+            return x
+        lead = x.shape[:-1]
+        y = x.reshape(-1, x.shape[-1])                               # (M, C_in), one BN sample a row
+        for layer in self:
+            y = layer(y)
+        return y.reshape(*lead, y.shape[-1])
 
     def forward_concat(self, pieces: list, groups: int = 1) -> torch.Tensor:
         r"""``self(torch.cat(pieces, -1))``, the pieces in channel order, without the concatenation.
@@ -114,31 +200,67 @@ class SharedMLP(nn.Sequential):
         ``groups`` > 1: the batch stacks that many equal groups (frames) whose BatchNorm statistics
         stay apart in training, as if the MLP were called on each group in turn.
         """
+        return self._grouped(pieces, groups, pool=False)
+
+    def forward_pool(self, pieces: list, groups: int = 1) -> torch.Tensor:
+        r"""``self.forward_concat(pieces, groups).amax(dim=2)``, the max-pool over the neighbours
+        ``(B, M, K, C) -> (B, M, C)``, taken before the last layer's BatchNorm and ReLU
+        (`pooled_bn_relu`: the same values, and the same gradients, with that layer's BatchNorm,
+        ReLU and pooling touching the ``(B, M, K, C)`` tensor twice instead of about ten times)."""
+        return self._grouped(pieces, groups, pool=True)
+
+    def _grouped(self, pieces: list, groups: int, pool: bool) -> torch.Tensor:
         if groups > 1 and self.training and len(self):
             split = [[Grouped(*fi) for fi in zip(p.feats.chunk(groups), p.idx.chunk(groups))]
                      if isinstance(p, Grouped) else p.chunk(groups) for p in pieces]
-            return torch.cat([self.forward_concat(list(group)) for group in zip(*split)])
+            return torch.cat([self._grouped(list(group), 1, pool) for group in zip(*split)])
         if not len(self):
             full = [gather(p.feats, p.idx) if isinstance(p, Grouped) else p for p in pieces]
             lead = torch.broadcast_shapes(*(f.shape[:-1] for f in full))
-            return torch.cat([f.expand(*lead, f.shape[-1]) for f in full], dim=-1)
+            y = torch.cat([f.expand(*lead, f.shape[-1]) for f in full], dim=-1)
+            return y.amax(dim=2) if pool else y
+        y = self._first_conv(pieces)                                 # (B, M, K, C_1)
+        lead = y.shape[:-1]
+        y = y.reshape(-1, y.shape[-1])                               # (B M K, C_1), one BN sample a row
+        last = len(self) - 1 if pool else len(self)
+        for i, layer in enumerate(self):
+            if i:
+                y = layer.conv(y)                                    # (B M K, C_i)
+            if i < last:
+                y = layer.bn(y).relu_()
+        if not pool:
+            return y.reshape(*lead, y.shape[-1])
+        b, m, k = lead
+        return pooled_bn_relu(self[last].bn, y.reshape(b * m, k, -1)).reshape(b, m, -1)   # (B, M, C')
+
+    def _first_conv(self, pieces: list) -> torch.Tensor:
+        """``W [p_1, ..., p_n] + b`` block by block, ``(B, M, K, C_1)``. Small products first, the
+        bias joining the first: a `Grouped` block on its source points, then gathered; a broadcast
+        (per-centre) block once a centre. They are summed into one output tensor in place, and each
+        full ``(B, M, K, C_q)`` block multiplies into it (``addmm_``)."""
         conv = self[0].conv
-        y, start = conv.bias, 0                                      # (C_1,)
+        blocks, start = [], 0
         for p in pieces:
             x = p.feats if isinstance(p, Grouped) else p
-            part = x @ conv.weight[:, start:start + x.shape[-1]].T  # W_q p_q, (..., C_1)
-            y = y + (gather(part, p.idx) if isinstance(p, Grouped) else part)   # (B, M, K, C_1)
+            blocks.append((p, x, conv.weight[:, start:start + x.shape[-1]]))   # (C_1, C_q) W_q
             start += x.shape[-1]
         if start != conv.in_features:
             raise ValueError(f"pieces hold {start} channels but the MLP takes {conv.in_features}")
-        return self._after_first_conv(y)
-
-    def _after_first_conv(self, y: torch.Tensor) -> torch.Tensor:  # (..., C_1) -> (..., C_out)
-        lead = y.shape[:-1]
-        y = torch.relu(self[0].bn(y.reshape(-1, y.shape[-1])))      # (M, C_1), one BN sample a row
-        for layer in list(self)[1:]:
-            y = layer(y)
-        return y.reshape(*lead, y.shape[-1])
+        lead = torch.broadcast_shapes(*(p.idx.shape if isinstance(p, Grouped) else p.shape[:-1] for p in pieces))
+        full = lambda x: tuple(x.shape[:-1]) == tuple(lead)                   # noqa: E731
+        blocks.sort(key=lambda b: 0 if isinstance(b[0], Grouped) else (2 if full(b[1]) else 1))
+        y, bias = None, conv.bias
+        for p, x, w in blocks:
+            x2 = x.reshape(-1, x.shape[-1])
+            if y is not None and isinstance(p, torch.Tensor) and full(x) and full(y):
+                y = y.view(-1, y.shape[-1]).addmm_(x2, w.T).view(y.shape)          # y += W_q p_q
+                continue
+            part = (x2 @ w.T if bias is None else torch.addmm(bias, x2, w.T)).view(*x.shape[:-1], -1)
+            bias = None
+            if isinstance(p, Grouped):
+                part = gather(part, p.idx)                           # (B, M, K, C_1)
+            y = part if y is None else (y.add_(part) if full(y) else y + part)
+        return y
 
 
 class SetAbstraction(nn.Module):
@@ -162,7 +284,7 @@ class SetAbstraction(nn.Module):
         idx = ball_query(xyz, new_xyz, self.radius, self.nsample)         # (B, M, K)   j in B(x_i)
         dx = gather(xyz, idx) - new_xyz.unsqueeze(2)                      # (B, M, K, 3) x_j - x_i
         pieces = [dx] if features is None else [dx, Grouped(features, idx)]   # [x_j - x_i, f_j]
-        return new_xyz, self.mlp.forward_concat(pieces, frames).amax(dim=2)   # (B, M, 3), (B, M, C')
+        return new_xyz, self.mlp.forward_pool(pieces, frames)              # (B, M, 3), (B, M, C')
 
 
 class FlowEmbedding(nn.Module):
@@ -183,7 +305,7 @@ class FlowEmbedding(nn.Module):
         _, idx = knn(xyz2, xyz1, self.k)                                  # (B, N1, K)
         dx = gather(xyz2, idx) - xyz1.unsqueeze(2)                        # (B, N1, K, 3)  x2_j - x1_i
         pieces = [Grouped(feat2, idx), feat1.unsqueeze(2), dx]            # [f2_j, f1_i (B, N1, 1, C), dx]
-        return self.mlp.forward_concat(pieces).amax(dim=2)                # (B, N1, C')
+        return self.mlp.forward_pool(pieces)                              # (B, N1, C')
 
 
 class SetUpConv(nn.Module):
@@ -205,7 +327,7 @@ class SetUpConv(nn.Module):
         # xyz1 (B, N1, 3) dense, xyz2 (B, N2, 3) sparse, feat1 (B, N1, C1) skip, feat2 (B, N2, C2)
         _, idx = knn(xyz2, xyz1, self.k)                                  # (B, N1, K)
         dx = gather(xyz2, idx) - xyz1.unsqueeze(2)                        # (B, N1, K, 3)  x2_j - x1_i
-        x = self.mlp.forward_concat([Grouped(feat2, idx), dx]).amax(dim=2)   # (B, N1, C')
+        x = self.mlp.forward_pool([Grouped(feat2, idx), dx])              # (B, N1, C')
         return self.mlp2(torch.cat([x, feat1], dim=-1))                   # (B, N1, C'')
 
 

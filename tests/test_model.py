@@ -18,7 +18,8 @@ from hypothesis import given, settings, strategies as st
 import reference
 import reference.flownet3d as rf
 from fast.model import (
-    FeaturePropagation, FlowEmbedding, FlowHead, FlowNet3D, FlowNet3DConfig, SetAbstraction, SetUpConv,
+    FeaturePropagation, FlowEmbedding, FlowHead, FlowNet3D, FlowNet3DConfig, Grouped, SetAbstraction, SetUpConv,
+    SharedMLP,
     bn_momentum_at, flownet3d_forward as fast_forward, load_npz, load_params, save_npz,
 )
 from reference.flownet3d import check_params, flownet3d_forward, load_npz as reference_load_npz, mlp_layers
@@ -453,3 +454,73 @@ def test_frames_share_the_neighbour_search_but_not_batchnorm_statistics():
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
     _, pooled = stacked.sa1(torch.cat([pc1, pc2]), torch.cat([f1, f2]))  # one group: mixed statistics
     assert (pooled - want).abs().max() > 1e-3
+
+
+# --- the pooled last layer (`SharedMLP.forward_pool`) is the plain MLP then max-pool -------------
+
+def _plain_pool(mlp, pieces):
+    """The definition: gather, broadcast and concatenate the pieces, then every layer as
+    ``relu(BN(Linear))`` on the ``(B M K, C)`` rows, then ``amax`` over the K neighbours."""
+    full = [reference_gather(p.feats, p.idx) if isinstance(p, Grouped) else p for p in pieces]
+    lead = torch.broadcast_shapes(*(f.shape[:-1] for f in full))
+    y = torch.cat([f.expand(*lead, f.shape[-1]) for f in full], dim=-1)
+    x = y.reshape(-1, y.shape[-1])
+    for layer in mlp:
+        x = torch.relu(layer.bn(layer.conv(x)))
+    return x.reshape(*lead, -1).amax(dim=2)
+
+
+def reference_gather(feats, idx):
+    return torch.stack([f[i] for f, i in zip(feats, idx)])
+
+
+@pytest.mark.parametrize("mode", ["train", "eval"])
+@pytest.mark.parametrize("groups", [1, 2])
+def test_pooling_before_the_last_batchnorm_keeps_values_and_gradients(mode, groups):
+    """`forward_pool` takes the max over K before the last BatchNorm + ReLU (with min where the BN
+    scale gamma / sigma is negative); in training the batch statistics still pool all M K rows.
+    Same outputs, gradients of every parameter and input, and running statistics as the plain
+    concatenate / BN / ReLU / amax, in float64, with negative gammas and with repeated neighbours
+    (the ball query's padding: exact ties within K)."""
+    torch.manual_seed(30)
+    b, n, m, k, c = 2 * groups, 13, 7, 5, 4
+    fast_mlp = SharedMLP(c + c + 3, (6, 5, 8), EPS, 0.1).double()
+    with torch.no_grad():
+        for layer in fast_mlp:
+            layer.conv.bias.normal_(0.0, 0.3)
+            layer.bn.weight.uniform_(0.5, 1.5).mul_(torch.tensor([1.0, -1.0]).repeat(8)[:layer.bn.weight.numel()])
+            layer.bn.bias.normal_(0.0, 0.3)
+            layer.bn.running_mean.normal_(0.0, 0.3)
+            layer.bn.running_var.uniform_(0.3, 2.0)
+    plain_mlp = copy.deepcopy(fast_mlp)
+    assert (fast_mlp[-1].bn.weight < 0).any() and (fast_mlp[-1].bn.weight > 0).any()
+    fast_mlp.train(mode == "train")
+    plain_mlp.train(mode == "train")
+    feats = torch.randn(b, n, c, dtype=torch.float64, requires_grad=True)
+    centre = torch.randn(b, m, 1, c, dtype=torch.float64, requires_grad=True)
+    dx = torch.randn(b, m, k, 3, dtype=torch.float64, requires_grad=True)
+    idx = torch.randint(0, n, (b, m, k))
+    idx[:, :, 3:] = idx[:, :, :1]                                   # padding: repeated neighbours
+    pieces = [Grouped(feats, idx), centre, dx]
+    if groups == 1:
+        got = fast_mlp.forward_pool(pieces)
+        want = _plain_pool(plain_mlp, pieces)
+    else:                                                           # frames: statistics per group
+        got = fast_mlp.forward_pool(pieces, groups=2)
+        halves = [[Grouped(feats[s], idx[s]), centre[s], dx[s]] for s in (slice(0, 2), slice(2, 4))]
+        want = torch.cat([_plain_pool(plain_mlp, h) for h in halves])
+    assert got.shape == (b, m, 8)
+    assert (want == 0).any() and (want > 0).any()                   # ReLU active and inactive
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    weights = torch.randn_like(want)
+    inputs = [feats, centre, dx]
+    g_fast = torch.autograd.grad((got * weights).sum(), inputs + list(fast_mlp.parameters()))
+    g_plain = torch.autograd.grad((want * weights).sum(), inputs + list(plain_mlp.parameters()))
+    names = ["feats", "centre", "dx"] + [name for name, _ in fast_mlp.named_parameters()]
+    for name, a, e in zip(names, g_fast, g_plain):
+        torch.testing.assert_close(a, e, rtol=1e-9, atol=1e-10, msg=lambda s: f"{name}: {s}")
+    for (name, a), e in zip(fast_mlp.named_buffers(), plain_mlp.buffers()):
+        torch.testing.assert_close(a, e, rtol=1e-12, atol=1e-12, msg=lambda s: f"{name}: {s}")
+    with torch.no_grad():                                           # the no-gradient path (amax only)
+        torch.testing.assert_close(fast_mlp.eval().forward_pool(pieces), _plain_pool(plain_mlp.eval(), pieces),
+                                   rtol=1e-12, atol=1e-12)
