@@ -5,6 +5,8 @@ Fields `u` are `(X, Y, Z, 3)` in voxel units; the solvers run on the TSDFs scale
 """
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
 
@@ -114,60 +116,60 @@ def _start(phi_live, phi_global, v0, trunc_voxels, iterations, step, min_update)
             as_positive(step, "step"), as_positive(min_update, "min_update", allow_zero=True))
 
 
-#: voxels per chunk of the fused data + level-set gradient (its ~20 temporaries of 4 channels stay in
-#: the L2 cache; larger chunks only add memory traffic, smaller ones Python overhead)
-_CHUNK = 1 << 13
+#: voxels per chunk of the fused data + level-set gradient (its temporaries, ~40 values per voxel, stay
+#: in the L2 cache; larger chunks only add memory traffic, smaller ones Python overhead)
+_CHUNK = 1 << 14
 
 
 class _Sampler:
-    r"""The data and level-set gradients of the solvers in one pass, component-major fields `(3, X, Y, Z)`.
+    r"""The data and level-set gradients of the solvers in one pass, on component-major fields `(3, X, Y, Z)`.
 
-    Both terms sample at the same points :math:`\mathbf x + \mathbf u` the same trilinear interpolant
-    machinery: :math:`\psi_l` and its exact derivative (data term), :math:`G = \nabla\psi_l` (central
-    differences, `_sdf_gradient`) and its exact derivative H (level-set term). So the four channels
-    :math:`[\psi_l, G_0, G_1, G_2]` are stacked channels-last, `(X Y Z, 4)`, once per solve, and per
-    iteration one int32 gather of the 8 corners of each point's cell fetches all of them; the value
-    and the three axis derivatives of the interpolant come from lerps along z, then y, then x (the
-    same cell, clamping and `inside` mask as `fast.tsdf._trilinear`, so the same functions; the sums
-    run in another order, so they agree to rounding). With :math:`r = \psi_l(\mathbf x + \mathbf u) -
-    \psi_g(\mathbf x)`, :math:`\mathbf g` the interpolated G and
-    :math:`s = \omega_s (|\mathbf g| - 1) / |\mathbf g|` (0 where :math:`|\mathbf g| \le 10^{-12}`),
-    the sum of the two gradients along axis b is
+    Both terms sample at the same points :math:`\mathbf x + \mathbf u`: :math:`\psi_l` and its exact
+    derivative (data term), :math:`G = \nabla\psi_l` (central differences, `_sdf_gradient`) and its exact
+    derivative H (level-set term). So the four channels :math:`V = [\psi_l, G_0, G_1, G_2]` are stacked,
+    `(4, X, Y, Z)`, once per solve, and per iteration one int32 gather of the 8 corners of each point's
+    cell in every channel fetches all of them; the value and the three axis derivatives of each
+    channel's interpolant come from lerps along z, then y, then x (the cell, the clamping and the
+    `inside` mask of `fast.tsdf._trilinear`, so the same functions; the sums run in another order, so
+    they agree to rounding). With :math:`r = \psi_l(\mathbf x + \mathbf u) - \psi_g(\mathbf x)`,
+    :math:`\mathbf g` the interpolated G and :math:`s = \omega_s (|\mathbf g| - 1) / |\mathbf g|`
+    (0 where :math:`|\mathbf g| \le 10^{-12}`), the two gradients summed, along axis b, are
 
     .. math:: [\text{inside}_b]\, \big(r\, \partial_b \tilde\psi_l + s \textstyle\sum_c g_c\, \partial_b \tilde G_c\big)
-              = [\text{inside}_b] \sum_{ch} w_{ch}\, \partial_b \tilde V_{ch}, \quad w = (r, s\,\mathbf g),
+              = [\text{inside}_b] \textstyle\sum_{ch} w_{ch}\, \partial_b \tilde V_{ch}, \quad w = (r, s\,\mathbf g),
 
-    i.e. `data_energy_grad + level_set_energy_grad`. The points run in chunks of `_CHUNK` whole
-    z-rows so that the temporaries stay in cache.
+    i.e. `data_energy_grad + level_set_energy_grad`. Points run in chunks of whole z-rows, about
+    `_CHUNK` voxels, so that the temporaries stay in cache.
     """
 
     def __init__(self, psi_l, psi_g, omega_s):
         X, Y, Z = psi_l.shape
         dev, dt = psi_l.device, psi_l.dtype
+        N = X * Y * Z
         self.shape = (X, Y, Z)
         self.omega_s = float(omega_s)
-        self.volume = torch.cat([psi_l[..., None], _sdf_gradient(psi_l)], dim=-1).reshape(-1, 4)  # (N, 4)
+        self.volume = torch.cat([psi_l[None], _sdf_gradient(psi_l).permute(3, 0, 1, 2)]).reshape(-1)  # (4N,)
         self.target = psi_g.reshape(X * Y, Z)                                  # (rows, Z)
-        index = torch.int32 if 4 * psi_l.numel() < 2 ** 31 else torch.int64
+        self.index = torch.int32 if 4 * N < 2 ** 31 else torch.int64
         rows = torch.arange(X * Y, device=dev)
-        self.row_coords = (torch.div(rows, Y, rounding_mode="floor").to(dt)[:, None],
-                           (rows % Y).to(dt)[:, None])                         # (rows, 1) each: i and j
+        self.row_i = torch.div(rows, Y, rounding_mode="floor").to(dt)[:, None]  # (rows, 1): voxel i of a z-row
+        self.row_j = (rows % Y).to(dt)[:, None]                               # and its j
         self.k = torch.arange(Z, device=dev, dtype=dt)                          # (Z,)
         self.high = torch.tensor([X - 1, Y - 1, Z - 1], device=dev, dtype=dt).view(3, 1, 1)
-        self.index = index
+        self.high_cell = self.high - 1                                         # last cell's first corner
         self.strides = (Y * Z, Z)
-        self.offsets = torch.tensor([a * Y * Z + b * Z + c for a in (0, 1) for b in (0, 1) for c in (0, 1)],
-                                    dtype=index, device=dev).view(8, 1)
+        corner = torch.tensor([a * Y * Z + b * Z + c for a in (0, 1) for b in (0, 1) for c in (0, 1)], device=dev)
+        self.offsets = (N * torch.arange(4, device=dev)[:, None] + corner).to(self.index).view(4, 8, 1)
         self.rows_per_chunk = max(1, _CHUNK // Z)
 
     def __call__(self, u: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-        """Writes data + level-set gradient at the field u `(3, X, Y, Z)` into `out` (same shape); returns it."""
+        """Writes the data + level-set gradient at the field u `(3, X, Y, Z)` into `out` (same shape)."""
         X, Y, Z = self.shape
         u_rows, out_rows = u.view(3, X * Y, Z), out.view(3, X * Y, Z)
         for r0 in range(0, X * Y, self.rows_per_chunk):
             r1 = min(r0 + self.rows_per_chunk, X * Y)
-            self._chunk(u_rows[:, r0:r1], self.target[r0:r1], self.row_coords[0][r0:r1],
-                        self.row_coords[1][r0:r1], out_rows[:, r0:r1])
+            self._chunk(u_rows[:, r0:r1], self.target[r0:r1], self.row_i[r0:r1], self.row_j[r0:r1],
+                        out_rows[:, r0:r1])
         return out
 
     def _chunk(self, u, target, ci, cj, out):
@@ -178,33 +180,33 @@ class _Sampler:
         torch.add(u[1], cj, out=x[1])
         torch.add(u[2], self.k, out=x[2])
         clamped = torch.minimum(x.clamp(min=0.0), self.high)                  # (3, R, Z)
-        lower = torch.minimum(torch.floor(clamped), self.high - 1)
-        f = (clamped - lower).view(3, M, 1).expand(3, M, 4).contiguous()      # (3, M, 4): weights of the upper layer
-        inside = (clamped == x).view(3, M).to(u.dtype)                        # 0 where clamped (derivative 0)
+        lower = torch.minimum(torch.floor(clamped), self.high_cell)
+        outside = (x != clamped).view(3, M)                                   # clamped: derivative 0 there
+        f = clamped.sub_(lower).view(3, M)                                     # weights of the upper layers
         L = lower.to(self.index).view(3, M)
         base = L[0] * self.strides[0]
-        base += L[1] * self.strides[1]
-        base += L[2]
-        corners = self.volume.index_select(0, (base + self.offsets).view(-1)).view(2, 2, 2, M, 4)  # [a, b, c]
+        base.add_(L[1], alpha=self.strides[1]).add_(L[2])                    # (M,) the cells' first corners
+        C = self.volume.index_select(0, (base + self.offsets).view(-1)).view(4, 2, 2, 2, M)  # [ch, a, b, c]
         fx, fy, fz = f[0], f[1], f[2]
-        dz = corners[:, :, 1] - corners[:, :, 0]                              # (2, 2, M, 4) along z
-        cz = torch.addcmul(corners[:, :, 0], fz, dz)                          # lerp along z
-        dy = cz[:, 1] - cz[:, 0]                                              # (2, M, 4)
-        cyz = torch.addcmul(cz[:, 0], fy, dy)
-        dzy = torch.addcmul(dz[:, 0], fy, dz[:, 1] - dz[:, 0])                # d/dz, lerped along y
-        D = torch.empty((3, M, 4), dtype=u.dtype, device=u.device)            # derivatives along x, y, z
-        torch.sub(cyz[1], cyz[0], out=D[0])
-        value = torch.addcmul(cyz[0], fx, D[0])                               # (M, 4): psi_l, g
-        torch.addcmul(dy[0], fx, dy[1] - dy[0], out=D[1])
-        torch.addcmul(dzy[0], fx, dzy[1] - dzy[0], out=D[2])
-        g = value[:, 1:]
-        norm = torch.linalg.vector_norm(g, dim=1)                             # (M,)
-        scale = torch.where(norm > 1e-12, self.omega_s * (norm - 1.0) / norm.clamp(min=1e-12), torch.zeros_like(norm))
-        w = torch.empty((M, 4), dtype=u.dtype, device=u.device)
-        torch.sub(value[:, 0], target.reshape(M), out=w[:, 0])               # residual r
-        torch.mul(g, scale[:, None], out=w[:, 1:])
+        dz = C[:, :, :, 1] - C[:, :, :, 0]                                    # (4, 2, 2, M) along z
+        cz = torch.addcmul(C[:, :, :, 0], fz, dz)                             # lerped along z
+        dy = cz[:, :, 1] - cz[:, :, 0]                                        # (4, 2, M)
+        cyz = torch.addcmul(cz[:, :, 0], fy, dy)
+        dzy = torch.addcmul(dz[:, :, 0], fy, dz[:, :, 1] - dz[:, :, 0])       # d/dz, lerped along y
+        D = torch.empty((3, 4, M), dtype=u.dtype, device=u.device)            # d/dx, d/dy, d/dz of each channel
+        torch.sub(cyz[:, 1], cyz[:, 0], out=D[0])
+        value = torch.addcmul(cyz[:, 0], fx, D[0])                            # (4, M): psi_l, g
+        torch.addcmul(dy[:, 0], fx, dy[:, 1] - dy[:, 0], out=D[1])
+        torch.addcmul(dzy[:, 0], fx, dzy[:, 1] - dzy[:, 0], out=D[2])
+        g = value[1:]
+        norm = (g * g).sum(dim=0).sqrt_()                                     # (M,)
+        scale = torch.where(norm > 1e-12, (norm - 1.0).mul_(self.omega_s).div_(norm.clamp(min=1e-12)), 0.0)
+        w = torch.empty((4, M), dtype=u.dtype, device=u.device)
+        torch.sub(value[0], target.reshape(M), out=w[0])                     # residual r
+        torch.mul(g, scale, out=w[1:])
         D *= w
-        torch.mul(D.sum(dim=2).view(3, R, Z), inside.view(3, R, Z), out=out)
+        grad = D.sum(dim=1).masked_fill_(outside, 0.0)                        # (3, M)
+        out.copy_(grad.view(3, R, Z))
         return out
 
 
@@ -272,6 +274,12 @@ def sobolev_kernel(lam=0.1, size=7, dtype=torch.float64, device=None) -> torch.T
     size = as_int(size, "size", low=1)
     if size % 2 == 0:
         raise ValueError(f"size must be odd (the kernel is centred), got {size}")
+    return _sobolev_kernel(lam, size).to(device=device, dtype=dtype, copy=True)
+
+
+@functools.lru_cache(maxsize=8)
+def _sobolev_kernel(lam: float, size: int) -> torch.Tensor:
+    """`sobolev_kernel` in float64 on the CPU, solved once per (lam, size) (callers get copies)."""
     n = size ** 3
     index = torch.arange(n).reshape(size, size, size)
     A = torch.eye(n, dtype=torch.float64) * (1.0 + 6.0 * lam)
@@ -282,22 +290,58 @@ def sobolev_kernel(lam=0.1, size=7, dtype=torch.float64, device=None) -> torch.T
     delta = torch.zeros(n, dtype=torch.float64)
     delta[n // 2] = 1.0
     s = torch.linalg.solve(A, delta).reshape(size, size, size)
-    return (s / s.sum()).to(device=device, dtype=dtype)
+    return s / s.sum()
+
+
+def _fft_size(n: int) -> int:
+    """The smallest 5-smooth integer >= n (2^a 3^b 5^c: a fast FFT length)."""
+    while True:
+        m = n
+        for p in (2, 3, 5):
+            while m % p == 0:
+                m //= p
+        if m == 1:
+            return n
+        n += 1
+
+
+class _Smoother:
+    r"""`S * g` for fields `(3, X, Y, Z)`: the border extended (nearest) by the kernel's radius r, then the
+    correlation with S (the kernel is symmetric: the same as the convolution) as a product of FFTs.
+
+    The padded field P is zero-extended to a fast FFT length per axis; the circular correlation
+    :math:`c[\mathbf i] = \sum_{\mathbf k} S[\mathbf k]\, P[\mathbf i + \mathbf k]` never wraps for the
+    X x Y x Z outputs kept (:math:`\mathbf i + \mathbf k` stays inside P), so it equals the direct one
+    (`F.conv3d` on the padded field) to rounding: O(log n) work per voxel instead of 7^3 products
+    (S is not separable: its unfoldings have rank > 1).
+    """
+
+    def __init__(self, S, shape):
+        self.shape = tuple(shape)
+        self.r = S.shape[0] // 2
+        self.size = [_fft_size(n + 2 * self.r) for n in shape]
+        self.kernel = torch.fft.rfftn(S, s=self.size).conj()                  # correlation = conj(S^) P^
+
+    def __call__(self, g: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        X, Y, Z = self.shape
+        padded = F.pad(g[None], (self.r,) * 6, mode="replicate")[0]           # (3, X + 2r, Y + 2r, Z + 2r)
+        spectrum = torch.fft.rfftn(padded, s=self.size, dim=(1, 2, 3)).mul_(self.kernel)
+        return out.copy_(torch.fft.irfftn(spectrum, s=self.size, dim=(1, 2, 3))[:, :X, :Y, :Z])
 
 
 def sobolev_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omega_s=0.2, lam=0.1,
                    kernel_size=7, trunc_voxels=4, min_update=0.01, return_info=False):
-    """Sobolev gradient flow: u <- u - step * S * (grad E_data + grad E_level), S the 7^3 kernel."""
+    """Sobolev gradient flow: u <- u - step * S * (grad E_data + grad E_level), S the 7^3 kernel.
+
+    Per iteration: the gradients from the fused gather (`_Sampler`), smoothed by the kernel with the
+    border extended (nearest), as FFTs (`_Smoother`)."""
     psi_l, psi_g, u, iterations, step, min_update = _start(phi_live, phi_global, v0, trunc_voxels,
                                                            iterations, step, min_update)
     sample = _Sampler(psi_l, psi_g, omega_s)
-    S = sobolev_kernel(lam, kernel_size, psi_l.dtype, psi_l.device)
-    weight = S.expand(3, 1, *S.shape).contiguous()                           # (3, 1, k, k, k): one per component
-    r = kernel_size // 2
+    smooth = _Smoother(sobolev_kernel(lam, kernel_size, psi_l.dtype, psi_l.device), psi_l.shape)
     g = torch.empty_like(u)
 
     def gradient(u, out):
-        padded = F.pad(sample(u, g)[None], (r,) * 6, mode="replicate")       # (1, 3, X + 2r, Y + 2r, Z + 2r)
-        return out.copy_(F.conv3d(padded, weight, groups=3)[0])               # (3, X, Y, Z)
+        return smooth(sample(u, g), out)
 
     return _descend(u, gradient, iterations, step, min_update, return_info)
