@@ -234,10 +234,9 @@ class SharedMLP(nn.Sequential):
         return pooled_bn_relu(self[last].bn, y.reshape(b * m, k, -1)).reshape(b, m, -1)   # (B, M, C')
 
     def _first_conv(self, pieces: list) -> torch.Tensor:
-        """``W [p_1, ..., p_n] + b`` block by block, ``(B, M, K, C_1)``. Small products first, the
-        bias joining the first: a `Grouped` block on its source points, then gathered; a broadcast
-        (per-centre) block once a centre. They are summed into one output tensor in place, and each
-        full ``(B, M, K, C_q)`` block multiplies into it (``addmm_``)."""
+        """``W [p_1, ..., p_n] + b`` block by block, ``(B, M, K, C_1)``: each block's product where it
+        is smallest (a `Grouped` block on its source points, the bias joining the first small block),
+        then one `_GatherSum` of the gathered, per-centre and full ``(B, M, K, C_q)`` terms."""
         conv = self[0].conv
         blocks, start = [], 0
         for p in pieces:
@@ -247,20 +246,62 @@ class SharedMLP(nn.Sequential):
         if start != conv.in_features:
             raise ValueError(f"pieces hold {start} channels but the MLP takes {conv.in_features}")
         lead = torch.broadcast_shapes(*(p.idx.shape if isinstance(p, Grouped) else p.shape[:-1] for p in pieces))
-        full = lambda x: tuple(x.shape[:-1]) == tuple(lead)                   # noqa: E731
-        blocks.sort(key=lambda b: 0 if isinstance(b[0], Grouped) else (2 if full(b[1]) else 1))
-        y, bias = None, conv.bias
-        for p, x, w in blocks:
-            x2 = x.reshape(-1, x.shape[-1])
-            if y is not None and isinstance(p, torch.Tensor) and full(x) and full(y):
-                y = y.view(-1, y.shape[-1]).addmm_(x2, w.T).view(y.shape)          # y += W_q p_q
-                continue
-            part = (x2 @ w.T if bias is None else torch.addmm(bias, x2, w.T)).view(*x.shape[:-1], -1)
+        kind = [0 if isinstance(p, Grouped) else 2 if tuple(x.shape[:-1]) == tuple(lead) else 1
+                for p, x, _ in blocks]                               # gathered, per centre, full
+        grouped, small, full = ([b for b, t in zip(blocks, kind) if t == want] for want in range(3))
+        parts, bias = [], conv.bias
+        for p, x, w in grouped + small:                              # W_q p_q (+ b) on the few rows
+            parts.append(torch.addmm(bias, x.reshape(-1, x.shape[-1]), w.T).view(*x.shape[:-1], -1)
+                         if bias is not None else x @ w.T)
             bias = None
-            if isinstance(p, Grouped):
-                part = gather(part, p.idx)                           # (B, M, K, C_1)
-            y = part if y is None else (y.add_(part) if full(y) else y + part)
+        if len(grouped) == 1 and len(small) <= 1 and len(full) == 1 and len(lead) == 3:
+            (p, _, _), (_, x, w) = grouped[0], full[0]
+            return _GatherSum.apply(parts[0], p.idx, parts[1] if small else None, x, w)
+        y = None                                                     # any other layout: plain sums
+        for (p, _, _), part in zip(grouped + small, parts):
+            part = gather(part, p.idx) if isinstance(p, Grouped) else part
+            y = part if y is None else y + part
+        for _, x, w in full:
+            y = x @ w.T + (y if y is not None else bias)
         return y
+
+
+class _GatherSum(torch.autograd.Function):
+    r"""``gather(P, idx) + Q + X W^T``, ``(B, M, K, C)``: the first layer of a grouped MLP summed
+    into one tensor in place. ``P`` ``(B, N, C)`` per source point, ``idx`` ``(B, M, K)``, ``Q``
+    ``(B, M, 1, C)`` per centre or None, ``X`` ``(B, M, K, C_x)`` with ``W`` ``(C, C_x)``. Written
+    as one function so that autograd does not copy the in-place sums back (``CopySlices``);
+    the backward is the three terms' own: scatter-add over ``idx``, a sum over K, two products."""
+
+    @staticmethod
+    def forward(ctx, p, idx, q, x, w):
+        b, m, k = idx.shape
+        flat = idx.reshape(b, -1, 1).expand(-1, -1, p.shape[-1])     # (B, M K, C)
+        y = p.gather(1, flat)                                        # (B, M K, C)
+        y4 = y.view(b, m, k, -1)
+        if q is not None:
+            y4.add_(q)
+        y.view(-1, y.shape[-1]).addmm_(x.reshape(-1, x.shape[-1]), w.T)
+        ctx.save_for_backward(flat, x, w)
+        ctx.n, ctx.has_q = p.shape[1], q is not None
+        return y4
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        flat, x, w = ctx.saved_tensors
+        b, m, k, c = grad.shape
+        g2 = grad.reshape(-1, c)                                     # (B M K, C)
+        d_p = d_q = d_x = d_w = None
+        if ctx.needs_input_grad[0]:
+            d_p = grad.new_zeros(b, ctx.n, c).scatter_add_(1, flat, grad.reshape(b, -1, c))
+        if ctx.has_q and ctx.needs_input_grad[2]:
+            d_q = grad.sum(2, keepdim=True)                          # (B, M, 1, C)
+        if ctx.needs_input_grad[3]:
+            d_x = (g2 @ w).view(x.shape)                             # (B, M, K, C_x)
+        if ctx.needs_input_grad[4]:
+            d_w = g2.T @ x.reshape(-1, x.shape[-1])                  # (C, C_x)
+        return d_p, None, d_q, d_x, d_w
 
 
 class SetAbstraction(nn.Module):
