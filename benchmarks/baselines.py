@@ -7,7 +7,8 @@ one shifted by (1.3, -0.7, 0.4) voxels, on an n^3 grid. Seconds per iteration ar
 solver runs with `iterations=1` and with `iterations=1 + k` (`min_update=0`, so every iteration runs),
 in interleaved rounds (fast and reference share the machine's spells of load), and the difference of
 the medians is divided by k (k = 10 for fast, 1 for the reference, whose iterations take seconds).
-The set-up (validation, scaling, the gradient volume, the kernel) is reported beside it. The last
+A call with 1 iteration (set-up included: validation, scaling, the gradient volume, the kernel) is
+reported beside it. The last
 column checks that both computed the same field: max |u_fast - u_reference| after 1 + k_reference
 iterations, in voxels, with fast in float64 and in float32.
 """
@@ -72,7 +73,7 @@ def bench(n: int, solver: str, repeats: int, k_fast: int, k_ref: int) -> dict:
         a, b = torch.from_numpy(live).to(dtype), torch.from_numpy(canon).to(dtype)
         diff[dtype] = float(np.abs(f(a, b, iterations=1 + k_ref, min_update=0.0).double().numpy() - u_ref).max())
     return {"n": n, "solver": solver, "fast": per_fast, "ref": per_ref,
-            "fast_setup": t["fast 1"] - per_fast, "ref_setup": t["ref 1"] - per_ref,
+            "fast_one": t["fast 1"], "ref_one": t["ref 1"],
             "diff64": diff[torch.float64], "diff32": diff[torch.float32], "u_max": float(np.abs(u_ref).max())}
 
 
@@ -94,7 +95,7 @@ def main(argv=None) -> int:
             row = bench(n, solver, args.repeats, args.k_fast, args.k_ref)
             rows.append(row)
             print(f"{solver} {n}^3: reference {row['ref']:.3f} s/iteration, fast {row['fast']:.4f} s/iteration "
-                  f"({row['ref'] / row['fast']:.1f}x); set-up {row['ref_setup']:.3f} / {row['fast_setup']:.3f} s; "
+                  f"({row['ref'] / row['fast']:.1f}x); a 1-iteration call {row['ref_one']:.3f} / {row['fast_one']:.3f} s; "
                   f"max |u_fast - u_ref| {row['diff64']:.2g} (float64), {row['diff32']:.2g} (float32) voxel", flush=True)
     load_after = os.getloadavg()
     cmd = "python benchmarks/baselines.py" + (" --sizes " + " ".join(map(str, args.sizes))) + \
@@ -111,13 +112,13 @@ def main(argv=None) -> int:
         "Scene: two sphere TSDFs (radius n/4, truncation 4 voxels, normalised to [-1, 1]), the live one shifted by "
         "(1.3, -0.7, 0.4) voxels; default parameters; `min_update=0` so that every iteration runs. fast runs in "
         "float32, the reference in float64.", "",
-        "| solver | volume | reference (s / iteration) | fast (s / iteration) | reference / fast | set-up: reference, fast (s) "
+        "| solver | volume | reference (s / iteration) | fast (s / iteration) | reference / fast | a 1-iteration call, set-up included: reference, fast (s) "
         "| max abs(u_fast - u_ref), fast in float64 / float32 (voxels; max abs(u) in brackets) |",
         "| --- | --- | ---: | ---: | ---: | ---: | ---: |",
     ]
     for row in rows:
         lines.append(f"| {row['solver']} | {row['n']}^3 | {row['ref']:.3f} | {row['fast']:.4f} | "
-                     f"{row['ref'] / row['fast']:.1f}x | {row['ref_setup']:.3f}, {row['fast_setup']:.3f} | "
+                     f"{row['ref'] / row['fast']:.1f}x | {row['ref_one']:.3f}, {row['fast_one']:.3f} | "
                      f"{row['diff64']:.1e} / {row['diff32']:.1e} ({row['u_max']:.2f}) |")
     lines += [
         "", "Notes:",
@@ -128,10 +129,10 @@ def main(argv=None) -> int:
         "- The last column runs fast on the same inputs in float64 (the algorithm: agreement to rounding) and in "
         "float32 (as timed). The float32 gap is not the solvers' arithmetic: the derivative of a trilinear "
         "interpolant jumps across cell faces, and where a component of u is below float32's resolution of x + u "
-        "(SobolevFusion's smoothing spreads updates of ~1e-6 voxel next to the truncation band, e.g. u_z = -8e-7 at "
-        "z = 19), float32 rounds the point onto the face and takes the other cell's one-sided derivative (psi "
+        "(the Sobolev smoothing and the Killing term's Laplacian spread updates of ~1e-6 voxel next to the "
+        "truncation band; e.g. u_z = -8e-7 at z = 19 after one SobolevFusion iteration at 24^3), float32 rounds the point onto the face and takes the other cell's one-sided derivative (psi "
         "truncated on one side: a different gradient there); the implementation before this one (commit 9200dde^), measured "
-        "at 16^3 and 24^3, gives the same float32 field to 1e-8.",
+        "at 16^3, 24^3 and 64^3, gives the same float32 field to 1e-8.",
         "- `--threads 1` is the default: on this shared, oversubscribed 2-core machine torch's second thread waits "
         "for a core at every parallel op and an iteration becomes several times slower and erratic; the reference "
         "(NumPy) runs on one core as well.",

@@ -127,9 +127,9 @@ class _Sampler:
     Both terms sample at the same points :math:`\mathbf x + \mathbf u`: :math:`\psi_l` and its exact
     derivative (data term), :math:`G = \nabla\psi_l` (central differences, `_sdf_gradient`) and its exact
     derivative H (level-set term). So the four channels :math:`V = [\psi_l, G_0, G_1, G_2]` are stacked,
-    `(4, X, Y, Z)`, once per solve, and per iteration one int32 gather of the 8 corners of each point's
-    cell in every channel fetches all of them; the value and the three axis derivatives of each
-    channel's interpolant come from lerps along z, then y, then x (the cell, the clamping and the
+    `(4, X, Y, Z)`, once per solve, and per iteration one gather (int32 indices below 2^31) of the 8
+    corners of each point's cell in every channel fetches all of them; the value and the three axis
+    derivatives of each channel's interpolant come from lerps along z, then y, then x (the cell, the clamping and the
     `inside` mask of `fast.tsdf._trilinear`, so the same functions; the sums run in another order, so
     they agree to rounding). With :math:`r = \psi_l(\mathbf x + \mathbf u) - \psi_g(\mathbf x)`,
     :math:`\mathbf g` the interpolated G and :math:`s = \omega_s (|\mathbf g| - 1) / |\mathbf g|`
@@ -210,28 +210,30 @@ class _Sampler:
         return out
 
 
-def _add_killing_grad(u, out, omega_k, gamma, J):
-    """out += the Killing gradient at u, fields `(3, X, Y, Z)`; `J` a `(3, 3, X, Y, Z)` buffer whose
-    last layer along b in J[a, b] is 0 (the Neumann border), which this keeps.
+def _add_killing_grad(u, out, omega_k, gamma, buf):
+    """out += the Killing gradient at u, fields `(3, X, Y, Z)`; `buf` is `(2, X, Y, Z)` scratch.
 
-    2 omega_k sum_b D_b^T (D_b u_a + gamma D_a u_b), in place on slices: D_b^T T only reads T below
-    the last layer along b, where D_b u_a is the forward difference."""
-    for a in range(3):
-        for b in range(3):
-            n = u.shape[1 + b]
-            torch.sub(u[a].narrow(b, 1, n - 1), u[a].narrow(b, 0, n - 1), out=J[a, b].narrow(b, 0, n - 1))
+    2 omega_k sum_b D_b^T T_ab, T_ab = D_b u_a + gamma D_a u_b, in place on slices: D_b^T T only reads
+    T below the last layer along b, where D_b u_a is the forward difference (D_a u_b is 0 on its own
+    last layer along a, the Neumann border). The diagonal terms need one difference each; each pair
+    a < b shares J_ab = D_b u_a and J_ba = D_a u_b, held in `buf` (2 volumes instead of the 9 of J)."""
     c = 2.0 * omega_k
     for a in range(3):
-        for b in range(3):
-            n = u.shape[1 + b]
-            T = J[a, b].narrow(b, 0, n - 1)
-            if a == b:
-                T = T * (c * (1.0 + gamma))
-            else:
-                T = torch.add(T, J[b, a].narrow(b, 0, n - 1), alpha=gamma).mul_(c)
-            o = out[a]
-            o.narrow(b, 1, n - 1).add_(T)                                     # D_b^T T = T[i - 1] - T[i]
-            o.narrow(b, 0, n - 1).sub_(T)
+        n = u.shape[1 + a]
+        T = torch.sub(u[a].narrow(a, 1, n - 1), u[a].narrow(a, 0, n - 1)).mul_(c * (1.0 + gamma))
+        out[a].narrow(a, 1, n - 1).add_(T)                                    # D_a^T T = T[i - 1] - T[i]
+        out[a].narrow(a, 0, n - 1).sub_(T)
+    for a, b in ((0, 1), (0, 2), (1, 2)):
+        na, nb = u.shape[1 + a], u.shape[1 + b]
+        J_ab, J_ba = buf[0], buf[1]
+        torch.sub(u[a].narrow(b, 1, nb - 1), u[a].narrow(b, 0, nb - 1), out=J_ab.narrow(b, 0, nb - 1))
+        J_ab.select(b, nb - 1).zero_()
+        torch.sub(u[b].narrow(a, 1, na - 1), u[b].narrow(a, 0, na - 1), out=J_ba.narrow(a, 0, na - 1))
+        J_ba.select(a, na - 1).zero_()
+        for (i, j, n, J_ij, J_ji) in ((a, b, nb, J_ab, J_ba), (b, a, na, J_ba, J_ab)):
+            T = torch.add(J_ij.narrow(j, 0, n - 1), J_ji.narrow(j, 0, n - 1), alpha=gamma).mul_(c)
+            out[i].narrow(j, 1, n - 1).add_(T)                                # D_j^T T_ij
+            out[i].narrow(j, 0, n - 1).sub_(T)
     return out
 
 
@@ -260,10 +262,10 @@ def killing_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omeg
     psi_l, psi_g, u, iterations, step, min_update = _start(phi_live, phi_global, v0, trunc_voxels,
                                                            iterations, step, min_update)
     sample = _Sampler(psi_l, psi_g, omega_s)
-    J = torch.zeros((3,) + tuple(u.shape), dtype=u.dtype, device=u.device)  # (3, 3, X, Y, Z)
+    buf = torch.empty((2,) + tuple(u.shape[1:]), dtype=u.dtype, device=u.device)  # (2, X, Y, Z)
 
     def gradient(u, out):
-        return _add_killing_grad(u, sample(u, out), omega_k, gamma, J)
+        return _add_killing_grad(u, sample(u, out), omega_k, gamma, buf)
 
     return _descend(u, gradient, iterations, step, min_update, return_info)
 
