@@ -10,12 +10,17 @@ One run measures, with the same thread count:
    each grouped MLP per point before gathering, so it executes fewer);
 3. training throughput: samples/s of full optimiser steps (forward, FlowNet3D++ loss `l2+pp+cos`,
    backward, Adam) on a batch of built-in synthetic pairs held in memory, and separately the time
-   `fast.data` takes to load such a batch;
+   `fast.data` takes to load such a batch. Each timed step follows its own matmul measurement (best
+   of 3), so that a machine whose load changes during the run gives step and rate of one moment;
+   the fraction uses the medians of both. On glibc the steps are timed twice: with the default
+   allocator (what `python -m fast.train` gets), then with freed memory kept in the heap
+   (`keep_freed_memory`), which spares each large tensor the kernel's page faults and zero-filling;
 4. a `torch.profiler` breakdown of one step: matrix products, BatchNorm, and the neighbour searches
    (FPS, ball query, kNN, three-NN, timed as scopes around `fast.model`'s calls), plus the largest
    remaining operators.
 
-It writes `benchmarks/results/train.md` (machine, command, table). The reached fraction is
+It writes `benchmarks/results/train.md` (machine, command, table), keeping what an earlier file holds
+from its "## Findings" heading on (written by hand). The reached fraction is
 `FLOPs per sample x samples/s / matmul rate`.
 
     python benchmarks/train.py                        # the paper's configuration, batch 16, 2048 points
@@ -25,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
 import functools
 import os
 import platform
@@ -43,6 +49,7 @@ from fast.losses import cosine_loss, l2_loss, point_to_plane_loss  # noqa: E402
 from fast.model import FlowNet3D, FlowNet3DConfig  # noqa: E402
 
 NEIGHBOUR_OPS = ("farthest_point_sample", "ball_query", "knn", "interpolate_three_nn")
+HAND_WRITTEN = "## Findings"   # from this heading on, the output file is written by hand and kept
 MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::matmul", "aten::linear")
 
 
@@ -59,6 +66,36 @@ def matmul_gflops(n: int = 2048, repeats: int = 10, dtype=torch.float32, device=
         _sync(device)
         best = min(best, time.perf_counter() - t)
     return 2 * n**3 / best / 1e9
+
+
+def keep_freed_memory() -> bool:
+    """glibc only: serve every allocation from the heap (``M_MMAP_MAX`` 0) and never trim it
+    (``M_TRIM_THRESHOLD`` 2 GiB), so a freed tensor's pages are reused by the next one instead of
+    being returned to the kernel and faulted in, zero-filled, again (by default glibc maps blocks
+    above 32 MiB, such as every ``(B, M, K, C)`` tensor at batch 16, fresh each time). The same as
+    ``MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=2147483647`` in the environment. False where unavailable."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_mmap_max = -1, -4
+        return bool(libc.mallopt(m_mmap_max, 0)) and bool(libc.mallopt(m_trim_threshold, 2**31 - 1))
+    except (OSError, AttributeError):
+        return False
+
+
+def timed_steps(step, steps: int, device) -> tuple[float, float]:
+    """(median step seconds, median matmul GFLOP/s) over ``steps`` rounds of a best-of-3 matmul
+    measurement followed by one timed step, after one warm-up step."""
+    step()
+    _sync(device)
+    times, rates = [], []
+    for _ in range(steps):
+        rates.append(matmul_gflops(repeats=3, device=device))
+        _sync(device)
+        t = time.perf_counter()
+        step()
+        _sync(device)
+        times.append(time.perf_counter() - t)
+    return float(np.median(times)), float(np.median(rates))
 
 
 def _sync(device) -> None:
@@ -215,8 +252,8 @@ def main(argv=None) -> int:
         npoints = args.npoints or QUICK["npoints"]
 
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    rate = matmul_gflops(device=device)
-    print(f"fp32 matmul 2048^3: {rate:.1f} GFLOP/s ({threads} threads)", flush=True)
+    rate0 = matmul_gflops(device=device)
+    print(f"fp32 matmul 2048^3: {rate0:.1f} GFLOP/s ({threads} threads)", flush=True)
     batch, load_s = load_batch(args.batch_size, npoints, device, args.features)
     torch.manual_seed(0)
     model = FlowNet3D(cfg).to(device).train()
@@ -231,20 +268,18 @@ def main(argv=None) -> int:
         loss_fn(batch, model(*batch["inputs"])).backward()
         opt.step()
 
-    step()  # warm-up
-    _sync(device)
-    times = []
-    for _ in range(args.steps):
-        t = time.perf_counter()
-        step()
-        _sync(device)
-        times.append(time.perf_counter() - t)
-    step_s = float(np.median(times))
+    step_s, rate = timed_steps(step, args.steps, device)
     sps = args.batch_size / step_s
     frac = per_sample * sps / (rate * 1e9)
     prof = profile_step(step, device)
+    kept = None
+    if device.type == "cpu" and keep_freed_memory():
+        kept_s, kept_rate = timed_steps(step, args.steps, device)
+        kept = (kept_s, args.batch_size / kept_s, per_sample * args.batch_size / kept_s / (kept_rate * 1e9))
     print(f"step {step_s:.2f} s (median of {args.steps}): {sps:.2f} samples/s, {per_sample / 1e9:.2f} GFLOP/sample "
           f"-> {frac:.1%} of the matmul rate", flush=True)
+    if kept:
+        print(f"freed memory kept: step {kept[0]:.2f} s, {kept[1]:.2f} samples/s -> {kept[2]:.1%}", flush=True)
 
     cmd = "python benchmarks/train.py" + (" " + " ".join(argv if argv is not None else sys.argv[1:])).rstrip()
     network = "FlowNet3D, TF model_concat_upsa" if args.config == "paper" else "fast.train quick preset"
@@ -264,7 +299,8 @@ def main(argv=None) -> int:
         "",
         "| quantity | value |",
         "| --- | --- |",
-        f"| fp32 matmul rate (2048 x 2048, best of 10) | {rate:.1f} GFLOP/s |",
+        f"| fp32 matmul rate (2048 x 2048, before each timed step: median of the best of 3) | {rate:.1f} GFLOP/s "
+        f"(best of 10 at the start: {rate0:.1f}) |",
         f"| forward FLOPs per sample (FlopCounterMode) | {fwd_flops / args.batch_size / 1e9:.3f} G |",
         f"| forward FLOPs per sample, nominal (the layer table's 1x1 convs, every neighbour multiplied) | "
         f"{analytic / 1e9:.3f} G |",
@@ -274,6 +310,8 @@ def main(argv=None) -> int:
         f"| **training throughput** | **{sps:.2f} samples/s** |",
         f"| **fraction of the matmul rate reached** (executed FLOPs) | **{frac:.1%}** (target >= 40 %) |",
         f"| fraction with the nominal FLOPs (3 x nominal forward) | {3 * analytic * sps / (rate * 1e9):.1%} |",
+        *([f"| with freed memory kept in the heap (`keep_freed_memory`, glibc): step, throughput, fraction | "
+           f"{kept[0]:.3f} s, {kept[1]:.2f} samples/s, **{kept[2]:.1%}** |"] if kept else []),
         f"| loading one batch through fast.data (normals cached, 1 process) | {load_s:.3f} s "
         f"({load_s / step_s:.1%} of a step) |",
         "",
@@ -295,7 +333,9 @@ def main(argv=None) -> int:
         "",
     ]
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines))
+    old = args.out.read_text() if args.out.exists() else ""
+    kept_text = old[old.index(HAND_WRITTEN):] if HAND_WRITTEN in old else ""   # the hand-written sections
+    args.out.write_text("\n".join(lines) + ("\n" + kept_text if kept_text else ""))
     print(f"wrote {args.out}")
     return 0
 

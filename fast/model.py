@@ -15,6 +15,10 @@ A first layer fed a concatenation of gathered neighbour features is computed blo
 (`SharedMLP.forward_concat`: project the N source points, then gather), the same map with a third
 fewer FLOPs than projecting the gathered copies (10.9 instead of 16.2 GFLOP a training sample at
 2048 points); `reference/flownet3d.py` computes the plain concatenation, and the tests compare.
+The max-pool over the neighbours is taken before the last layer's BatchNorm and ReLU, which commute
+with it per channel (`SharedMLP.forward_pool`, `_PooledBNReLU`; statistics still over every
+neighbour), so that layer's normalisation, activation and pooling run on `(B, M, C)`, not
+`(B, M, K, C)`; the tests check values, gradients and running statistics against the plain order.
 Neighbour search (`fast.neighbours`) selects indices and carries no gradient; the gathered
 coordinates and features do. Two frames of one size go through sa1/sa2's neighbour search as one
 batch (one FPS loop), while in training each keeps its own BatchNorm statistics, as TF's two calls.
