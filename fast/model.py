@@ -210,7 +210,8 @@ class SharedMLP(nn.Sequential):
         r"""``self.forward_concat(pieces, groups).amax(dim=2)``, the max-pool over the neighbours
         ``(B, M, K, C) -> (B, M, C)``, taken before the last layer's BatchNorm and ReLU
         (`pooled_bn_relu`: the same values, and the same gradients, with that layer's BatchNorm,
-        ReLU and pooling touching the ``(B, M, K, C)`` tensor twice instead of about ten times)."""
+        ReLU and pooling passing over the ``(B, M, K, C)`` tensor three times (statistics, selection,
+        gradient) instead of about ten)."""
         return self._grouped(pieces, groups, pool=True)
 
     def _grouped(self, pieces: list, groups: int, pool: bool) -> torch.Tensor:
