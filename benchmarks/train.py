@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
 import functools
 import os
 import platform
@@ -47,6 +46,7 @@ sys.path.insert(0, str(ROOT))
 import fast.model as fm  # noqa: E402
 from fast.losses import cosine_loss, l2_loss, point_to_plane_loss  # noqa: E402
 from fast.model import FlowNet3D, FlowNet3DConfig  # noqa: E402
+from fast.train import keep_freed_memory  # noqa: E402
 
 NEIGHBOUR_OPS = ("farthest_point_sample", "ball_query", "knn", "interpolate_three_nn")
 HAND_WRITTEN = "## Findings"   # from this heading on, the output file is written by hand and kept
@@ -66,20 +66,6 @@ def matmul_gflops(n: int = 2048, repeats: int = 10, dtype=torch.float32, device=
         _sync(device)
         best = min(best, time.perf_counter() - t)
     return 2 * n**3 / best / 1e9
-
-
-def keep_freed_memory() -> bool:
-    """glibc only: serve every allocation from the heap (``M_MMAP_MAX`` 0) and never trim it
-    (``M_TRIM_THRESHOLD`` 2 GiB), so a freed tensor's pages are reused by the next one instead of
-    being returned to the kernel and faulted in, zero-filled, again (by default glibc maps blocks
-    above 32 MiB, such as every ``(B, M, K, C)`` tensor at batch 16, fresh each time). The same as
-    ``MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=2147483647`` in the environment. False where unavailable."""
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        m_trim_threshold, m_mmap_max = -1, -4
-        return bool(libc.mallopt(m_mmap_max, 0)) and bool(libc.mallopt(m_trim_threshold, 2**31 - 1))
-    except (OSError, AttributeError):
-        return False
 
 
 def timed_steps(step, steps: int, device) -> tuple[float, float]:

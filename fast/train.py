@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import ctypes
 import dataclasses
 import json
 import math
@@ -494,6 +495,8 @@ def train(cfg: TrainConfig, resume: str | os.PathLike | None = None, dry_run: bo
 
     ctx = init_distributed(cfg)
     threads = set_threads(cfg, ctx)
+    if ctx.device.type == "cpu":
+        keep_freed_memory()
     if cfg.deterministic:
         torch.use_deterministic_algorithms(True)
         torch.backends.cudnn.benchmark = False
@@ -707,6 +710,22 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         print("no --data: the quick run on the built-in synthetic data (a scaled-down FlowNet3D, --preset quick; "
               "see --help)", flush=True)
     return TrainConfig(**{**PRESETS[preset], **given})
+
+
+def keep_freed_memory() -> bool:
+    """glibc only: serve every allocation from the heap (``M_MMAP_MAX`` 0) and never trim it
+    (``M_TRIM_THRESHOLD`` 2 GiB), so a freed tensor's pages are reused by the next one instead of
+    being returned to the kernel and faulted in, zero-filled, again (by default glibc maps blocks
+    above 32 MiB, such as every ``(B, M, K, C)`` tensor at batch 16, fresh each time; keeping them
+    made CPU training steps about 1.27x faster, `benchmarks/results/train.md`). The same as
+    ``MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=2147483647`` in the environment; the process keeps
+    its peak memory. `train` calls it on CPU. False where unavailable (not glibc)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_mmap_max = -1, -4
+        return bool(libc.mallopt(m_mmap_max, 0)) and bool(libc.mallopt(m_trim_threshold, 2**31 - 1))
+    except (OSError, AttributeError):
+        return False
 
 
 def main(argv: list[str] | None = None) -> TrainResult:
