@@ -492,21 +492,24 @@ def raycast(tsdf, weight, K, cam_to_world, height, width, origin, voxel_size):
     step = 0.5 * voxel_size
     n_pairs = torch.floor((t_far - t_near) / step)                            # samples 0..n_pairs lie in the box
     n_pairs = torch.where(inside_slab, n_pairs, torch.zeros_like(n_pairs))
+    # Sample pairs whose second sample cannot be <= 0 are skipped (exactly: they are never crossings).
+    k_first, n_pairs = _crossing_range(tsdf, weight, o, d, t_near, n_pairs, step, origin, voxel_size)
     values = tsdf[..., None]
     observed = (weight > 0).to(tsdf.dtype)[..., None]
     t_hit = torch.full((d.shape[0],), math.nan, dtype=tsdf.dtype, device=tsdf.device)
-    active = torch.nonzero(n_pairs >= 1).squeeze(1)                           # rays still marching
+    active = torch.nonzero(n_pairs > k_first).squeeze(1)                      # rays still marching
     start = 0
     n_samples = _RAY_CHUNK + 1
     offsets = torch.arange(n_samples, device=tsdf.device, dtype=tsdf.dtype)
     while active.numel():
-        t = t_near[active, None] + (start + offsets) * step                   # (A, S)
+        k = k_first[active, None] + (start + offsets)                         # (A, S) sample numbers
+        t = t_near[active, None] + k * step                                   # (A, S)
         p = (o + t[..., None] * d[active, None] - origin) / voxel_size        # (A, S, 3) voxel coords
         flat = p.reshape(-1, 3)
         f = _trilinear(values, flat)[:, 0].reshape(t.shape)                   # (A, S)
         ok = _all_corners(observed, flat).reshape(t.shape)
-        pair = start + offsets[:-1]                                           # pair index of (s, s + 1)
-        crossing = ok[:, :-1] & ok[:, 1:] & (f[:, :-1] > 0) & (f[:, 1:] <= 0) & (pair[None] < n_pairs[active, None])
+        pair = k[:, :-1]                                                      # pair number of (s, s + 1)
+        crossing = ok[:, :-1] & ok[:, 1:] & (f[:, :-1] > 0) & (f[:, 1:] <= 0) & (pair < n_pairs[active, None])
         any_hit = crossing.any(dim=1)
         first = torch.argmax(crossing.to(torch.uint8), dim=1)                 # first True (0 if none)
         rows = torch.nonzero(any_hit).squeeze(1)
@@ -514,7 +517,7 @@ def raycast(tsdf, weight, K, cam_to_world, height, width, origin, voxel_size):
         fa, fb = f[rows, s], f[rows, s + 1]
         t_hit[active[rows]] = t[rows, s] + step * fa / (fa - fb)
         start += _RAY_CHUNK
-        keep = ~any_hit & (n_pairs[active] > start)
+        keep = ~any_hit & (n_pairs[active] > k_first[active] + start)
         active = active[keep]
     points = torch.full((d.shape[0], 3), math.nan, dtype=tsdf.dtype, device=tsdf.device)
     normals = torch.full_like(points, math.nan)
@@ -526,6 +529,38 @@ def raycast(tsdf, weight, K, cam_to_world, height, width, origin, voxel_size):
         points[hit] = ph
         normals[hit] = torch.where(norm > 1e-12, g / norm.clamp(min=1e-12), -d[hit])
     return points.reshape(height, width, 3), normals.reshape(height, width, 3)
+
+
+def _crossing_range(tsdf, weight, o, d, t_near, n_pairs, step: float, origin, voxel_size: float):
+    """Per ray, the sample pairs `k_first <= k < n_end` that can hold the first zero crossing.
+
+    A pair (k, k + 1) is a crossing only if F(t_{k+1}) <= 0 with all 8 corners observed, so one of
+    those corners is an observed voxel with TSDF <= 0, and the sample lies within one voxel of it:
+    inside the box of such voxels grown by one voxel. Pairs whose second sample is outside that box
+    (grown by another half voxel for rounding, and one more sample each way) are never crossings,
+    so skipping them leaves the first crossing, and the sample positions `t_near + k step`, as they
+    are: the result is the half-voxel march's, bit for bit, at a fraction of the samples when the
+    surface fills a small part of the volume. Returns `(k_first, n_end)` as float tensors `(R,)`.
+    """
+    surface = (tsdf <= 0) & (weight > 0)
+    if not bool(surface.any()):
+        return torch.zeros_like(n_pairs), torch.zeros_like(n_pairs)
+    idx = [torch.nonzero(surface.any(dim=tuple(b for b in range(3) if b != a))).squeeze(1) for a in range(3)]
+    lo = origin + (torch.stack([i.min() for i in idx]).to(tsdf.dtype) - 1.5) * voxel_size
+    hi = origin + (torch.stack([i.max() for i in idx]).to(tsdf.dtype) + 1.5) * voxel_size
+    nonzero = d != 0
+    safe = torch.where(nonzero, d, torch.ones_like(d))
+    t1, t2 = (lo - o) / safe, (hi - o) / safe                                # (R, 3)
+    inf = torch.full_like(t1, math.inf)
+    inside = (nonzero | ((o >= lo) & (o <= hi))).all(dim=1)
+    t_in = torch.where(nonzero, torch.minimum(t1, t2), -inf).amax(dim=1)
+    t_out = torch.where(nonzero, torch.maximum(t1, t2), inf).amin(dim=1)
+    # second sample k + 1 within [t_in, t_out]  <=>  k in [(t_in - t_near) / step - 1, (t_out - t_near) / step - 1]
+    k_first = torch.floor((t_in - t_near) / step).clamp(min=0.0) - 2
+    k_end = torch.floor((t_out - t_near) / step) + 2
+    miss = ~inside | (t_out < t_in)
+    k_first = torch.where(miss, n_pairs, k_first.clamp(min=0.0))
+    return k_first, torch.minimum(n_pairs, torch.where(miss, n_pairs, k_end))
 
 
 def _all_corners(observed: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:

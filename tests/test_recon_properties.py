@@ -377,3 +377,39 @@ def test_fuse_stays_within_the_normalised_range(impl):
     w_g, w_l = rng.uniform(0.1, 7.0, size=(8, 8, 8)), rng.uniform(0.1, 3.0, size=(8, 8, 8))
     phi, w = call("fuse", phi_g, w_g, phi_l, w_l)
     assert np.abs(phi).max() <= 1.0 and np.allclose(w, w_g + w_l)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("float32", [False, True])
+def test_raycast_skipping_equals_the_full_march_bit_for_bit(seed, float32, monkeypatch):
+    """fast.raycast skips the sample pairs outside the box of observed voxels with TSDF <= 0 (grown by a
+    voxel and a half); the full half-voxel march from the volume's entry must give the same bits.
+    A small sphere off-centre in a larger volume (most of each ray skipped), random camera poses,
+    one camera inside the volume, and a slab of observed negative voxels on the volume's face."""
+    rng = np.random.default_rng(seed)
+    n, vs = 32, 0.01
+    dtype = torch.float32 if float32 else torch.float64
+    F = sphere_tsdf((n, n, n), rng.uniform(10, 22, 3), rng.uniform(5, 9))
+    W = np.ones_like(F)
+    W[rng.random(F.shape) < 0.01] = 0                      # holes in the observation
+    F[:, :, 0] = np.where(rng.random((n, n)) < 0.3, -0.5, F[:, :, 0])   # negative voxels on a face
+    origin = np.array([-0.155, -0.155, 0.3])
+    K = camera(24, 32, f=60.0)
+    poses = [np.eye(4), pose((0, 1, 0), rng.uniform(-0.3, 0.3), (rng.uniform(-0.05, 0.05), 0.0, 0.0)),
+             pose((1, 0, 0), 0.1, (0.0, 0.0, 0.31))]       # the last camera sits inside the volume
+    slab = np.ones_like(F)                                 # one layer of negative voxels: crossings end
+    slab[:, :, 17] = -0.2                                  # up to 0.17 voxel before the layer
+    hits = []
+    for (vol, T) in [((F, W), T) for T in poses] + [((slab, np.ones_like(F)), poses[0])]:
+        args = [torch.as_tensor(a, dtype=dtype) for a in vol]
+        call = (*args, torch.as_tensor(K, dtype=dtype), torch.as_tensor(T, dtype=dtype), 24, 32,
+                torch.as_tensor(origin, dtype=dtype), vs)
+        skipped = fast.raycast(*call)
+        with monkeypatch.context() as m:
+            m.setattr(fast.tsdf, "_crossing_range",
+                      lambda tsdf, weight, o, d, t_near, n_pairs, *rest: (torch.zeros_like(n_pairs), n_pairs))
+            full = fast.raycast(*call)
+        hits.append(int(np.isfinite(_np(full[0])[..., 0]).sum()))
+        for a, b in zip(skipped, full):
+            np.testing.assert_array_equal(_np(a), _np(b))
+    assert min(hits) > 20, hits
