@@ -154,11 +154,20 @@ def refine_field(phi_live, phi_global, v0, iterations=30, step=0.1, weight_live=
 
 
 def warp_volume(phi, v) -> torch.Tensor:
-    """phi(x + v(x)), trilinear with the border clamped; `(X, Y, Z)`."""
+    """phi(x + v(x)), trilinear with the border clamped; `(X, Y, Z)`.
+
+    Only voxels with v != 0 are interpolated: at a voxel centre the trilinear weights are 1 for the
+    voxel itself and exactly 0 for the other corners, so the sample is phi there bit for bit. The
+    refinement's field is zero outside its band, so fusing a 256^3 volume interpolates only the band.
+    """
     phi = check_volume(phi, "phi")
     v = check_field(v, phi)
-    coords = (voxel_grid(phi.shape, phi) + v).reshape(-1, 3)
-    return _trilinear(phi[..., None], coords)[:, 0].reshape(phi.shape)
+    moving = (v != 0).any(dim=-1)                                             # (X, Y, Z)
+    out = phi.clone()
+    if bool(moving.any()):
+        coords = torch.nonzero(moving).to(phi.dtype) + v[moving]              # (M, 3) voxel coordinates
+        out[moving] = _trilinear(phi[..., None], coords)[:, 0]
+    return out
 
 
 def fuse(phi_g, w_g, phi_l, w_l, max_weight=math.inf):
