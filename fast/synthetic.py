@@ -157,8 +157,13 @@ def _unit(rng: np.random.Generator) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def random_scene(rng: np.random.Generator) -> Scene:
-    """Draw one scene with its motion between the two frames (module docstring: the ranges)."""
+def random_scene(rng: np.random.Generator, crop: float = 1.0) -> Scene:
+    """Draw one scene with its motion between the two frames (module docstring: the ranges).
+
+    Objects are placed in front of the camera's view: the whole image, or with `crop` < 1 the
+    central window (`crop_window`), so a narrower view is composed like the full one.
+    """
+    u0, v0, width, height = crop_window(crop)
     meshes = []
     for _ in range(int(rng.integers(4, 10))):
         kind = SHAPES[int(rng.integers(len(SHAPES)))]
@@ -166,7 +171,7 @@ def random_scene(rng: np.random.Generator) -> Scene:
         mesh = _primitive(kind, size, rng)
         radius = float(np.linalg.norm(mesh.vertices, axis=1).max())
         z = rng.uniform(2.0 + radius, 14.0)                              # centre depth
-        u, v = rng.uniform(-0.1 * WIDTH, 1.1 * WIDTH), rng.uniform(-0.1 * HEIGHT, 1.1 * HEIGHT)
+        u, v = u0 + rng.uniform(-0.1 * width, 1.1 * width), v0 + rng.uniform(-0.1 * height, 1.1 * height)
         t1 = np.array([(u - CX) * z / FOCAL, -(v - CY) * z / FOCAL, z])  # y up
         r1 = Rotation.random(random_state=rng).as_matrix()
         r2 = _small_rotation(rng, 12.0) @ r1                             # rotation about the centre
@@ -303,8 +308,9 @@ def crop_window(crop: float) -> tuple[int, int, int, int]:
     """The centred pixel window `(u0, v0, width, height)` that keeps the fraction `crop` of each image side.
 
     `crop = 1` is FlyingThings3D's whole 960 x 540 image. A smaller `crop` keeps the same camera
-    (focal length, principal point) but only the central window: a narrower field of view, so the
-    same number of points samples a smaller part of the scene, `1 / crop^2` times more densely.
+    (focal length, principal point) but only the central window: a narrower field of view (the
+    scene is composed for it, `random_scene`), so the same number of points samples a smaller part
+    of it, `1 / crop^2` times more densely.
     """
     if not isinstance(crop, (int, float)) or isinstance(crop, bool) or not 0.0 < crop <= 1.0:
         raise ValueError(f"crop must be a number in (0, 1], got {crop!r}")
@@ -346,12 +352,13 @@ def make_pair(rng: np.random.Generator, npoints: int = 8192, scene: Scene | None
     """One frame pair in FlyingThings3D's processed format (float64 arrays, see the module docstring).
 
     `scene` defaults to ``random_scene(rng)``; `rng` then also draws the pixels of both frames.
-    `crop` < 1 keeps only the central window of both images (`crop_window`): "inside frame 2's
-    image" in the validity mask then means inside that window.
+    `crop` < 1 keeps only the central window of both images (`crop_window`), with the objects
+    placed in that window's view: "inside frame 2's image" in the validity mask then means inside
+    that window.
     """
     u0, v0, width, height = crop_window(crop)
     npoints = as_int(npoints, "npoints", low=1, high=width * height)
-    scene = random_scene(rng) if scene is None else scene
+    scene = random_scene(rng, crop) if scene is None else scene
     hits1, color1 = _render(scene, 1, npoints, rng, crop)
     hits2, color2 = _render(scene, 2, npoints, rng, crop)
     # Where each frame-1 surface point is at frame 2, in camera 2's coordinates.
