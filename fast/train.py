@@ -717,9 +717,10 @@ def keep_freed_memory() -> bool:
     (``M_TRIM_THRESHOLD`` 2 GiB), so a freed tensor's pages are reused by the next one instead of
     being returned to the kernel and faulted in, zero-filled, again (by default glibc maps blocks
     above 32 MiB, such as every ``(B, M, K, C)`` tensor at batch 16, fresh each time). Measured on 2
-    cores, 1 thread, the paper network at 2048 points, the two settings alternated in one process
-    (median of 4 steps each): batch 16 5.08 s against 9.11 s a step (1.8x), batch 4 1.18 s against
-    1.31 s (1.1x). The same as
+    cores, 1 thread, the paper network at 2048 points and batch 16, median of 4 steps: 5.3-5.5 s a
+    step against 7.5-8.1 s, in fresh processes with and without the setting (2 runs each; 1.1x at
+    batch 4). `benchmarks/train.py`, which switches it on mid-process, saw the opposite once (7.6
+    against 5.7 s), so read it as a measured gain on this machine, not a law. The same as
     ``MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=2147483647`` in the environment; the process keeps
     its peak memory. `train` calls it on CPU. False where unavailable (not glibc)."""
     try:
