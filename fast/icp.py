@@ -179,14 +179,12 @@ class _ReusingSearch:
     that of querying every point every iteration; on 7-Scenes (20k points, 30 iterations) about 2%
     of the queries are left after iteration 5."""
 
-    def __init__(self, dst: torch.Tensor, max_distance: float):
+    def __init__(self, dst: torch.Tensor, query, eps_dtype: torch.dtype):
+        # query(queries) -> (first, index, second): float64 distances, int64 indices (-1: none)
         self.dst64 = dst.detach().double()
         self.scale = float(self.dst64.abs().max())
+        self._query, self.eps_dtype = query, eps_dtype
         self.ref = None                                                       # p0 of each query, (N, 3) float64
-
-    def _query(self, queries: torch.Tensor):
-        """`(first, index, second)` for `queries`: float64 distances, int64 indices (-1: none)."""
-        raise NotImplementedError
 
     def __call__(self, queries: torch.Tensor, max_distance: float):
         p = queries.detach().double()
@@ -208,44 +206,38 @@ class _ReusingSearch:
         return dist.to(queries.dtype), index
 
 
-class KDTreeSearch(_ReusingSearch):
+def KDTreeSearch(dst: torch.Tensor, max_distance: float) -> _ReusingSearch:
     """The CPU correspondence search: SciPy's cKDTree over `dst` (built once), k = 2 queries up to
     2 max_distance, with the certified reuse of `_ReusingSearch`. A tie at a query (r1 = r2) goes to
     the lower of the two indices returned (so the lower index of any two-way tie; the tree picks the
     two among three or more)."""
+    from scipy.spatial import cKDTree  # SciPy is a dependency of the project; no torch kernel here
+    tree = cKDTree(dst.detach().cpu().double().numpy())
+    workers = torch.get_num_threads()                                         # the same cores torch may use
+    bound = 2.0 * max_distance
 
-    eps_dtype = torch.float64
-
-    def __init__(self, dst: torch.Tensor, max_distance: float):
-        from scipy.spatial import cKDTree  # SciPy is a dependency of the project; no torch kernel here
-        super().__init__(dst, max_distance)
-        self.tree = cKDTree(dst.detach().cpu().double().numpy())
-        self.workers = torch.get_num_threads()                                # the same cores torch may use
-        self.bound = 2.0 * max_distance
-
-    def _query(self, queries: torch.Tensor):
-        d, j = self.tree.query(queries.detach().cpu().double().numpy(), k=2, distance_upper_bound=self.bound,
-                               workers=self.workers)
+    def query(queries: torch.Tensor):
+        d, j = tree.query(queries.detach().cpu().double().numpy(), k=2, distance_upper_bound=bound, workers=workers)
         tie = np.isfinite(d[:, 0]) & (d[:, 0] == d[:, 1])
         j = np.where(tie, np.minimum(j[:, 0], j[:, 1]), j[:, 0])
         j = np.where(np.isfinite(d[:, 0]), j, -1)
-        second = np.minimum(d[:, 1], self.bound)                              # nothing else nearer than the bound
+        second = np.minimum(d[:, 1], bound)                                   # nothing else nearer than the bound
         dev = queries.device
-        return (torch.from_numpy(d[:, 0]).to(dev), torch.from_numpy(j).to(dev), torch.from_numpy(second).to(dev))
+        return torch.from_numpy(d[:, 0]).to(dev), torch.from_numpy(j).to(dev), torch.from_numpy(second).to(dev)
+
+    return _ReusingSearch(dst, query, torch.float64)
 
 
-class GridSearch(_ReusingSearch):
+def GridSearch(dst: torch.Tensor, max_distance: float) -> _ReusingSearch:
     """The torch correspondence search (any device): `HashGrid` levels over `dst`, with the certified
     reuse of `_ReusingSearch`; distances in the dtype of the points."""
+    grids = _grids(dst, max_distance)
 
-    def __init__(self, dst: torch.Tensor, max_distance: float):
-        super().__init__(dst, max_distance)
-        self.grids = _grids(dst, max_distance)
-        self.eps_dtype = dst.dtype
-
-    def _query(self, queries: torch.Tensor):
-        first, index, second = _nearest_certain(self.grids, queries)
+    def query(queries: torch.Tensor):
+        first, index, second = _nearest_certain(grids, queries)
         return first.double(), index, second.double()
+
+    return _ReusingSearch(dst, query, dst.dtype)
 
 
 def point_to_plane_icp(src, dst, dst_normals, init=None, iterations=20, max_distance=0.05,
