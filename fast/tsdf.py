@@ -481,14 +481,8 @@ def raycast(tsdf, weight, K, cam_to_world, height, width, origin, voxel_size):
     origin, voxel_size = check_grid(origin, voxel_size, tsdf)
     o, d = pixel_rays(K, T, height, width)
     size = torch.tensor(tsdf.shape, dtype=tsdf.dtype, device=tsdf.device)
-    lo, hi = origin, origin + (size - 1) * voxel_size
-    nonzero = d != 0
-    safe = torch.where(nonzero, d, torch.ones_like(d))
-    t1, t2 = (lo - o) / safe, (hi - o) / safe                                # (R, 3)
-    inf = torch.full_like(t1, math.inf)
-    t_near = torch.where(nonzero, torch.minimum(t1, t2), -inf).amax(dim=1).clamp(min=0.0)
-    t_far = torch.where(nonzero, torch.maximum(t1, t2), inf).amin(dim=1)
-    inside_slab = (nonzero | ((o >= lo) & (o <= hi))).all(dim=1)
+    t_near, t_far, inside_slab = _slab(o, d, origin, origin + (size - 1) * voxel_size)
+    t_near = t_near.clamp(min=0.0)
     step = 0.5 * voxel_size
     n_pairs = torch.floor((t_far - t_near) / step)                            # samples 0..n_pairs lie in the box
     n_pairs = torch.where(inside_slab, n_pairs, torch.zeros_like(n_pairs))
@@ -531,6 +525,18 @@ def raycast(tsdf, weight, K, cam_to_world, height, width, origin, voxel_size):
     return points.reshape(height, width, 3), normals.reshape(height, width, 3)
 
 
+def _slab(o, d, lo, hi):
+    """Entry and exit parameters `(t_in, t_out)` `(R,)` of the rays `o + t d` through the box [lo, hi]
+    (slab test; axes with d = 0 are unbounded), and whether each ray can meet the box at all."""
+    nonzero = d != 0
+    safe = torch.where(nonzero, d, torch.ones_like(d))
+    t1, t2 = (lo - o) / safe, (hi - o) / safe                                # (R, 3)
+    inf = torch.full_like(t1, math.inf)
+    t_in = torch.where(nonzero, torch.minimum(t1, t2), -inf).amax(dim=1)
+    t_out = torch.where(nonzero, torch.maximum(t1, t2), inf).amin(dim=1)
+    return t_in, t_out, (nonzero | ((o >= lo) & (o <= hi))).all(dim=1)
+
+
 def _crossing_range(tsdf, weight, o, d, t_near, n_pairs, step: float, origin, voxel_size: float):
     """Per ray, the sample pairs `k_first <= k < n_end` that can hold the first zero crossing.
 
@@ -548,18 +554,12 @@ def _crossing_range(tsdf, weight, o, d, t_near, n_pairs, step: float, origin, vo
     idx = [torch.nonzero(surface.any(dim=tuple(b for b in range(3) if b != a))).squeeze(1) for a in range(3)]
     lo = origin + (torch.stack([i.min() for i in idx]).to(tsdf.dtype) - 1.5) * voxel_size
     hi = origin + (torch.stack([i.max() for i in idx]).to(tsdf.dtype) + 1.5) * voxel_size
-    nonzero = d != 0
-    safe = torch.where(nonzero, d, torch.ones_like(d))
-    t1, t2 = (lo - o) / safe, (hi - o) / safe                                # (R, 3)
-    inf = torch.full_like(t1, math.inf)
-    inside = (nonzero | ((o >= lo) & (o <= hi))).all(dim=1)
-    t_in = torch.where(nonzero, torch.minimum(t1, t2), -inf).amax(dim=1)
-    t_out = torch.where(nonzero, torch.maximum(t1, t2), inf).amin(dim=1)
+    t_in, t_out, inside = _slab(o, d, lo, hi)
     # second sample k + 1 within [t_in, t_out]  <=>  k in [(t_in - t_near) / step - 1, (t_out - t_near) / step - 1]
-    k_first = torch.floor((t_in - t_near) / step).clamp(min=0.0) - 2
+    k_first = (torch.floor((t_in - t_near) / step) - 2).clamp(min=0.0)
     k_end = torch.floor((t_out - t_near) / step) + 2
     miss = ~inside | (t_out < t_in)
-    k_first = torch.where(miss, n_pairs, k_first.clamp(min=0.0))
+    k_first = torch.where(miss, n_pairs, k_first)
     return k_first, torch.minimum(n_pairs, torch.where(miss, n_pairs, k_end))
 
 
