@@ -162,11 +162,11 @@ def warp_volume(phi, v) -> torch.Tensor:
     """
     phi = check_volume(phi, "phi")
     v = check_field(v, phi)
-    moving = (v != 0).any(dim=-1)                                             # (X, Y, Z)
-    out = phi.clone()
-    if bool(moving.any()):
-        coords = torch.nonzero(moving).to(phi.dtype) + v[moving]              # (M, 3) voxel coordinates
-        out[moving] = _trilinear(phi[..., None], coords)[:, 0]
+    flat, idx = _band((v != 0).any(dim=-1))                                   # the moving voxels
+    out = phi.clone(memory_format=torch.contiguous_format)
+    if flat.numel():
+        coords = idx.T.to(phi.dtype) + v.reshape(-1, 3).index_select(0, flat)  # (M, 3) voxel coordinates
+        out.view(-1).index_copy_(0, flat, _trilinear(phi[..., None], coords)[:, 0])
     return out
 
 
