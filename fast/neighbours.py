@@ -13,11 +13,13 @@ rounding error (`_Prefilter`), so it never drops a point the exact rule would ke
 CPU search (ball query, kNN, and so three-NN, normals and the point-to-plane loss): points in
 Z-order blocks of 8-16 with exact bounding boxes, queries in Z-order chunks; a block is skipped for
 a chunk, then for a query, when the floating-point gap between their boxes exceeds the bound (`r^2`
-for the ball query; for kNN an upper bound on the k-th distance: the k-th smallest exact distance
-to the `2k` points around the query in Z-order, `_seed_bound`). Rounding is monotone, so a
-computed gap never exceeds a computed distance: nothing needed is skipped, and the survivors are decided on exact distances (`_block_search`). Selection
-is one `topk` per query row (ball query: the smallest indices inside; kNN in float32: one int64
-key per candidate, `d2`'s bits above the index). Work is grouped into about `_CHUNK_ELEMENTS`
+for the ball query; for kNN an upper bound on the k-th distance: for k <= 32 the k-th smallest
+exact distance to the `2k` points around the query in Z-order, `_seed_bound`; for larger k the
+`ceil(k / 8)`-th smallest far-corner bound over the full blocks of 8, `_box_bounds`).
+Rounding is monotone, so a computed gap never exceeds a computed distance nor a computed far
+bound falls below one: nothing needed is skipped, and the survivors are decided on exact distances
+(`_block_search`). Selection is one `topk` per query row (ball query: the smallest indices inside;
+kNN in float32: one int64 key per candidate, `d2`'s bits above the index, `_Blocks.keys`). Work is grouped into about `_CHUNK_ELEMENTS`
 distances, so memory is bounded whatever `M` is (plus one bool per chunk and block).
 
 Accelerators: one matrix product per chunk of queries (`# (B, m, N)`, about `_CHUNK_ELEMENTS`
@@ -25,6 +27,8 @@ distances), prefiltered as above and compacted by `nonzero`. No `torch.topk`/`to
 long rows (scalar loops on CPU): see `_first_argmax` for FPS.
 """
 from __future__ import annotations
+
+import sys
 
 import torch
 
@@ -36,7 +40,9 @@ _FPS_GROUP = 256  # FPS argmax in two levels: groups of this many points
 _BALL_BLOCK, _BALL_CHUNK = 16, 32  # CPU ball query: points per Z-order block, centres per chunk
 _KNN_BLOCK, _KNN_CHUNK = 16, 32  # CPU kNN: the same, k >= 16 (measured on FT3D-like clouds, benchmarks/ops.py)
 _SEED_WINDOW = 2  # kNN bound: exact distances to this many times k Morton neighbours per query
-_KNN_SMALL_BLOCK = 8  # CPU kNN with k < 16: smaller blocks, tighter candidate sets
+_KNN_SMALL_BLOCK = 8  # CPU kNN with k < 16 (and k > _KNN_FAR_K): smaller blocks, tighter candidate sets
+_KNN_FAR_K = 32  # CPU kNN with larger k: blocks and chunks of 8, bounded by full blocks' far corners (_knn_config)
+_HIGH = 1 if sys.byteorder == "little" else 0  # the high 32-bit word of an int64, as int32 views see it
 
 
 def _like(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
@@ -244,17 +250,35 @@ def _morton_codes(x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.
     return (v[..., 0] << 2) | (v[..., 1] << 1) | v[..., 2]
 
 
-def _gap_sq(alo: torch.Tensor, ahi: torch.Tensor, blo: torch.Tensor, bhi: torch.Tensor) -> torch.Tensor:
-    """Lower bound on every computed squared distance between the boxes `[alo, ahi]` and `[blo, bhi]` (broadcast).
+def _box_bounds(alo: torch.Tensor, ahi: torch.Tensor, blo: torch.Tensor, bhi: torch.Tensor,
+                far: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Bounds on every computed squared distance between the boxes `[alo, ahi]` and `[blo, bhi]`.
 
-    The per-axis gap `max(blo - ahi, alo - bhi, 0)` is at most `|a - b|` for any members, and
-    rounding is monotone (`fl(x) <= fl(y)` when `x <= y`), so the gap computed in floating point,
-    squared and summed in NumPy's order, is at most the computed `_sq_dist` of any pair: exact,
-    with no margin. A point is its own box (`alo = ahi`).
+    Boxes are given axis by axis (`(3, ...)`, broadcast); a point is its own box. Returns the
+    lower bound `gap (...)` and, with `far`, the upper bound `far (...)` (else None). Per axis,
+    with `d1 = blo - ahi`, `d2 = alo - bhi`: the gap `max(d1, d2, 0)` is at most `|a - b|` for
+    any members `a`, `b`, and the far `-min(d1, d2) = max(ahi - blo, bhi - alo)` at least. Rounding is
+    monotone (`fl(x) <= fl(y)` when `x <= y`) and symmetric (`fl(-x) = -fl(x)`), so for members
+    `fl(a - b)` lies between the computed `-fl(bhi - alo)` and `fl(ahi - blo)`: squared and summed
+    in NumPy's order, the computed bounds hold for the computed `_sq_dist` of any pair exactly,
+    with no margin.
     """
-    g = torch.maximum(blo - ahi, alo - bhi).clamp_min_(0)  # (..., 3)
-    g = g * g
-    return (g[..., 0] + g[..., 1]) + g[..., 2]
+    gap = top = None
+    for a in range(3):
+        d1, d2 = blo[a] - ahi[a], alo[a] - bhi[a]
+        if far:
+            f = torch.minimum(d1, d2).square_()
+            top = f if top is None else top.add_(f)
+        g = torch.maximum(d1, d2, out=d1).clamp_min_(0).square_()
+        gap = g if gap is None else gap.add_(g)
+    return gap, top
+
+
+def _kth_smallest(x: torch.Tensor, kk: int) -> torch.Tensor:
+    """The `kk`-th smallest value along the last axis of `x (..., W)` (inf where `W < kk`)."""
+    if x.shape[-1] < kk:
+        return torch.full(x.shape[:-1], float("inf"), dtype=x.dtype, device=x.device)
+    return x.amin(dim=-1) if kk == 1 else torch.kthvalue(x, kk, dim=-1).values
 
 
 def _compact(mask: torch.Tensor, values: torch.Tensor, fill: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -278,14 +302,18 @@ class _Blocks:
     `idx (B*NB + 1, size)` their original indices; padding slots of a cloud's last block, and the
     trailing dummy block `dummy` that pads block lists, are `inf` points with index `N`
     (infinite squared distance, so never selected). `lo`, `hi (B, NB, 3)` are the exact boxes of
-    the real points; `flo`, `fhi` the same flattened with an `inf` box for the dummy.
+    the real points; `flo`, `fhi (3, B*NB + 1)` the same flattened axis by axis with an `inf` box
+    for the dummy; `partial (B*NB + 1,)` is `inf` for the blocks with fewer than `size` real
+    points (a cloud's last, and the dummy), 0 for the others (added to far bounds, which count
+    on `size` points per block).
     """
 
     def __init__(self, points: torch.Tensor, size: int):
         b, n, _ = points.shape
         dev, dt = points.device, points.dtype
         self.box = points.amin(dim=1, keepdim=True), points.amax(dim=1, keepdim=True)  # (B, 1, 3) each
-        self.code, perm = torch.sort(_morton_codes(points, *self.box), dim=1)  # (B, N) each
+        self.code, self.perm = torch.sort(_morton_codes(points, *self.box), dim=1)  # (B, N) each: Morton order
+        self.points, perm = points, self.perm  # kept so that queries == points reuse the order
         nb = -(-n // size)
         pad = nb * size - n
         full = torch.cat([perm, perm[:, -1:].expand(b, pad)], dim=1)  # (B, NB*size): pad repeats the last
@@ -301,17 +329,49 @@ class _Blocks:
         inf = torch.full((3, 1, size), float("inf"), dtype=dt, device=dev)
         self.planes = torch.cat([planes.view(3, b * nb, size), inf], dim=1)  # (3, B*NB + 1, size)
         self.idx = torch.cat([idx.view(b * nb, size), torch.full((1, size), n, dtype=torch.int64, device=dev)])
-        self.flo = torch.cat([self.lo.reshape(-1, 3), inf[:, 0, :1].T])  # (B*NB + 1, 3)
-        self.fhi = torch.cat([self.hi.reshape(-1, 3), inf[:, 0, :1].T])
+        self.flo = torch.cat([self.lo.reshape(-1, 3).T, inf[:, 0, :1]], dim=1)  # (3, B*NB + 1): axis by axis
+        self.fhi = torch.cat([self.hi.reshape(-1, 3).T, inf[:, 0, :1]], dim=1)
+        self.partial = torch.zeros(b * nb + 1, dtype=dt, device=dev)  # (B*NB + 1,): inf for blocks not full
+        self.partial[-1] = float("inf")
+        if pad:
+            self.partial[nb - 1:b * nb:nb] = float("inf")  # each cloud's last block
         self.b, self.n, self.nb, self.size, self.dummy = b, n, nb, size, b * nb
 
     def sq_dist(self, q: torch.Tensor, blocks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Exact squared distances `(R, W*size)` of `q (R, 3)` to the points of `blocks (R, W)`, and their indices."""
         r, w = blocks.shape
         p = torch.index_select(self.planes, 1, blocks.reshape(-1)).view(3, r, w * self.size)  # (3, R, C)
-        d2 = (q[:, 0:1] - p[0]).square_()  # (R, C): ((dx^2 + dy^2) + dz^2), NumPy's order
-        d2.add_((q[:, 1:2] - p[1]).square_()).add_((q[:, 2:3] - p[2]).square_())
+        d2 = _planar_sq_dist(q, p)
         return d2, torch.index_select(self.idx, 0, blocks.reshape(-1)).view(r, w * self.size)
+
+    def keys(self, q: torch.Tensor, blocks: torch.Tensor) -> torch.Tensor:
+        """`sq_dist` (float32) packed as int64 keys `(R, W*size)`: the bits of `d2` above the index.
+
+        The indices are gathered as int64 (high word 0) and `d2` is written straight into the
+        high 32-bit words, so ordering the keys orders by (d2, index): the bits of a float
+        `d2 >= 0` (or `inf`) are monotone as a non-negative int32, and indices are below 2^31.
+        """
+        r, w = blocks.shape
+        p = torch.index_select(self.planes, 1, blocks.reshape(-1)).view(3, r, w * self.size)  # (3, R, C)
+        key = torch.index_select(self.idx, 0, blocks.reshape(-1)).view(r, w * self.size)  # (R, C) int64
+        _planar_sq_dist(q, p, _high_words(key).view(torch.float32))
+        return key
+
+
+def _high_words(key: torch.Tensor) -> torch.Tensor:
+    """The high 32-bit words of the int64 tensor `key (R, C)`, as an int32 view `(R, C)` (writes go through)."""
+    return key.view(torch.int32).view(*key.shape, 2)[..., _HIGH]
+
+
+def _planar_sq_dist(q: torch.Tensor, p: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Exact squared distances `(R, C)` of `q (R, 3)` to `p (3, R, C)` (coordinates axis by axis), NumPy's order.
+
+    Written into `out (R, C)` when given (any strides), else into a new tensor.
+    """
+    d2 = (q[:, 0:1] - p[0]).square_()  # (R, C): ((dx^2 + dy^2) + dz^2)
+    d2.add_((q[:, 1:2] - p[1]).square_())
+    dz2 = (q[:, 2:3] - p[2]).square_()
+    return d2.add_(dz2) if out is None else torch.add(d2, dz2, out=out)
 
 
 def _seed_bound(blocks: _Blocks, qs: torch.Tensor, qcode: torch.Tensor, k: int) -> torch.Tensor:
@@ -339,56 +399,68 @@ def _seed_bound(blocks: _Blocks, qs: torch.Tensor, qcode: torch.Tensor, k: int) 
         r1 = min(b * m, r0 + step)
         at = (first[r0:r1, None] + win).view(-1)  # (R*w,)
         p = torch.index_select(blocks.splanes, 1, at).view(3, r1 - r0, w)  # (3, R, w)
-        q = flat[r0:r1]
-        d2 = (q[:, 0:1] - p[0]).square_()  # (R, w): ((dx^2 + dy^2) + dz^2), NumPy's order
-        d2.add_((q[:, 1:2] - p[1]).square_()).add_((q[:, 2:3] - p[2]).square_())
+        d2 = _planar_sq_dist(flat[r0:r1], p)  # (R, w)
         out[r0:r1] = torch.kthvalue(d2, k, dim=-1).values if k < w else d2.amax(dim=-1)
     return out.view(b, m)
 
 
-def _block_search(points: torch.Tensor, queries: torch.Tensor, size: int, q: int,
-                  k: int | None = None, r2: torch.Tensor | None = None):
-    """CPU candidate search: yields `(rows (R,), d2 (R, C), idx (R, C))` covering every query.
+def _block_search(blocks: _Blocks, queries: torch.Tensor, q: int, k: int | None = None, r2: torch.Tensor | None = None,
+                  seed: bool = True, far: bool = False):
+    """CPU candidate search: yields `(rows (R,), qr (R, 3), lists (R, W))` covering every query.
 
-    `rows` are flat query ids `b * M + m` (a query may come twice, with equal results), `d2` the
-    exact squared distances of its candidates and `idx` their indices (`N` for padding, at
-    `d2 = inf`). The candidates of a query hold every point that can matter:
+    `rows` are flat query ids `b * M + m` (a query may come twice, with equal results), `qr` those
+    queries and `lists` the blocks of `blocks` whose points are their candidates (`blocks.dummy`
+    past a row's count; `blocks.sq_dist` / `blocks.keys` give the exact distances). The
+    candidates of a query hold every point that can matter:
 
     - ball query (`r2`): every point with computed `d2 < r2`;
     - kNN (`k`): every point with computed `d2 <= tau_q`, `tau_q` an upper bound on the query's
-      k-th smallest computed distance (`_seed_bound`), hence the k nearest with all their ties.
+      k-th smallest computed distance, hence the k nearest with all their ties. `tau_q` is the
+      smaller of the bounds asked for: `seed`, the Morton-window bound (`_seed_bound`); `far`,
+      the `kk`-th smallest far bound (`_box_bounds`) over full blocks (`kk = ceil(k / size)`:
+      `kk` blocks of `size` real points each, all within it, hold at least k points). For a
+      chunk the far bound is taken from the chunk's box to every block, for a query from the
+      query to the chunk's blocks (which hold the chunk's `kk` blocks: a gap is at most the far).
 
-    Points are in Z-order blocks (`_Blocks`), queries in Z-order chunks of `q`. A block is
-    skipped for a whole chunk when the gap between the chunk's box and the block's box exceeds
-    the chunk's largest bound, then per query when the gap to the query does (`_gap_sq`: the gap
-    bounds every computed distance from below, so no needed point is skipped). Chunks are taken
+    Points are in Z-order blocks (`_Blocks`), queries in Z-order chunks of `q` (when the queries
+    are the points themselves, the points' Morton order is reused). A block is skipped for a
+    whole chunk when the gap between the chunk's box and the block's box exceeds the chunk's
+    largest bound, then per query when the gap to the query exceeds its own (`_box_bounds`: the
+    gap bounds every computed distance from below, so no needed point is skipped). Chunks are taken
     by increasing candidate count and queries by increasing width, in groups of about
     `_CHUNK_ELEMENTS` distances, so padding stays small and memory bounded.
     """
-    b, n, _ = points.shape
-    m = queries.shape[1]
-    dev = points.device
-    blocks = _Blocks(points, size)
-    qcode, qperm = torch.sort(_morton_codes(queries, *blocks.box), dim=1)  # (B, M)
+    b, m, _ = queries.shape
+    dev, size = queries.device, blocks.size
+    if queries is blocks.points:
+        qcode, qperm = blocks.code, blocks.perm  # (B, M): already sorted
+    else:
+        qcode, qperm = torch.sort(_morton_codes(queries, *blocks.box), dim=1)  # (B, M)
     nj = -(-m // q)
     qpad = nj * q - m
     qperm = torch.cat([qperm, qperm[:, -1:].expand(b, qpad)], dim=1)  # (B, J*Q): pad repeats the last
     qcode = torch.cat([qcode, qcode[:, -1:].expand(b, qpad)], dim=1)
     qs = torch.gather(queries, 1, qperm.unsqueeze(-1).expand(b, nj * q, 3))  # (B, J*Q, 3)
     chunks = qs.view(b, nj, q, 3)
+    far = far and k is not None
+    kk = -(-k // size) if far else 0  # full blocks that hold k points
     if k is not None:
-        tau = _seed_bound(blocks, qs, qcode, k)  # (B, J*Q)
+        tau = _seed_bound(blocks, qs, qcode, k) if seed else qs.new_full((b, nj * q), float("inf"))  # (B, J*Q)
         keep = torch.le  # a block is needed if its gap is <= tau
     else:
         tau = r2.expand(b, nj * q)
         keep = torch.lt  # ... or < r2
-    clo, chi = chunks.amin(dim=2), chunks.amax(dim=2)  # (B, J, 3)
+    clo, chi = chunks.amin(dim=2).permute(2, 0, 1), chunks.amax(dim=2).permute(2, 0, 1)  # (3, B, J)
+    blo, bhi = blocks.lo.permute(2, 0, 1).unsqueeze(2), blocks.hi.permute(2, 0, 1).unsqueeze(2)  # (3, B, 1, NB)
     tchunk = tau.view(b, nj, q).amax(dim=-1)  # (B, J)
     cmask = torch.empty(b, nj, blocks.nb, dtype=torch.bool, device=dev)  # (B, J, NB)
     step = max(1, _CHUNK_ELEMENTS // (3 * b * blocks.nb))
     for j0 in range(0, nj, step):
         j1 = min(nj, j0 + step)
-        gap = _gap_sq(clo[:, j0:j1, None], chi[:, j0:j1, None], blocks.lo[:, None], blocks.hi[:, None])
+        gap, top = _box_bounds(clo[:, :, j0:j1, None], chi[:, :, j0:j1, None], blo, bhi, far)  # (B, j, NB)
+        if far:
+            top.add_(blocks.partial[:-1].view(b, 1, blocks.nb))
+            torch.minimum(tchunk[:, j0:j1], _kth_smallest(top, kk), out=tchunk[:, j0:j1])
         cmask[:, j0:j1] = keep(gap, tchunk[:, j0:j1, None])
     cmask = cmask.view(b * nj, blocks.nb)
     count = cmask.sum(dim=1)  # (B*J,)
@@ -409,8 +481,12 @@ def _block_search(points: torch.Tensor, queries: torch.Tensor, size: int, q: int
         g = ch.numel()
         cand, _ = _compact(cmask[ch], block_id[ch], blocks.dummy)  # (G, W): the chunks' blocks
         qq = qs[ch]  # (G, Q, 3)
-        gap = _gap_sq(qq[:, :, None], qq[:, :, None], blocks.flo[cand][:, None], blocks.fhi[cand][:, None])  # (G, Q, W)
-        mine, width = _compact(keep(gap, tau[ch, :, None]).view(g * q, -1), cand.repeat_interleave(q, 0), blocks.dummy)
+        qp = qq.permute(2, 0, 1).unsqueeze(-1)  # (3, G, Q, 1)
+        gap, top = _box_bounds(qp, qp, blocks.flo[:, cand].unsqueeze(2), blocks.fhi[:, cand].unsqueeze(2), far)  # (G, Q, W)
+        t = tau[ch]  # (G, Q)
+        if far:
+            t = torch.minimum(t, _kth_smallest(top.add_(blocks.partial[cand].unsqueeze(1)), kk))
+        mine, width = _compact(keep(gap, t.unsqueeze(-1)).view(g * q, -1), cand.repeat_interleave(q, 0), blocks.dummy)
         by_width = torch.argsort(width)  # (G*Q,)
         widths = width[by_width].tolist()
         ids, qq = qid[ch].view(-1), qq.view(g * q, 3)
@@ -423,8 +499,7 @@ def _block_search(points: torch.Tensor, queries: torch.Tensor, size: int, q: int
             while r1 < g * q and widths[r1] <= 1.25 * widths[r0] + 1 and (r1 + 1 - r0) * widths[r1] * size <= _CHUNK_ELEMENTS:
                 r1 += 1
             rows = by_width[r0:r1]
-            d2, idx = blocks.sq_dist(qq[rows], mine[rows, :widths[r1 - 1]])  # (R, C)
-            yield ids[rows], d2, idx
+            yield ids[rows], qq[rows], mine[rows, :widths[r1 - 1]]
             r0 = r1
         s = e
 
@@ -442,7 +517,9 @@ def _ball_query_slabs(points, centers, radius: float, r2: torch.Tensor, out: tor
     flat = out.view(b * m, nsample)
     slot = torch.arange(nsample, device=points.device)
     found = torch.zeros(b * m, dtype=torch.bool, device=points.device)  # (B*M,): a point inside the ball
-    for rows, d2, idx in _block_search(points, centers, _BALL_BLOCK, _BALL_CHUNK, r2=r2):
+    blocks = _Blocks(points, _BALL_BLOCK)
+    for rows, qr, lists in _block_search(blocks, centers, _BALL_CHUNK, r2=r2):
+        d2, idx = blocks.sq_dist(qr, lists)  # (R, C)
         key = torch.where(d2 < r2, idx, n)  # (R, C): inside -> index, outside -> N
         take = min(nsample, key.shape[1])
         first = torch.topk(key, take, dim=1, largest=False).values  # (R, take): ascending
@@ -525,38 +602,61 @@ def _knn(points: torch.Tensor, queries: torch.Tensor, k: int) -> tuple[torch.Ten
     return dist, idx
 
 
+def _top_keys(key: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The k smallest keys of each row of `key (R, C)` (`_Blocks.keys`), ascending, as `(dist, idx)` `(R, k)`.
+
+    A key orders by (computed float32 `d2`, index), so `topk` of the k smallest keys is the
+    k nearest with ties to the lower index; `dist = sqrt(d2)` from the high words.
+    """
+    top = torch.topk(key, k, dim=1, largest=False).values  # (R, k): ascending
+    return _high_words(top).view(torch.float32).sqrt(), top & 0xFFFFFFFF
+
+
 def _rank(d2: torch.Tensor, idx: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The k smallest `(d2, idx)` pairs of each row of `(R, C)` by (d2, index), ascending: `(dist, idx)`.
 
-    In float32 one int64 key per candidate, `d2`'s bits (monotone for `d2 >= 0`) above the index,
-    and `topk` of the k smallest keys; otherwise the candidates are put in index order and a
-    stable sort by `d2` keeps the lower index first on ties.
+    The candidates are put in index order and a stable sort by `d2` keeps the lower index first
+    on ties (any dtype; float32 takes the cheaper `_top_keys`).
     """
-    if d2.dtype == torch.float32:
-        key = (d2.view(torch.int32).long() << 32) | idx  # (R, C): (d2, index) in one integer
-        top = torch.topk(key, k, dim=1, largest=False).values  # (R, k): ascending
-        return (top >> 32).int().view(torch.float32).sqrt(), top & 0xFFFFFFFF
     by_index = torch.sort(idx, dim=1).indices  # (R, C)
     idx, d2 = torch.gather(idx, 1, by_index), torch.gather(d2, 1, by_index)
     d2, order = torch.sort(d2, dim=1, stable=True)  # ascending; ties keep index order
     return d2[:, :k].sqrt(), torch.gather(idx, 1, order[:, :k])
 
 
+def _knn_config(k: int) -> tuple[int, int, bool, bool]:
+    """Block size, chunk size and bounds (`_seed_bound`, box far bound) of the CPU kNN for `k`.
+
+    Up to `_KNN_FAR_K` the Morton-window bound; above, the far bound over `ceil(k / 8)` full
+    blocks of 8 is tighter than the window's for the same cost, and spares the window
+    (measured on FT3D-like clouds, benchmarks/ops.py).
+    """
+    if k > _KNN_FAR_K:
+        return _KNN_SMALL_BLOCK, _KNN_SMALL_BLOCK, False, True
+    return (_KNN_BLOCK if k >= 16 else _KNN_SMALL_BLOCK), _KNN_CHUNK, True, False
+
+
 def _knn_blocks(points: torch.Tensor, queries: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """CPU kNN selection on Z-order blocks (`_block_search`): `(dist, idx)`, each `(B, M, k)`.
 
     Each query's candidates hold its k nearest with all their ties. Ranking is by (computed `d2`,
-    index): in float32 one int64 key per candidate, `d2`'s bits (monotone for `d2 >= 0`) above the
-    index, and `topk` of the k smallest keys; otherwise the candidates are put in index order and
-    a stable sort by `d2` keeps the lower index first on ties.
+    index): in float32 one int64 key per candidate (`_Blocks.keys`: `d2`'s bits above the index)
+    and `topk` of the k smallest keys (`_top_keys`); otherwise the candidates are put in index
+    order and a stable sort by `d2` keeps the lower index first on ties (`_rank`).
     """
     b, n, _ = points.shape
     m = queries.shape[1]
     dist = torch.empty(b * m, k, dtype=points.dtype, device=points.device)  # (B*M, k)
     index = torch.empty(b * m, k, dtype=torch.int64, device=points.device)
-    size = _KNN_BLOCK if k >= 16 else _KNN_SMALL_BLOCK
-    for rows, d2, idx in _block_search(points, queries, size, _KNN_CHUNK, k=k):
-        dist[rows], index[rows] = _rank(d2, idx, k)
+    size, q, seed, far = _knn_config(k)
+    blocks = _Blocks(points, size)
+    for rows, qr, lists in _block_search(blocks, queries, q, k=k, seed=seed, far=far):
+        if points.dtype == torch.float32:
+            d, i = _top_keys(blocks.keys(qr, lists), k)
+        else:
+            d, i = _rank(*blocks.sq_dist(qr, lists), k)
+        dist.index_copy_(0, rows, d)  # a row that comes twice gets equal results either time
+        index.index_copy_(0, rows, i)
     return dist.view(b, m, k), index.view(b, m, k)
 
 
