@@ -629,9 +629,22 @@ def train(cfg: TrainConfig, resume: str | os.PathLike | None = None, dry_run: bo
         writer.close()
         print(f"\n{describe(cfg)}\nheld-out pairs ({len(val_set)}), final weights of {run_dir}:")
         print(format_table(rows), flush=True)
+        print(verdict(rows), flush=True)
     if ctx.world > 1:
         dist.barrier()
     return TrainResult(run_dir, model, history, rows)
+
+
+def verdict(rows: list[tuple[str, dict[str, float]]]) -> str:
+    """One line on the first protocol's rows of `summary_rows`: the model's EPE against zero flow's,
+    and, where it is not below it, what to expect (FlowNet3D needs far more steps than minutes give)."""
+    (_, model), (_, zero) = rows[0], rows[1]
+    ratio = model["epe"] / zero["epe"] if zero["epe"] > 0 else float("inf")
+    line = f"EPE {model['epe']:.4f} against {zero['epe']:.4f} for zero flow ({ratio:.2f} x)"
+    if ratio < 1:
+        return line + ": better than predicting no motion."
+    return (line + ": not better than predicting no motion. FlowNet3D's recipe runs about 190k optimiser "
+            "steps, far more than a few CPU minutes give (benchmarks/results/learnability.md).")
 
 
 # --------------------------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from fast.model import FlowNet3D
-from fast.train import QUICK, TrainConfig, bn_momentum, lr_factor, main
+from fast.train import QUICK, TrainConfig, bn_momentum, lr_factor, main, verdict
 
 N_FILE = 320  # points per frame in the test files (>= the 256 the runs draw)
 
@@ -167,3 +167,12 @@ def test_schedules_follow_flownet3d():
     assert lr_factor(cfg, 10_000) == pytest.approx(1e-5 / 1e-3)  # floored at lr_min
     assert [bn_momentum(cfg, e) for e in (0, 10, 20, 30)] == pytest.approx([0.5, 0.25, 0.125, 0.0625])
     assert bn_momentum(cfg, 1000) == pytest.approx(0.01)  # TF's decay capped at 0.99
+
+
+def test_the_verdict_compares_the_model_with_zero_flow():
+    rows = [("FlowNet3D (l2) [flownet3d]", {"epe": 0.2}), ("zero flow [flownet3d]", {"epe": 0.4}),
+            ("FlowNet3D (l2) [hpl]", {"epe": 9.0}), ("zero flow [hpl]", {"epe": 0.1})]  # first protocol only
+    assert verdict(rows) == "EPE 0.2000 against 0.4000 for zero flow (0.50 x): better than predicting no motion."
+    worse = verdict([("m", {"epe": 0.333}), ("z", {"epe": 0.319})])
+    assert worse.startswith("EPE 0.3330 against 0.3190 for zero flow (1.04 x): not better than predicting no motion.")
+    assert "learnability.md" in worse
