@@ -23,6 +23,8 @@ from its "## Findings" heading on (written by hand).
 
     python benchmarks/learnability.py                  # 600 steps per probe, 1 thread: ~10 min
     python benchmarks/learnability.py --steps 100 --out /tmp/l.md
+    python benchmarks/learnability.py --probes 2 --steps 6000 --window 500 \\
+        --out benchmarks/results/learnability_flownet3d_long.md   # the whole network alone, longer
 """
 from __future__ import annotations
 
@@ -59,8 +61,8 @@ def translated_pairs(clouds: list[torch.Tensor], rng: np.random.Generator):
 
 
 class Probe(torch.nn.Module):
-    """One of `PROBES` on a fresh `FlowNet3D`; `forward(pc1, pc2)` returns `(pred, target points)`:
-    the flow at the level-2 points for the embedding probes, at every point for the whole network."""
+    """One of `PROBES` on a fresh `FlowNet3D`; `forward(pc1, pc2)` returns the predicted flow: at the
+    level-2 points for the embedding probes, at every point of `pc1` for the whole network."""
 
     def __init__(self, kind: str, config: FlowNet3DConfig):
         super().__init__()
@@ -109,6 +111,7 @@ def run_probe(kind: str, train: list, test: list, steps: int, window: int, seed:
 
 
 def write(path: Path, results: dict, args, n_train: int, n_test: int) -> None:
+    probes = list(results)
     lines = ["# How fast FlowNet3D's parts learn one translation per pair", "",
              f"Command: `python benchmarks/learnability.py {' '.join(sys.argv[1:])}`".rstrip() + "  ",
              f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} logical CPUs, torch "
@@ -119,17 +122,17 @@ def write(path: Path, results: dict, args, n_train: int, n_test: int) -> None:
              "embedding k 16), `xyz` input, Adam 1e-3, l2 loss, batch 8. See the module docstring.", "",
              "Mean training EPE (m) over each window of steps, and the ratio to zero flow's on the same "
              "batches (below 1: better than predicting no motion):", "",
-             "| steps | " + " | ".join(PROBES) + " |", "| --- |" + " ---: |" * len(PROBES)]
-    for i, (s0, s1, _, _) in enumerate(results[PROBES[0]]["rows"]):
+             "| steps | " + " | ".join(probes) + " |", "| --- |" + " ---: |" * len(probes)]
+    for i, (s0, s1, _, _) in enumerate(results[probes[0]]["rows"]):
         cells = []
-        for kind in PROBES:
+        for kind in probes:
             _, _, epe, zero = results[kind]["rows"][i]
             cells.append(f"{epe:.3f} ({epe / zero:.2f})")
         lines.append(f"| {s0}-{s1} | " + " | ".join(cells) + " |")
     lines.append("| held-out, eval mode | " + " | ".join(
         f"{results[k]['held_out']:.3f} ({results[k]['held_out'] / results[k]['held_out_zero']:.2f})"
-        for k in PROBES) + " |")
-    lines.append("| seconds | " + " | ".join(f"{results[k]['seconds']:.0f}" for k in PROBES) + " |")
+        for k in probes) + " |")
+    lines.append("| seconds | " + " | ".join(f"{results[k]['seconds']:.0f}" for k in probes) + " |")
     lines.append("")
     old = path.read_text() if path.exists() else ""
     kept = old[old.index(HAND_WRITTEN):] if HAND_WRITTEN in old else ""  # the hand-written sections
@@ -143,10 +146,16 @@ def main(argv=None) -> None:
     ap.add_argument("--points", type=int, default=256, help="points drawn from each stored frame")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--probes", default=",".join(str(i) for i in range(len(PROBES))),
+                    help="comma-separated probe numbers: " + ", ".join(f"{i} {k}" for i, k in enumerate(PROBES)))
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "learnability.md")
     args = ap.parse_args(argv)
     if args.steps < args.window or args.window < 1:
         raise SystemExit("--steps must be at least --window, and --window at least 1")
+    try:
+        chosen = [PROBES[int(i)] for i in args.probes.split(",")]
+    except (ValueError, IndexError):
+        raise SystemExit(f"--probes {args.probes!r}: comma-separated numbers from 0 to {len(PROBES) - 1}") from None
     torch.set_num_threads(args.threads)
     keep_freed_memory()
     root = builtin_dataset(n_train=160, n_test=32, seed=0, npoints=1024)  # the quick run's data
@@ -155,7 +164,7 @@ def main(argv=None) -> None:
     train = [train_set[i]["pc1"] for i in range(len(train_set))]
     test = [test_set[i]["pc1"] for i in range(len(test_set))]
     results = {}
-    for kind in PROBES:
+    for kind in chosen:
         results[kind] = run_probe(kind, train, test, args.steps, args.window, args.seed)
         r = results[kind]
         print(f"{kind}: last window EPE {r['rows'][-1][2]:.3f} (zero {r['rows'][-1][3]:.3f}), held-out "
