@@ -52,12 +52,12 @@ HAND_WRITTEN = "## Findings"  # from this heading on, the output file is written
 
 
 def translated_pairs(clouds: list[torch.Tensor], rng: np.random.Generator):
-    """`(pc1, pc2, flow)`, each `(B, N, 3)`: `pc2 = pc1 + t` in the same order, `flow = t` everywhere."""
+    """`(pc1, pc2, t)`: `pc1`, `pc2 = pc1 + t` `(B, N, 3)` in the same order, `t (B, 1, 3)` the flow of every point."""
     t = rng.normal(size=(len(clouds), 3))
     t *= rng.uniform(0.1, 0.6, size=(len(clouds), 1)) / np.linalg.norm(t, axis=1, keepdims=True)
     pc1 = torch.stack(clouds)
     t = torch.from_numpy(t).to(pc1.dtype)[:, None, :]  # (B, 1, 3)
-    return pc1, pc1 + t, t.expand_as(pc1)
+    return pc1, pc1 + t, t
 
 
 class Probe(torch.nn.Module):
@@ -74,12 +74,10 @@ class Probe(torch.nn.Module):
     def forward(self, pc1, pc2):
         if self.head is None:
             return self.net(pc1, pc2)
-        net = self.net
-        x1, f1 = net.sa2(*net.sa1(pc1, None))  # (B, M, 3), (B, M, C): each frame its own statistics
-        x2, f2 = net.sa2(*net.sa1(pc2, None))
+        _, _, x1, f1, x2, f2 = self.net._encode(pc1, pc2, None, None)  # level 2 of both frames, as FlowNet3D
         if self.kind == "embedding, displacements only":
             f1, f2 = torch.zeros_like(f1), torch.zeros_like(f2)
-        return self.head(net.embedding(x1, x2, f1, f2))  # (B, M, 3): the flow of the level-2 points
+        return self.head(self.net.embedding(x1, x2, f1, f2))  # (B, M, 3): the flow of the level-2 points
 
 
 def run_probe(kind: str, train: list, test: list, steps: int, window: int, seed: int) -> dict:
@@ -90,9 +88,9 @@ def run_probe(kind: str, train: list, test: list, steps: int, window: int, seed:
     test_batch = translated_pairs(test, np.random.default_rng(seed + 1))
     rows, hist, t0 = [], [], time.perf_counter()
     for step in range(1, steps + 1):
-        pc1, pc2, flow = translated_pairs([train[i] for i in rng.choice(len(train), 8, replace=False)], rng)
+        pc1, pc2, t = translated_pairs([train[i] for i in rng.choice(len(train), 8, replace=False)], rng)
         pred = probe(pc1, pc2)
-        gt = flow[:, :1].expand_as(pred)  # the translation, at whichever points the probe predicts
+        gt = t.expand_as(pred)  # the translation, at whichever points the probe predicts
         loss = torch.linalg.vector_norm(pred - gt, dim=-1).mean()
         opt.zero_grad()
         loss.backward()
@@ -104,7 +102,7 @@ def run_probe(kind: str, train: list, test: list, steps: int, window: int, seed:
     probe.eval()
     with torch.no_grad():
         pred = probe(test_batch[0], test_batch[1])
-    gt = test_batch[2][:, :1].expand_as(pred)
+    gt = test_batch[2].expand_as(pred)
     held = torch.linalg.vector_norm(pred - gt, dim=-1).mean().item()
     zero = torch.linalg.vector_norm(gt, dim=-1).mean().item()
     return dict(rows=rows, held_out=held, held_out_zero=zero, seconds=time.perf_counter() - t0)

@@ -19,8 +19,9 @@ exact distance to the `2k` points around the query in Z-order, `_seed_bound`; fo
 Rounding is monotone, so a computed gap never exceeds a computed distance nor a computed far
 bound falls below one: nothing needed is skipped, and the survivors are decided on exact distances
 (`_block_search`). Selection is one `topk` per query row (ball query: the smallest indices inside;
-kNN in float32: one int64 key per candidate, `d2`'s bits above the index, `_Blocks.keys`). Work is grouped into about `_CHUNK_ELEMENTS`
-distances, so memory is bounded whatever `M` is (plus one bool per chunk and block).
+kNN in float32: one int64 key per candidate, `d2`'s bits above the index, `_Blocks.keys`). Work is
+grouped into about `_CHUNK_ELEMENTS` distances, so memory is bounded whatever `M` is (plus one bool
+per chunk and block).
 
 Accelerators: one matrix product per chunk of queries (`# (B, m, N)`, about `_CHUNK_ELEMENTS`
 distances), prefiltered as above and compacted by `nonzero`. No `torch.topk`/`torch.argmax` over

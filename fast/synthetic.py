@@ -53,7 +53,7 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from ._checks import as_int
+from ._checks import as_int, as_positive
 
 WIDTH, HEIGHT = 960, 540        # FlyingThings3D's image size
 FOCAL = 1050.0                  # its focal length in pixels
@@ -312,7 +312,8 @@ def crop_window(crop: float) -> tuple[int, int, int, int]:
     scene is composed for it, `random_scene`), so the same number of points samples a smaller part
     of it, `1 / crop^2` times more densely.
     """
-    if not isinstance(crop, (int, float)) or isinstance(crop, bool) or not 0.0 < crop <= 1.0:
+    crop = as_positive(crop, "crop")
+    if crop > 1:
         raise ValueError(f"crop must be a number in (0, 1], got {crop!r}")
     w, h = max(1, round(WIDTH * crop)), max(1, round(HEIGHT * crop))
     return (WIDTH - w) // 2, (HEIGHT - h) // 2, w, h
@@ -454,9 +455,10 @@ def builtin_dataset(cache_dir=None, n_train: int = 256, n_test: int = 64, seed: 
     """
     from .data import default_cache_dir
 
+    _, _, width, height = crop_window(crop)
     params = {"version": FORMAT_VERSION, "n_train": as_int(n_train, "n_train", low=0),
               "n_test": as_int(n_test, "n_test", low=0), "seed": as_int(seed, "seed", low=0),
-              "npoints": as_int(npoints, "npoints", low=1, high=crop_window(crop)[2] * crop_window(crop)[3])}
+              "npoints": as_int(npoints, "npoints", low=1, high=width * height)}
     if crop != 1.0:  # the whole image keeps its earlier hash (and cached folders)
         params["crop"] = float(crop)
     key = hashlib.sha1(json.dumps(params, sort_keys=True).encode()).hexdigest()[:12]

@@ -125,13 +125,9 @@ class TrainConfig:
             setattr(self, name, as_int(getattr(self, name), flag(name), low=low))
         for name, allow_zero in (("lambda_pp", True), ("lambda_cos", True), ("lr", False), ("lr_min", True),
                                  ("lr_decay", False), ("bn_momentum", False), ("bn_momentum_decay", False),
-                                 ("bn_momentum_min", True)):
+                                 ("bn_momentum_min", True), ("synthetic_crop", False)):
             setattr(self, name, as_positive(getattr(self, name), flag(name), allow_zero=allow_zero))
-        if isinstance(self.synthetic_crop, bool) or not isinstance(self.synthetic_crop, (int, float)) \
-                or not 0 < self.synthetic_crop <= 1:
-            raise ValueError(f"--synthetic-crop must be in (0, 1], got {self.synthetic_crop!r}")
-        self.synthetic_crop = float(self.synthetic_crop)
-        for name in ("lr_decay", "bn_momentum", "bn_momentum_decay", "bn_momentum_min"):
+        for name in ("lr_decay", "bn_momentum", "bn_momentum_decay", "bn_momentum_min", "synthetic_crop"):
             if getattr(self, name) > 1:
                 raise ValueError(f"{flag(name)} must be <= 1, got {getattr(self, name)}")
         if self.lr_min > self.lr:
