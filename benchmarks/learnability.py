@@ -40,6 +40,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks._results import write_keeping_findings  # noqa: E402
 from fast.data import FlyingThings3D  # noqa: E402
 from fast.model import FlowHead, FlowNet3D  # noqa: E402
 from fast.synthetic import builtin_dataset  # noqa: E402
@@ -48,7 +49,6 @@ from reference.flownet3d_config import FlowNet3DConfig  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent
 PROBES = ("embedding, displacements only", "embedding, with features", "FlowNet3D")
-HAND_WRITTEN = "## Findings"  # from this heading on, the output file is written by hand and kept
 
 
 def translated_pairs(clouds: list[torch.Tensor], rng: np.random.Generator):
@@ -132,9 +132,7 @@ def write(path: Path, results: dict, args, n_train: int, n_test: int) -> None:
         for k in probes) + " |")
     lines.append("| seconds | " + " | ".join(f"{results[k]['seconds']:.0f}" for k in probes) + " |")
     lines.append("")
-    old = path.read_text() if path.exists() else ""
-    kept = old[old.index(HAND_WRITTEN):] if HAND_WRITTEN in old else ""  # the hand-written sections
-    path.write_text("\n".join(lines) + "\n" + kept)
+    write_keeping_findings(path, lines)
 
 
 def main(argv=None) -> None:

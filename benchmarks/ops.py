@@ -49,6 +49,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import fast  # noqa: E402
+from benchmarks._results import write_keeping_findings  # noqa: E402
 import reference  # noqa: E402
 
 B = 16
@@ -381,8 +382,7 @@ def write(args, rows, rc, load_before, load_after, dev) -> None:
         "reference: index agreement can fall below 100 % only at near-ties).",
         "",
     ]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines))
+    write_keeping_findings(args.out, lines)
     print(f"wrote {args.out}")
 
 

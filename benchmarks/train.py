@@ -44,12 +44,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import fast.model as fm  # noqa: E402
+from benchmarks._results import write_keeping_findings  # noqa: E402
 from fast.losses import cosine_loss, l2_loss, point_to_plane_loss  # noqa: E402
 from fast.model import FlowNet3D, FlowNet3DConfig  # noqa: E402
 from fast.train import keep_freed_memory  # noqa: E402
 
 NEIGHBOUR_OPS = ("farthest_point_sample", "ball_query", "knn", "interpolate_three_nn")
-HAND_WRITTEN = "## Findings"   # from this heading on, the output file is written by hand and kept
 MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::matmul", "aten::linear")
 
 
@@ -318,10 +318,7 @@ def main(argv=None) -> int:
         *(f"| `{name}` | {t:.3f} s | {pct(t)} |" for t, name in prof["others"]),
         "",
     ]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    old = args.out.read_text() if args.out.exists() else ""
-    kept_text = old[old.index(HAND_WRITTEN):] if HAND_WRITTEN in old else ""   # the hand-written sections
-    args.out.write_text("\n".join(lines) + ("\n" + kept_text if kept_text else ""))
+    write_keeping_findings(args.out, lines)
     print(f"wrote {args.out}")
     return 0
 
