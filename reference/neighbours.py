@@ -77,7 +77,9 @@ def knn(points, queries, k: int) -> tuple[np.ndarray, np.ndarray]:
         \mathcal N_k(q) = \arg\,\mathrm{sort}_j \; \|x_j - q\| \;[:k]
 
     Ties go to the lower index: cKDTree's candidates within the k-th distance are re-ranked by
-    (distance, index), so a tie at the boundary keeps the lower index, not whichever the tree met first.
+    (squared distance, index), so a tie at the boundary keeps the lower index, not whichever the tree
+    met first. The ranking is on the squared distances, like the ball query's test: a square root
+    can round two different squared distances to one value and so make a tie that is not there.
 
     points: (N, 3); queries: (M, 3); 1 <= k <= N. Returns (dist (M, k) float64, idx (M, k) int64).
     """
@@ -93,9 +95,9 @@ def knn(points, queries, k: int) -> tuple[np.ndarray, np.ndarray]:
         # every point within the k-th distance (a hair more, for rounding), then a stable ranking
         cand = np.asarray(tree.query_ball_point(query, d_k[m] * (1 + 1e-9) + 1e-12), dtype=np.int64)
         cand.sort()
-        d = np.sqrt(np.sum((x[cand] - query) ** 2, axis=1))
-        order = np.lexsort((cand, d))[:k]             # by distance, then by index
-        dist[m], idx[m] = d[order], cand[order]
+        d2 = np.sum((x[cand] - query) ** 2, axis=1)
+        order = np.lexsort((cand, d2))[:k]            # by squared distance, then by index
+        dist[m], idx[m] = np.sqrt(d2[order]), cand[order]
     return dist, idx
 
 

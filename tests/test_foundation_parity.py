@@ -292,3 +292,18 @@ def test_table_covers_every_foundation_function():
     names = {"farthest_point_sample", "ball_query", "knn", "interpolate_three_nn", "estimate_normals", "l2_loss",
              "squared_l2_loss", "cosine_loss", "point_to_plane_loss", "combined_loss", "scene_flow_metrics"}
     assert names == {r.name for r in TABLE}
+
+
+def test_knn_ranks_on_squared_distances_like_fast():
+    """On gridded coordinates two different squared distances can share one rounded square root;
+    both paths rank on the squared distances, so neither sees a tie there that is not one (the
+    reference once ranked on the roots: 335 of 2400 such rows came out in another order)."""
+    rng = np.random.default_rng(3)
+    for _ in range(4):
+        x = np.round(rng.uniform(-1, 1, size=(200, 3)), 1)
+        x = np.concatenate([x, x[:60]])  # exact duplicates: true ties, to the lower index
+        q = np.round(rng.uniform(-1, 1, size=(80, 3)), 1)
+        d_ref, i_ref = reference.knn(x, q, 8)
+        d_fast, i_fast = fast.knn(torch.from_numpy(x), torch.from_numpy(q), 8)
+        np.testing.assert_array_equal(i_fast.numpy(), i_ref)
+        np.testing.assert_allclose(d_fast.numpy(), d_ref, rtol=0, atol=1e-15)
