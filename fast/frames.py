@@ -5,7 +5,7 @@ Two layouts are read, found automatically:
 * **folder** (what `fast.sequences` writes; DeepDeform's layout)::
 
       DATA/depth/NNNNNN.png    16-bit depth in millimetres, 0 = no measurement   (required)
-      DATA/mask/NNNNNN.png     object mask, 8 or 16 bit, > half range = object    (optional)
+      DATA/mask/NNNNNN.png     object mask, 8 or 16 bit, nonzero = object         (optional)
       DATA/color/NNNNNN.jpg|png colour image                                      (optional)
       DATA/flow/NNNNNN.npz     ``flow`` (H, W, 3) metres, live -> canonical        (optional; the oracle)
       DATA/<intrinsics file>   see below                                          (required)
@@ -76,13 +76,9 @@ def write_mask_png(path, mask) -> None:
 
 
 def read_intrinsics(path) -> tuple[np.ndarray, tuple[int, int] | None]:
-    """`(K (3, 3), (width, height) or None)`: K by `fast.io.read_intrinsics` (InfiniTAM calibration or a
-    3x3 / 4x4 matrix), the image size where the file states it (InfiniTAM's first line)."""
-    path = Path(path)
-    K = io.read_intrinsics(path)
-    first = path.read_text().split("\n", 1)[0].split()
-    size = (int(float(first[0])), int(float(first[1]))) if len(first) == 2 else None
-    return K, size
+    """`(K (3, 3), (width, height) or None)`: `fast.io.read_calibration` (an InfiniTAM calibration, whose
+    depth-camera block gives both K and the size, or a 3x3 / 4x4 matrix, which states no size)."""
+    return io.read_calibration(Path(path))
 
 
 def parse_frame_range(spec: str | None) -> tuple[int | None, int | None, int]:
@@ -234,8 +230,12 @@ def open_frames(root, frames: str | tuple | None = None, depth_scale: float = 10
         if not kf:
             raise ValueError(f"{root} has neither a depth/ folder nor KillingFusion '<name>_depth_NNNNNN.png' files")
         layout = "killingfusion"
-        prefix = kf[0].name.split("_depth_")[0]
-        depth = {int(_ID.search(f.stem).group(1)): f for f in kf if f.name.startswith(prefix + "_depth_")}
+        prefixes = sorted({f.name.split("_depth_")[0] for f in kf})
+        if len(prefixes) > 1:
+            raise ValueError(f"{root} holds the depth frames of several KillingFusion sequences "
+                             f"({', '.join(prefixes)}); give a folder with one")
+        prefix = prefixes[0]
+        depth = {int(_ID.search(f.stem).group(1)): f for f in kf}
         masks = sorted(root.glob(f"{prefix}_omask_*.png")) or sorted(root.glob(f"{prefix}_mask_*.png"))
         mask = {int(_ID.search(f.stem).group(1)): f for f in masks} if masks else None
         color, flow = None, None

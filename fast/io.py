@@ -62,17 +62,28 @@ def read_intrinsics(path) -> np.ndarray:
     - InfiniTAM's calibration (`snoopy_calib.txt`): blocks of "width height", "fx fy", "cx cy" for the
       colour then the depth camera; the depth camera's block is used.
     """
+    return read_calibration(path)[0]
+
+
+def read_calibration(path) -> tuple[np.ndarray, tuple[int, int] | None]:
+    """`(K, (width, height) or None)`: `read_intrinsics`'s K and the image size of the same camera
+    where the file states one (an InfiniTAM calibration's "width height" line; a matrix has none)."""
     lines = [line.split() for line in Path(path).read_text().splitlines() if line.strip()]
-    rows = [[float(x) for x in line] for line in lines]
+    try:
+        rows = [[float(x) for x in line] for line in lines]
+    except ValueError:
+        raise ValueError(f"path {path}: not a 3x3 / 4x4 matrix or an InfiniTAM calibration file") from None
+    size = None
     if len(rows) in (3, 4) and all(len(r) == len(rows) for r in rows):
         K = np.asarray(rows)[:3, :3]
     elif len(rows) >= 3 and all(len(r) == 2 for r in rows[:3]):
         block = rows[3:6] if len(rows) >= 6 and all(len(r) == 2 for r in rows[3:6]) else rows[:3]
-        (fx, fy), (cx, cy) = block[1], block[2]
+        (w, h), (fx, fy), (cx, cy) = block
         K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        size = (int(w), int(h))
     else:
         raise ValueError(f"path {path}: not a 3x3 / 4x4 matrix or an InfiniTAM calibration file")
-    return check_intrinsics(torch.from_numpy(K), name=f"intrinsics in {path}").numpy()
+    return check_intrinsics(torch.from_numpy(K), name=f"intrinsics in {path}").numpy(), size
 
 
 def read_pose(path) -> np.ndarray:

@@ -132,6 +132,28 @@ def test_reads_the_deepdeform_layout_with_a_4x4_matrix():
     assert fr.open_frames(shared_data_path("deepdeform_seq017"), frames="301:").ids == [600]
 
 
+def test_infinitam_calibration_gives_the_depth_camera_size_and_k(tmp_path):
+    calib = tmp_path / "calib.txt"   # colour camera 1280x960, depth camera 640x480 (InfiniTAM's order)
+    calib.write_text("1280 960\n1000 1000\n639.5 479.5\n\n640 480\n517 517\n320 240\n\n1 0 0 0\n0 1 0 0\n0 0 1 0\n")
+    K, size = fr.read_intrinsics(calib)
+    assert size == (640, 480)
+    np.testing.assert_array_equal(K, [[517, 0, 320], [0, 517, 240], [0, 0, 1]])
+    calib.write_text("640 480\n517 517\n320 240\n")   # one block: that camera
+    assert fr.read_intrinsics(calib)[1] == (640, 480)
+    calib.write_text("517 0 320\n0 517 240\n0 0 1\n")   # a matrix states no size
+    assert fr.read_intrinsics(calib)[1] is None
+    calib.write_text("fx fy\n")
+    with pytest.raises(ValueError, match="calib.txt: not a 3x3"):
+        fr.read_intrinsics(calib)
+
+
+def test_a_killingfusion_folder_with_two_sequences_is_an_error(tmp_path):
+    for name in ("duck", "snoopy"):
+        fr.write_depth_png(tmp_path / f"{name}_depth_000001.png", np.ones((4, 4)))
+    with pytest.raises(ValueError, match=r"several KillingFusion sequences \(duck, snoopy\)"):
+        fr.open_frames(tmp_path)
+
+
 def test_frame_ranges_are_inclusive_ids():
     assert fr.parse_frame_range("50:51") == (50, 51, 1)
     assert fr.parse_frame_range(":9:2") == (None, 9, 2)
