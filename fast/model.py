@@ -512,6 +512,19 @@ class FlowNet3D(nn.Module):
                                  f"at least {need} points (config.sa_npoints[0])")
         return pc1, pc2, feats["feat1"], feats["feat2"], unbatched1
 
+    def zero_embedding_feature_weights(self) -> None:
+        """Zero the flow embedding's first-layer weights on the two frames' features, keeping those on
+        the displacement `x2_j - x1_i` (an initialisation; the architecture is unchanged).
+
+        At TF's Glorot initialisation the 2 x 128 feature channels dominate that layer's 3 displacement
+        channels, and the whole network sits at the zero-flow plateau for thousands of steps before
+        it finds the motion (`benchmarks/results/learnability.md`); from zero, the features come in
+        as their weights learn. `python -m fast.train --embedding-init zero-features` calls this.
+        """
+        conv = self.embedding.mlp[0].conv                             # columns [f2_j (C), f1_i (C), dx (3)]
+        with torch.no_grad():
+            conv.weight[:, :conv.in_features - 3] = 0.0
+
     def set_bn_momentum(self, momentum: float) -> None:
         """Set every BatchNorm's momentum (PyTorch convention: 1 - TF's ``bn_decay``)."""
         if not 0.0 <= float(momentum) <= 1.0:

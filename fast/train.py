@@ -84,6 +84,11 @@ class TrainConfig:
     sa_radii: tuple = _opt((0.5, 1.0, 2.0, 4.0), "ball-query radii of sa1..sa4 in metres (FlowNet3D: 0.5 1 2 4 for "
                                                   "2048 points; sparser clouds want larger ones)", nargs=4)
     embedding_k: int = _opt(64, "frame-2 neighbours per frame-1 point in the flow embedding (FlowNet3D: 64)")
+    embedding_init: str = _opt("xavier", "initial weights of the flow embedding's first layer on the frames' "
+                                         "features: xavier (FlowNet3D's Glorot) or zero-features (zero, the "
+                                         "displacement's kept: a much shorter zero-flow plateau on the "
+                                         "translation probe, benchmarks/results/learnability.md)",
+                               choices=("xavier", "zero-features"))
     # --- loss
     loss: str = _opt("l2+pp+cos", "training loss: l2 (mean error norm, the paper's), sql2 (FlowNet3D's "
                                   "mean squared error / 2), +pp point-to-plane, +cos cosine distance; "
@@ -132,7 +137,7 @@ class TrainConfig:
                 raise ValueError(f"{flag(name)} must be <= 1, got {getattr(self, name)}")
         if self.lr_min > self.lr:
             raise ValueError(f"--lr-min ({self.lr_min}) must not exceed --lr ({self.lr})")
-        for name in ("input", "loss"):
+        for name in ("input", "loss", "embedding_init"):
             choices = TrainConfig.__dataclass_fields__[name].metadata["choices"]
             if getattr(self, name) not in choices:
                 raise ValueError(f"{flag(name)} must be one of {', '.join(choices)}; got {getattr(self, name)!r}")
@@ -509,6 +514,8 @@ def train(cfg: TrainConfig, resume: str | os.PathLike | None = None, dry_run: bo
     root, train_set, val_set = build_datasets(cfg, ctx)
     seed_everything(cfg.seed)
     model = FlowNet3D(cfg.model_config()).to(ctx.device)  # same initial weights in every process
+    if cfg.embedding_init == "zero-features":
+        model.zero_embedding_feature_weights()
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda e: lr_factor(cfg, e))
     start_epoch, step, best_epe = 0, 0, math.inf

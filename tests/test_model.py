@@ -524,3 +524,16 @@ def test_pooling_before_the_last_batchnorm_keeps_values_and_gradients(mode, grou
     with torch.no_grad():                                           # the no-gradient path (amax only)
         torch.testing.assert_close(fast_mlp.eval().forward_pool(pieces), _plain_pool(plain_mlp.eval(), pieces),
                                    rtol=1e-12, atol=1e-12)
+
+
+def test_zero_embedding_feature_weights_keeps_the_displacement_columns():
+    torch.manual_seed(0)
+    net = FlowNet3D(FlowNet3DConfig.small(features="xyz"))
+    before = net.embedding.mlp[0].conv.weight.detach().clone()   # (128, 2 C + 3): [f2_j, f1_i, x2_j - x1_i]
+    net.zero_embedding_feature_weights()
+    w = net.embedding.mlp[0].conv.weight
+    assert w.shape[1] == 2 * net.sa2.out_channels + 3
+    assert bool((w[:, :-3] == 0).all()) and torch.equal(w[:, -3:], before[:, -3:])
+    pc1, pc2, _, _ = (torch.from_numpy(a).float() for a in clouds(0, batch=2))
+    net(pc1, pc2).square().sum().backward()
+    assert float(w.grad[:, :-3].abs().max()) > 0    # the feature weights learn from there

@@ -124,6 +124,14 @@ def test_resume_refuses_to_change_the_recipe(ft3d, tmp_path, capsys):
     assert "--resume" in capsys.readouterr().err
 
 
+def test_embedding_init_zero_features_reaches_the_trained_model(ft3d, tmp_path):
+    res = main(tiny(ft3d, tmp_path / "runs", "--dry-run", "--input", "xyz", "--embedding-init", "zero-features"))
+    w = torch.load(res.run_dir / "last.pt", weights_only=True)["model"]["embedding.mlp.0.conv.weight"]
+    features, dx = w[:, :-3], w[:, -3:]          # after one Adam step of lr 1e-3 from zero / from Glorot
+    assert float(features.abs().max()) <= 1.01e-3 and float(dx.abs().max()) > 0.05
+    assert TrainConfig.from_dict(json.loads((res.run_dir / "config.json").read_text())).embedding_init == "zero-features"
+
+
 @pytest.mark.parametrize("args, option", [
     (["--lr", "-1"], "--lr"),
     (["--lr", "nan"], "--lr"),
@@ -133,6 +141,7 @@ def test_resume_refuses_to_change_the_recipe(ft3d, tmp_path, capsys):
     (["--lambda-pp", "-0.5"], "--lambda-pp"),
     (["--loss", "l3"], "--loss"),
     (["--input", "hsv"], "--input"),
+    (["--embedding-init", "glorot"], "--embedding-init"),
     (["--npoints", "32"], "--sa-npoints"),
     (["--sa-npoints", "64", "128", "16", "8"], "--sa-npoints"),
     (["--epochs", "1.5"], "--epochs"),
