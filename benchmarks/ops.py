@@ -49,8 +49,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import fast  # noqa: E402
-from benchmarks._results import write_keeping_findings  # noqa: E402
 import reference  # noqa: E402
+from benchmarks._results import write_keeping_findings  # noqa: E402
 
 B = 16
 FOCAL, WIDTH, HEIGHT = 1050.0, 960, 540

@@ -75,12 +75,6 @@ def write_mask_png(path, mask) -> None:
     Image.fromarray(m.astype(np.uint8) * 255).save(path)
 
 
-def read_intrinsics(path) -> tuple[np.ndarray, tuple[int, int] | None]:
-    """`(K (3, 3), (width, height) or None)`: `fast.io.read_calibration` (an InfiniTAM calibration, whose
-    depth-camera block gives both K and the size, or a 3x3 / 4x4 matrix, which states no size)."""
-    return io.read_calibration(Path(path))
-
-
 def parse_frame_range(spec: str | None) -> tuple[int | None, int | None, int]:
     """``"a:b"`` or ``"a:b:s"`` (either end may be empty) as `(a, b, step)`: ids a <= id <= b, inclusive."""
     if spec is None:
@@ -252,7 +246,7 @@ def open_frames(root, frames: str | tuple | None = None, depth_scale: float = 10
                 raise ValueError(f"{root}: the layout has {name} files but frames {missing[:5]} have none; "
                                  f"every depth frame needs one (or remove the {name} folder)")
     calib = find_intrinsics(root)
-    K, size = read_intrinsics(calib)
+    K, size = io.read_calibration(calib)  # the size where the file states it (InfiniTAM's depth block)
     with Image.open(depth[ids[0]]) as im:
         w, h = im.size
     if size is not None and size != (w, h):

@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from PIL import Image
 
 from fast import frames as fr
+from fast.io import read_calibration
 from fast import sequences as sq
 from tests.conftest import shared_data_path
 
@@ -135,16 +136,16 @@ def test_reads_the_deepdeform_layout_with_a_4x4_matrix():
 def test_infinitam_calibration_gives_the_depth_camera_size_and_k(tmp_path):
     calib = tmp_path / "calib.txt"   # colour camera 1280x960, depth camera 640x480 (InfiniTAM's order)
     calib.write_text("1280 960\n1000 1000\n639.5 479.5\n\n640 480\n517 517\n320 240\n\n1 0 0 0\n0 1 0 0\n0 0 1 0\n")
-    K, size = fr.read_intrinsics(calib)
+    K, size = read_calibration(calib)
     assert size == (640, 480)
     np.testing.assert_array_equal(K, [[517, 0, 320], [0, 517, 240], [0, 0, 1]])
     calib.write_text("640 480\n517 517\n320 240\n")   # one block: that camera
-    assert fr.read_intrinsics(calib)[1] == (640, 480)
+    assert read_calibration(calib)[1] == (640, 480)
     calib.write_text("517 0 320\n0 517 240\n0 0 1\n")   # a matrix states no size
-    assert fr.read_intrinsics(calib)[1] is None
+    assert read_calibration(calib)[1] is None
     calib.write_text("fx fy\n")
     with pytest.raises(ValueError, match="calib.txt: not a 3x3"):
-        fr.read_intrinsics(calib)
+        read_calibration(calib)
 
 
 def test_a_killingfusion_folder_with_two_sequences_is_an_error(tmp_path):
