@@ -31,6 +31,15 @@ def check_finite(x: torch.Tensor, name: str) -> None:
         raise ValueError(f"{name} has a non-finite value (NaN or inf) at index {tuple(bad)}")
 
 
+def as_points(x, name: str) -> torch.Tensor:
+    """One non-empty, finite `(N, 3)` cloud as a tensor, else a `ValueError` naming `name`."""
+    t = as_tensor(x, name)
+    if t.dim() != 2 or t.shape[1] != 3 or t.shape[0] == 0:
+        raise ValueError(f"{name} must have shape (N, 3) with N > 0, got {tuple(t.shape)}")
+    check_finite(t, name)
+    return t
+
+
 def as_batched(x, name: str, dim: int | None = 3, allow_empty: bool = False) -> tuple[torch.Tensor, bool]:
     """`x` as a finite `(B, N, dim)` tensor; returns it and whether the input was unbatched `(N, dim)`."""
     x = as_tensor(x, name)

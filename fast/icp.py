@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ._checks import as_int, as_positive, as_tensor, check_finite
+from ._checks import as_int, as_points, as_positive, as_tensor
 from .camera import check_pose
 
 MIN_MATCHES = 6
@@ -156,14 +156,6 @@ def point_to_plane_step(p: torch.Tensor, q: torch.Tensor, n: torch.Tensor) -> to
     return -(torch.linalg.pinv(A) @ b)
 
 
-def _points(x, name: str) -> torch.Tensor:
-    t = as_tensor(x, name)
-    if t.dim() != 2 or t.shape[1] != 3 or t.shape[0] == 0:
-        raise ValueError(f"{name} must have shape (N, 3) with N > 0, got {tuple(t.shape)}")
-    check_finite(t, name)
-    return t
-
-
 class _ReusingSearch:
     """Exact nearest neighbours of a fixed `dst` for a sequence of slowly moving queries (ICP), querying
     again only the points whose answer the triangle inequality cannot prove unchanged.
@@ -248,9 +240,9 @@ def point_to_plane_icp(src, dst, dst_normals, init=None, iterations=20, max_dist
 
     `search`: "grid" (the torch hashed grids, any device), "kdtree" (SciPy, CPU) or "auto" (kdtree for
     CPU tensors, grid on an accelerator). Both are exact; they can differ only on exact ties."""
-    src = _points(src, "src")
-    dst = _points(dst, "dst").to(src.device, src.dtype)
-    dst_normals = _points(dst_normals, "dst_normals").to(src.device, src.dtype)
+    src = as_points(src, "src")
+    dst = as_points(dst, "dst").to(src.device, src.dtype)
+    dst_normals = as_points(dst_normals, "dst_normals").to(src.device, src.dtype)
     if dst_normals.shape[0] != dst.shape[0]:
         raise ValueError(f"dst_normals has {dst_normals.shape[0]} rows but dst has {dst.shape[0]}; they must match")
     init = torch.eye(4, dtype=torch.float64) if init is None else init

@@ -21,7 +21,7 @@ import torch
 
 from reference.pipeline import AUTO_EXTENT, PipelineConfig  # the shared table (no computation)
 
-from ._checks import as_int, as_tensor, check_finite
+from ._checks import as_int, as_points
 from .baselines import killing_fusion, sobolev_fusion
 from .camera import check_depth, check_intrinsics, depth_to_points, project_to_depth
 from .evaluate import predict_flow
@@ -38,17 +38,9 @@ STEPS = ("raycast", "icp", "flow", "live_volume", "refine", "fuse")   # the time
 _FLIP_Y = (1.0, -1.0, 1.0)                                            # OpenCV y down -> FlyingThings3D y up
 
 
-def _points(x, name: str) -> torch.Tensor:
-    t = as_tensor(x, name)
-    if t.dim() != 2 or t.shape[1] != 3 or t.shape[0] == 0:
-        raise ValueError(f"{name} must have shape (N, 3) with N > 0, got {tuple(t.shape)}")
-    check_finite(t, name)
-    return t
-
-
 def volume_origin(points, volume: int, voxel_size: float) -> torch.Tensor:
     """Voxel (0, 0, 0)'s world position centring the volume on the bounding box of `points` `(N, 3)`."""
-    points = _points(points, "points")
+    points = as_points(points, "points")
     centre = 0.5 * (points.min(dim=0).values + points.max(dim=0).values)           # (3,)
     return centre - 0.5 * (as_int(volume, "volume", low=2) - 1) * float(voxel_size)
 
@@ -71,7 +63,7 @@ def rigid_alignment(live_cam, canonical_points, canonical_normals, init, config:
 
 def oracle_flow(canonical_targets):
     """A flow source from ground truth: each live point's canonical position `(N, 3)`, world coordinates."""
-    targets = _points(canonical_targets, "canonical_targets")
+    targets = as_points(canonical_targets, "canonical_targets")
 
     def flow_fn(live_world, canonical_world, cam_to_world):
         if live_world.shape[0] != targets.shape[0]:
@@ -82,7 +74,7 @@ def oracle_flow(canonical_targets):
 
 def flyingthings_scale(live_cam) -> torch.Tensor:
     """The automatic isotropic scale `AUTO_EXTENT / max(x span, y span)` (1st-99th percentile), `(3,)`."""
-    live_cam = _points(live_cam, "live_cam")
+    live_cam = as_points(live_cam, "live_cam")
     q = torch.quantile(live_cam[:, :2], torch.tensor([0.01, 0.99], dtype=live_cam.dtype, device=live_cam.device),
                        dim=0)                                                       # (2, 2)
     extent = float((q[1] - q[0]).max().clamp(min=1e-6))
@@ -124,7 +116,7 @@ def flownet_flow(model: torch.nn.Module, config: PipelineConfig, frame: int = 0)
 
 def warp_points(points, flow) -> torch.Tensor:
     """Eq. 5: x + v(x)."""
-    points, flow = _points(points, "points"), _points(flow, "flow")
+    points, flow = as_points(points, "points"), as_points(flow, "flow")
     if points.shape != flow.shape:
         raise ValueError(f"flow has shape {tuple(flow.shape)} but points has {tuple(points.shape)}")
     return points + flow

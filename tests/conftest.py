@@ -38,3 +38,16 @@ def shared_data_path(*parts: str) -> Path:
 def shared_data():
     """The `shared_data_path` helper as a fixture: ``shared_data("7scenes", "frame-000000.depth.png")``."""
     return shared_data_path
+
+
+@pytest.fixture
+def one_thread():
+    """Run the test on one torch thread: on the tiny volumes of the reconstruction tests the thread
+    pool costs more than it gives (20x on a loaded 2-core box). Use with
+    ``pytestmark = pytest.mark.usefixtures("one_thread")``."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -24,12 +24,7 @@ TOL = {torch.float64: 1e-8, torch.float32: 2e-4}
 F32_ITERATIVE_TOL = {"killing_fusion": 2e-3, "sobolev_fusion": 2e-3}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _shape(rng):

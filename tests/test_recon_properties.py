@@ -39,13 +39,7 @@ def _np(x):
 path = pytest.mark.parametrize("impl", list(PATHS))
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """These volumes are tiny: torch's thread pool costs more than it gives (20x on a loaded 2-core box)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # --- camera ------------------------------------------------------------------------------------------
