@@ -11,7 +11,7 @@ import math
 
 import torch
 
-from ._checks import as_int, as_tensor, check_finite
+from ._checks import as_int, as_points, as_tensor, check_finite
 
 ROTATION_TOLERANCE = 1e-3  # |R^T R - I| and |det R - 1|: 7-Scenes ground-truth poses are off by 1.1e-4
 
@@ -89,10 +89,7 @@ def project_points(points_world: torch.Tensor, K: torch.Tensor, T: torch.Tensor)
 
 def project_to_depth(points_world, K, cam_to_world, height, width) -> torch.Tensor:
     """Z-buffer: each point with z > 0 on its nearest pixel, smallest depth wins, empty pixels 0."""
-    points = as_tensor(points_world, "points_world")
-    if points.dim() != 2 or points.shape[1] != 3 or points.shape[0] == 0:
-        raise ValueError(f"points_world must have shape (N, 3) with N > 0, got {tuple(points.shape)}")
-    check_finite(points, "points_world")
+    points = as_points(points_world, "points_world")
     K = check_intrinsics(K, like=points)
     T = check_pose(cam_to_world, like=points)
     height = as_int(height, "height", low=1)

@@ -14,7 +14,7 @@ import skimage.measure
 import torch
 import trimesh
 
-from ._checks import as_int, as_positive, as_tensor, check_finite
+from ._checks import as_int, as_points, as_positive, as_tensor, check_finite
 from .camera import check_depth, check_intrinsics, check_pose
 
 _RAY_CHUNK = 16  # ray-marching samples evaluated together per ray
@@ -413,11 +413,7 @@ def _trilinear_with_gradient(phi: torch.Tensor, coords: torch.Tensor) -> tuple[t
 
 
 def _coords(coords_vox, like: torch.Tensor) -> torch.Tensor:
-    c = as_tensor(coords_vox, "coords_vox")
-    if c.dim() != 2 or c.shape[1] != 3 or c.shape[0] == 0:
-        raise ValueError(f"coords_vox must have shape (N, 3) with N > 0, got {tuple(c.shape)}")
-    check_finite(c, "coords_vox")
-    return c.to(like.device, like.dtype)
+    return as_points(coords_vox, "coords_vox").to(like.device, like.dtype)
 
 
 def _as_channels(volume) -> tuple[torch.Tensor, bool]:

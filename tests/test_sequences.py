@@ -12,8 +12,8 @@ from hypothesis import strategies as st
 from PIL import Image
 
 from fast import frames as fr
-from fast.io import read_calibration
 from fast import sequences as sq
+from fast.io import read_calibration
 from tests.conftest import shared_data_path
 
 
