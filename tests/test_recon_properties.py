@@ -136,13 +136,19 @@ def test_integration_flags_are_checked():
         fast.integrate_tsdf(F, F, torch.ones(8, 8), K, np.eye(4), np.zeros(3), 0.1, inplace=True)
 
 
+def integrated_sphere(call, n: int = 24):
+    """A sphere's depth map seen by `sphere_volume_setup`'s camera, integrated into an empty n^3 volume by `call`."""
+    K, T, H, W, centre, radius, origin, vs = sphere_volume_setup(n)
+    depth = sphere_depth(K, T, H, W, centre, radius)
+    F, Wt = reference.empty_volume((n, n, n))
+    F, Wt = call("integrate_tsdf", F, Wt, depth, K, T, origin, vs)
+    return K, T, H, W, centre, radius, origin, vs, depth, F, Wt
+
+
 @path
 def test_sphere_tsdf_zero_level_lies_on_the_sphere(impl):
     call = PATHS[impl]
-    K, T, H, W, centre, radius, origin, vs = sphere_volume_setup(24)
-    depth = sphere_depth(K, T, H, W, centre, radius)
-    F, Wt = reference.empty_volume((24, 24, 24))
-    F, Wt = call("integrate_tsdf", F, Wt, depth, K, T, origin, vs)
+    K, T, H, W, centre, radius, origin, vs, depth, F, Wt = integrated_sphere(call)
     verts, faces = call("extract_mesh", F, Wt, origin, vs)
     assert len(faces) > 50
     err = np.abs(np.linalg.norm(verts - centre, axis=1) - radius)
@@ -157,10 +163,7 @@ def test_sphere_tsdf_zero_level_lies_on_the_sphere(impl):
 @path
 def test_raycast_points_lie_on_the_surface_and_give_back_the_depth(impl):
     call = PATHS[impl]
-    K, T, H, W, centre, radius, origin, vs = sphere_volume_setup(24)
-    depth = sphere_depth(K, T, H, W, centre, radius)
-    F, Wt = reference.empty_volume((24, 24, 24))
-    F, Wt = call("integrate_tsdf", F, Wt, depth, K, T, origin, vs)
+    K, T, H, W, centre, radius, origin, vs, depth, F, Wt = integrated_sphere(call)
     points, normals = call("raycast", F, Wt, K, T, H, W, origin, vs)
     hit = np.isfinite(points[..., 0])
     assert hit.sum() > 0.7 * (depth > 0).sum() and not (hit & (depth == 0)).any()
