@@ -27,6 +27,7 @@ import argparse
 import csv
 import json
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -151,18 +152,23 @@ def error_png(path: Path, rec: Reconstruction, verts: np.ndarray, errors_mm: np.
     gt_normals = np.full(hit.shape + (3,), np.nan)
     seen = cast["face"] >= 0
     gt_normals[seen] = gt_mesh.face_normals[cast["face"][seen]]
-    fig, axes = plt.subplots(1, 2, figsize=(12.8, 5.2), dpi=100)
+    rows, cols = np.nonzero(hit | seen)
+    window = None
+    if rows.size:  # both panels zoomed on the object, the same window, widened to an aspect in [0.75, 1.6]
+        pad = max(8.0, 0.12 * max(np.ptp(rows), np.ptp(cols)))
+        (c0, c1), (r0, r1) = (cols.min() - pad, cols.max() + pad), (rows.min() - pad, rows.max() + pad)
+        w, h = c1 - c0, r1 - r0
+        grow_w, grow_h = max(0.75 * h - w, 0.0) / 2, max(w / 1.6 - h, 0.0) / 2
+        window = (c0 - grow_w, c1 + grow_w, r1 + grow_h, r0 - grow_h)
+    aspect = (window[1] - window[0]) / (window[2] - window[3]) if window else hit.shape[1] / hit.shape[0]
+    fig, axes = plt.subplots(1, 2, figsize=(2 * 3.8 * aspect + 1.2, 4.6), dpi=100)
     axes[0].imshow(shade(gt_normals), cmap="gray", vmin=0, vmax=1)
     axes[0].set_title("ground truth (canonical frame)", fontsize=9)
     im = axes[1].imshow(colour)
-    axes[1].set_title(title, fontsize=9)
-    rows, cols = np.nonzero(hit | seen)
-    if rows.size:  # both panels zoomed on the object, the same window
-        pad = max(8.0, 0.12 * max(np.ptp(rows), np.ptp(cols)))
-        window = (cols.min() - pad, cols.max() + pad, rows.max() + pad, rows.min() - pad)
+    axes[1].set_title(textwrap.fill(title, int(40 * aspect)), fontsize=9)
     for ax in axes:
         ax.axis("off")
-        if rows.size:
+        if window:
             ax.set_xlim(window[0], window[1])
             ax.set_ylim(window[2], window[3])
     sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, ERROR_RANGE_MM))
