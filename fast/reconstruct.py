@@ -73,7 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ICP match rejection distance in metres (default %(default)s)")
     p.add_argument("--scale", type=float, nargs=3, metavar=("SX", "SY", "SZ"), default=None,
                    help="per-axis factors into the FlyingThings3D range (default: automatic, 8 m / object extent)")
-    p.add_argument("--npoints", type=int, default=d.npoints, help="points per cloud for the network (default %(default)s)")
+    p.add_argument("--npoints", type=int, default=None,
+                   help=f"points per cloud for the network (default: the checkpoint's training npoints, else {d.npoints})")
     p.add_argument("--downsample", type=int, default=1, help="use every n-th pixel (default 1)")
     p.add_argument("--max-depth", type=float, default=None, help="ignore depth beyond this many metres")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto (default)")
@@ -100,10 +101,13 @@ def _oracle(frames: DepthFrames, i: int, depth: torch.Tensor, K: torch.Tensor, s
 
 
 def load_model(path: Path, device, dtype):
+    """(model in eval mode, the npoints a frame it was trained with, or None where the checkpoint does not say)."""
     from .evaluate import load_checkpoint, model_from_checkpoint
 
-    model = model_from_checkpoint(load_checkpoint(path), source=str(path), device=device)
-    return model.to(dtype).eval()
+    ckpt = load_checkpoint(path)
+    model = model_from_checkpoint(ckpt, source=str(path), device=device)
+    npoints = (ckpt.get("config") or {}).get("npoints")
+    return model.to(dtype).eval(), (int(npoints) if npoints else None)
 
 
 def shade(normals: np.ndarray, light=(0.3, -0.5, -1.0)) -> np.ndarray:
@@ -194,12 +198,13 @@ def run(args) -> dict:
     device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
                           "cpu" if args.device == "auto" else args.device)
     dtype = getattr(torch, args.dtype)
+    model, trained_npoints = load_model(args.checkpoint, device, dtype) if args.flow == "model" else (None, None)
+    npoints = args.npoints if args.npoints is not None else trained_npoints or PipelineConfig.npoints  # trained density
     cfg = PipelineConfig(volume=args.volume, voxel_size=args.voxel, trunc_voxels=args.trunc,
                          refine_iterations=args.refine_iterations, baseline=args.baseline,
                          baseline_iterations=args.baseline_iterations, baseline_step=args.baseline_step,
                          icp_max_distance=args.icp_max_distance,
-                         scale=tuple(args.scale) if args.scale else None, npoints=args.npoints, seed=args.seed)
-    model = load_model(args.checkpoint, device, dtype) if args.flow == "model" else None
+                         scale=tuple(args.scale) if args.scale else None, npoints=npoints, seed=args.seed)
     K_full = torch.from_numpy(frames.K)
 
     def depth_of(i):

@@ -48,12 +48,15 @@ def test_zero_flow_run_refines_without_moving_the_points(bar, tmp_path):
 def test_model_run_reads_a_training_checkpoint(bar, tmp_path):
     cfg = FlowNet3DConfig(features="xyz", sa_npoints=(256, 128, 32, 8))
     ckpt = tmp_path / "best.pt"
-    torch.save({"model": FlowNet3D(cfg).state_dict(), "model_config": cfg.to_dict()}, ckpt)
+    torch.save({"model": FlowNet3D(cfg).state_dict(), "model_config": cfg.to_dict(),
+                "config": {"npoints": 384}}, ckpt)
     out = tmp_path / "model"
     assert reconstruct.main([str(bar), "--flow", "model", "--checkpoint", str(ckpt), "--out", str(out),
-                             "--frames", "0:1", "--npoints", "256", *SMALL]) == 0
+                             "--frames", "0:1", *SMALL]) == 0
     rows = list(csv.DictReader(open(out / "frames.csv")))
     assert len(rows) == 1 and float(rows[0]["flow_mean"]) > 0
+    # without --npoints the network sees clouds as dense as in its training run (the checkpoint's npoints)
+    assert json.loads((out / "summary.json").read_text())["config"]["npoints"] == 384
 
 
 @pytest.mark.parametrize("argv, message", [
