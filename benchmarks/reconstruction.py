@@ -9,9 +9,10 @@ refinement (the control: what the model rows owe to the refinement rather than t
 KF + FlowNet3D, KF + FlowNet3D++ (the checkpoints given; a row without one is marked "no
 checkpoint") and the ground-truth flow (the upper bound); `--reuse` keeps finished runs. Then one
 timing run of the fast pipeline at `--timing-volume` (256^3, the paper's size) gives frames per
-second and the share of each step. Writes a Markdown
-report (`--out`, default benchmarks/results/reconstruction.md) with the command and the machine,
-and each run's folder (meshes, CSVs, Fig. 4-style error pictures) under `--work`.
+second and the share of each step. Writes a Markdown report (`--out`, default
+benchmarks/results/reconstruction.md) with the command and the machine (a `## Findings` part written
+by hand below it is kept), and each run's folder (meshes, CSVs, Fig. 4-style error pictures) under
+`--work`.
 """
 from __future__ import annotations
 
@@ -27,6 +28,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks._results import write_keeping_findings  # noqa: E402
 from fast import reconstruct  # noqa: E402
 from fast.pipeline import STEPS  # noqa: E402
 from fast.sequences import generate_sequence  # noqa: E402
@@ -130,8 +132,7 @@ def write_report(a, table, timing, seconds, argv) -> None:
         lines += ["", f"Speed (fast pipeline, {timing['device']}, {timing['dtype']}, "
                       f"{timing['config']['volume']}^3 at 3 mm, 640x480, ground-truth flow): "
                       f"{timing['fps']:.3f} frames/s; share of each step: {share}."]
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text("\n".join(lines) + "\n")
+    write_keeping_findings(a.out, lines + [""])
     (a.out.with_suffix(".json")).write_text(json.dumps({f"{n}|{l}": (s["mesh_error_mm"] if s else None)
                                                         for (n, l), s in table.items()}, indent=2) + "\n")
     print(f"wrote {a.out}")
