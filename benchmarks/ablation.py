@@ -161,6 +161,7 @@ def main(argv=None) -> None:
     args = parse_args(argv)
     t_start = time.time()
     sys.path.insert(0, str(ROOT))
+    from benchmarks._results import write_keeping_findings
     from fast.synthetic import builtin_dataset
 
     data = builtin_dataset(cache_dir=args.runs_dir / "data", n_train=args.n_train, n_test=args.n_test, seed=0,
@@ -250,7 +251,7 @@ def main(argv=None) -> None:
         {"test": summary, "kitti": {l: [r["model"] for r in v] for l, v in kitti_table.items()},
          "curves": curves, "wall_s": wall}, indent=1) + "\n")
     md = args.out / ("ablation.md" if args.input == "xyz" else f"ablation_{args.input}.md")
-    md.write_text("\n".join(lines) + "\n")
+    write_keeping_findings(md, lines + [""])   # the hand-written reading (## Findings ...) is kept
     print(md.read_text())
 
 

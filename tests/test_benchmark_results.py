@@ -1,8 +1,10 @@
-"""Regenerating a benchmark's results file keeps its hand-written `## Findings` sections."""
+"""Results-file helpers: regeneration keeps the hand-written `## Findings` part; plot_runs reads run CSVs."""
 from __future__ import annotations
 
 import sys
 from pathlib import Path
+
+import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -16,3 +18,16 @@ def test_regeneration_replaces_the_measured_part_and_keeps_the_findings(tmp_path
     out.write_text(out.read_text() + "\n## Findings (by hand)\n\n- a is 1.\n")
     write_keeping_findings(out, ["# X", "", "| a | 2 |", ""])
     assert out.read_text() == "# X\n\n| a | 2 |\n\n## Findings (by hand)\n\n- a is 1.\n"
+
+
+def test_plot_runs_reads_metrics_csvs_and_rejects_other_files(tmp_path):
+    from benchmarks.plot_runs import main, read_curve
+
+    run = tmp_path / "metrics.csv"
+    run.write_text("epoch,step,val_epe,val_epe_zero\n1,250,0.4,0.5\n2,500,0.25,0.5\n")
+    assert read_curve(run) == ([250, 500], [0.8, 0.5])
+    other = tmp_path / "other.csv"
+    other.write_text("a,b\n1,2\n")
+    with pytest.raises(ValueError, match="other.csv"):
+        read_curve(other)
+    assert main([str(tmp_path / "curves.png"), f"a run={run}"]) == 0 and (tmp_path / "curves.png").stat().st_size > 0
