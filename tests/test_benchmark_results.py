@@ -31,3 +31,18 @@ def test_plot_runs_reads_metrics_csvs_and_rejects_other_files(tmp_path):
     with pytest.raises(ValueError, match="other.csv"):
         read_curve(other)
     assert main([str(tmp_path / "curves.png"), f"a run={run}"]) == 0 and (tmp_path / "curves.png").stat().st_size > 0
+
+
+def test_stack_figures_stacks_pictures_and_names_a_missing_one(tmp_path):
+    import matplotlib.image as mpimg
+    import numpy as np
+
+    from benchmarks.stack_figures import main
+
+    a, b = tmp_path / "a.png", tmp_path / "b.png"
+    mpimg.imsave(a, np.zeros((40, 60, 3)))
+    mpimg.imsave(b, np.ones((30, 60, 3)))
+    assert main([str(tmp_path / "s.png"), "title", str(a), "first", str(b), "second"]) == 0
+    assert mpimg.imread(tmp_path / "s.png").shape[0] > 70           # both pictures, one above the other
+    with pytest.raises(SystemExit, match="missing.png"):
+        main([str(tmp_path / "t.png"), "title", str(tmp_path / "missing.png"), "x"])
