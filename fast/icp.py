@@ -148,15 +148,14 @@ def rodrigues(omega: torch.Tensor) -> torch.Tensor:
 
 
 def point_to_plane_step(p: torch.Tensor, q: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
-    """xi = (omega, t) = -(sum J^T J)^+ sum J^T r with r = n.(p - q), J = [p x n, n], all in float64.
+    """xi = (omega, t) = -(sum J^T J)^+ sum J^T r with r = n.(p - q), J = [p x n, n]; sums in float64.
 
-    The residuals and the sums are formed in float64 whatever the inputs' dtype: summed in float32,
+    The rows are formed in the inputs' dtype and summed in float64 whatever it is: summed in float32,
     `J^T J` carries relative errors of ~1e-7, which the pseudo-inverse turns into steps along the
     directions the geometry barely constrains (sliding along a plane or a bar), and ICP wanders there
     instead of converging."""
-    p, q, n = p.double(), q.double(), n.double()
-    r = ((p - q) * n).sum(dim=1)                                              # (M,)
-    J = torch.cat([torch.cross(p, n, dim=1), n], dim=1)                       # (M, 6)
+    r = ((p - q) * n).sum(dim=1).double()                                     # (M,)
+    J = torch.cat([torch.cross(p, n, dim=1), n], dim=1).double()              # (M, 6)
     return -(torch.linalg.pinv(J.T @ J) @ (J.T @ r))
 
 
