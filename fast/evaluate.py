@@ -236,6 +236,12 @@ def load_state_strict(model: torch.nn.Module, state: dict, source: str = "checkp
     model.load_state_dict(state, strict=True)
 
 
+def trained_npoints(ckpt: dict) -> int | None:
+    """The points per frame the checkpoint's run trained with (its config's `npoints`), None if it does not say."""
+    npoints = (ckpt.get("config") or {}).get("npoints")
+    return int(npoints) if npoints else None
+
+
 def model_from_checkpoint(ckpt: dict, source: str = "checkpoint", device="cpu") -> torch.nn.Module:
     """The FlowNet3D described by `ckpt["model_config"]` with the weights `ckpt["model"]`, strictly."""
     from .model import FlowNet3D, FlowNet3DConfig
@@ -352,7 +358,7 @@ def main(argv: list[str] | None = None) -> dict:
         device = resolve_device(args.device)
         ckpt = load_checkpoint(args.checkpoint)
         model = model_from_checkpoint(ckpt, f"checkpoint {args.checkpoint}", device)
-        npoints = args.npoints or int(ckpt.get("config", {}).get("npoints", 2048))
+        npoints = args.npoints or trained_npoints(ckpt) or 2048
         dataset = open_dataset(args.data, args.format, npoints=npoints, seed=args.seed, train=False)
     except ValueError as e:
         parser.error(str(e))

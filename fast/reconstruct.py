@@ -102,12 +102,11 @@ def _oracle(frames: DepthFrames, i: int, depth: torch.Tensor, K: torch.Tensor, s
 
 def load_model(path: Path, device, dtype):
     """(model in eval mode, the npoints a frame it was trained with, or None where the checkpoint does not say)."""
-    from .evaluate import load_checkpoint, model_from_checkpoint
+    from .evaluate import load_checkpoint, model_from_checkpoint, trained_npoints
 
     ckpt = load_checkpoint(path)
     model = model_from_checkpoint(ckpt, source=str(path), device=device)
-    npoints = (ckpt.get("config") or {}).get("npoints")
-    return model.to(dtype).eval(), (int(npoints) if npoints else None)
+    return model.to(dtype).eval(), trained_npoints(ckpt)
 
 
 def shade(normals: np.ndarray, light=(0.3, -0.5, -1.0)) -> np.ndarray:
