@@ -3,7 +3,7 @@
 Trains FlowNet3D with `l2`, `l2+pp`, `l2+cos` and `l2+pp+cos` on the same data with the same budget,
 several seeds each; evaluates the final checkpoint (`last.pt`, not the best on the test split: that
 would select on the test data) on the held-out split and on KITTI converted from
-`../shared/data/kitti_sf2015` by `python -m fast.prepare_kitti`; writes
+`../shared/data/kitti_sf2015` by `python -m fast.data.prepare_kitti`; writes
 
 - `benchmarks/results/ablation.md`: mean +/- std over seeds per loss, the paper's numbers beside them,
   the machine, the wall time and the exact command;
@@ -162,7 +162,7 @@ def main(argv=None) -> None:
     t_start = time.time()
     sys.path.insert(0, str(ROOT))
     from benchmarks._results import write_keeping_findings
-    from fast.synthetic import builtin_dataset
+    from fast.data.synthetic import builtin_dataset
 
     data = builtin_dataset(cache_dir=args.runs_dir / "data", n_train=args.n_train, n_test=args.n_test, seed=0,
                            progress=False)
@@ -170,7 +170,7 @@ def main(argv=None) -> None:
     if KITTI_RAW.exists():
         kitti = args.runs_dir / "kitti"
         if not any(kitti.glob("*.npz")):
-            run([sys.executable, "-m", "fast.prepare_kitti", str(KITTI_RAW), str(kitti)])
+            run([sys.executable, "-m", "fast.data.prepare_kitti", str(KITTI_RAW), str(kitti)])
     jobs = [(loss, seed) for seed in args.seeds for loss in args.losses]
     print(f"{len(jobs)} runs on {data}", flush=True)
     if args.report_only:
@@ -225,7 +225,7 @@ def main(argv=None) -> None:
     if zero:
         lines += ["", f"Zero-flow baseline on the same pairs: EPE {zero['epe']:.4f} m, ACC(0.10) {100 * zero['acc10']:.2f} %."]
     if kitti_table:
-        lines += ["", f"## KITTI (sample 000002 of ../shared/data/kitti_sf2015, converted by `fast.prepare_kitti`; "
+        lines += ["", f"## KITTI (sample 000002 of ../shared/data/kitti_sf2015, converted by `fast.data.prepare_kitti`; "
                       "one scene, so a noisy figure)", "",
                   "| loss | outliers % | EPE (m) | ADE (deg) | ACC(0.10) % | paper outliers / EPE / ADE |",
                   "| --- | --- | --- | --- | --- | --- |"]

@@ -2,7 +2,7 @@
 
 Why a few-minute CPU run does not beat zero flow (`benchmarks/results/train.md`) is a question
 about the network, not the data, and this measures it. Each pair is a frame-1 cloud of the built-in
-synthetic data (`fast.synthetic`) and the same cloud translated by `t`, in the same point order:
+synthetic data (`fast.data.synthetic`) and the same cloud translated by `t`, in the same point order:
 farthest point sampling and ball query are translation-invariant, so both frames pick the same
 points at every level and every point has its exact correspondent. The flow is `t` at every point,
 `t` a random direction times a length uniform in 0.1-0.6 m (about the built-in data's mean flow).
@@ -42,8 +42,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._results import write_keeping_findings  # noqa: E402
 from fast.data import FlyingThings3D  # noqa: E402
-from fast.model import FlowHead, FlowNet3D  # noqa: E402
-from fast.synthetic import builtin_dataset  # noqa: E402
+from fast.flownet3d import FlowHead, FlowNet3D  # noqa: E402
+from fast.data.synthetic import builtin_dataset  # noqa: E402
 from fast.train import keep_freed_memory  # noqa: E402
 from reference.flownet3d_config import FlowNet3DConfig  # noqa: E402
 

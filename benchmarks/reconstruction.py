@@ -2,7 +2,7 @@
 
     python benchmarks/reconstruction.py --f3d runs/.../xyz-l2-s0/best.pt --f3dpp runs/.../xyz-l2+pp+cos-s0/best.pt
 
-For each sequence of `fast.sequences` (arm bending, bar twisting, sheet waving) it runs
+For each sequence of `fast.data.sequences` (arm bending, bar twisting, sheet waving) it runs
 `python -m fast.reconstruct` with every flow source and reports the mean distance of the canonical
 mesh to the ground truth (mm): KillingFusion alone, SobolevFusion alone, zero flow + the Eq. 6-8
 refinement (the control: what the model rows owe to the refinement rather than to the flow),
@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 from benchmarks._results import write_keeping_findings  # noqa: E402
 from fast import reconstruct  # noqa: E402
 from fast.pipeline import STEPS  # noqa: E402
-from fast.sequences import generate_sequence  # noqa: E402
+from fast.data.sequences import generate_sequence  # noqa: E402
 
 SEQUENCES = (("arm", "bend"), ("bar", "twist"), ("sheet", "wave"))
 
@@ -110,7 +110,7 @@ def write_report(a, table, timing, seconds, argv) -> None:
              f"({seconds / 60:.1f} min)", "",
              f"Machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, "
              f"torch {torch.__version__}, {'CUDA ' + torch.cuda.get_device_name() if torch.cuda.is_available() else 'CPU only'}", "",
-             f"Sequences: `fast.sequences`, {a.frames} frames each, seed {a.seed}, 640x480 Snoopy camera, "
+             f"Sequences: `fast.data.sequences`, {a.frames} frames each, seed {a.seed}, 640x480 Snoopy camera, "
              f"every {a.downsample}. pixel; volume {a.volume}^3 at {a.voxel * 1000:g} mm; 30 refinement "
              "iterations; baselines to their stopping rule (largest update < 0.01 voxel) or their cap of 100 iterations.", "",
              "Mean distance of the canonical mesh's vertices to the ground-truth surface (mm; median in "

@@ -6,7 +6,7 @@ One run measures, with the same thread count:
    of 1x1 convolutions could reach;
 2. the model's FLOPs per training sample, counted by `torch.utils.flop_counter.FlopCounterMode` over a
    real forward + backward (matrix products only: the 1x1 convolutions), beside the nominal forward
-   count from the layer table (every neighbour multiplied; `fast.model` computes the first layer of
+   count from the layer table (every neighbour multiplied; `fast.flownet3d` computes the first layer of
    each grouped MLP per point before gathering, so it executes fewer);
 3. training throughput: samples/s of full optimiser steps (forward, FlowNet3D++ loss `l2+pp+cos`,
    backward, Adam) on a batch of built-in synthetic pairs held in memory, and separately the time
@@ -16,7 +16,7 @@ One run measures, with the same thread count:
    allocator (what `python -m fast.train` gets), then with freed memory kept in the heap
    (`keep_freed_memory`), which spares each large tensor the kernel's page faults and zero-filling;
 4. a `torch.profiler` breakdown of one step: matrix products, BatchNorm, and the neighbour searches
-   (FPS, ball query, kNN, three-NN, timed as scopes around `fast.model`'s calls), plus the largest
+   (FPS, ball query, kNN, three-NN, timed as scopes around `fast.flownet3d`'s calls), plus the largest
    remaining operators.
 
 It writes `benchmarks/results/train.md` (machine, command, table), keeping what an earlier file holds
@@ -43,10 +43,10 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import fast.model as fm  # noqa: E402
+import fast.flownet3d as fm  # noqa: E402
 from benchmarks._results import write_keeping_findings  # noqa: E402
 from fast.losses import cosine_loss, l2_loss, point_to_plane_loss  # noqa: E402
-from fast.model import FlowNet3D, FlowNet3DConfig  # noqa: E402
+from fast.flownet3d import FlowNet3D, FlowNet3DConfig  # noqa: E402
 from fast.train import keep_freed_memory  # noqa: E402
 
 NEIGHBOUR_OPS = ("farthest_point_sample", "ball_query", "knn", "interpolate_three_nn")
@@ -143,7 +143,7 @@ def make_loss():
 def load_batch(batch_size: int, npoints: int, device, features: str):
     """A batch of built-in synthetic pairs through `fast.data` (and the time the loading took)."""
     from fast.data import FlyingThings3D
-    from fast.synthetic import builtin_dataset
+    from fast.data.synthetic import builtin_dataset
 
     root = builtin_dataset(n_train=batch_size, n_test=1, seed=0, progress=False)
     ds = FlyingThings3D(root, npoints=npoints, train=True, seed=0)
@@ -160,7 +160,7 @@ def load_batch(batch_size: int, npoints: int, device, features: str):
 
 @contextlib.contextmanager
 def neighbour_scopes():
-    """Wrap `fast.model`'s neighbour-search calls in profiler scopes named after them."""
+    """Wrap `fast.flownet3d`'s neighbour-search calls in profiler scopes named after them."""
     saved = {name: getattr(fm, name) for name in NEIGHBOUR_OPS}
 
     def scoped(name, fn):

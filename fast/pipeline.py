@@ -8,7 +8,7 @@ live in `PipelineConfig`, a plain table `reference.pipeline` defines and both si
 plain tables are written once where the reference can read them without torch).
 
 Flow sources: `oracle_flow(targets)`, `flownet_flow(model, config, frame)` (a trained `FlowNet3D`,
-through `fast.evaluate.predict_flow` with the per-axis scale) or None (the KillingFusion /
+through `fast.flownet3d.predict_flow` with the per-axis scale) or None (the KillingFusion /
 SobolevFusion baseline). Every step is timed (`time_*` in the returned figures); on CUDA the clock
 synchronises first, so the times are the GPU's.
 """
@@ -24,7 +24,7 @@ from reference.pipeline import AUTO_EXTENT, PipelineConfig  # the shared table (
 from ._checks import as_int, as_points
 from .baselines import killing_fusion, sobolev_fusion
 from .camera import check_depth, check_intrinsics, depth_to_points, project_to_depth
-from .evaluate import predict_flow
+from .flownet3d import predict_flow
 from .icp import point_to_plane_icp
 from .neighbours import interpolate_three_nn
 from .refine import band_mask, fuse, refine_energy, refine_field, warp_volume

@@ -1,7 +1,7 @@
 """`python -m fast.reconstruct DATA --flow {none,model,oracle} --out DIR`: dynamic reconstruction of a depth sequence.
 
 Runs the scene-flow integrator (`fast.pipeline`, paper Sec. 3.2) over a depth-frame folder
-(`fast.frames`: ``depth/NNNNNN.png`` + intrinsics, or KillingFusion's Snoopy layout) and writes to DIR:
+(`fast.data.frames`: ``depth/NNNNNN.png`` + intrinsics, or KillingFusion's Snoopy layout) and writes to DIR:
 
 * ``canonical.ply``  the canonical (first-frame) surface, marching cubes of the fused volume, metres;
 * ``frames.csv``     one row per live frame: ICP residual (point-to-plane RMSE, m) and inlier fraction,
@@ -37,7 +37,7 @@ import trimesh
 from tqdm import tqdm
 
 from .camera import depth_to_points
-from .frames import DepthFrames, open_frames
+from .data.frames import DepthFrames, open_frames
 from .pipeline import STEPS, PipelineConfig, Reconstruction, downsample, flownet_flow, oracle_flow
 from .tsdf import extract_mesh, mesh_error, raycast
 
@@ -138,7 +138,7 @@ def error_png(path: Path, rec: Reconstruction, verts: np.ndarray, errors_mm: np.
     import matplotlib.pyplot as plt
     from scipy.spatial import cKDTree
 
-    from .sequences import cast_mesh
+    from .data.sequences import cast_mesh
 
     points, normals = raycast(rec.tsdf, rec.weight, rec.K, torch.eye(4, dtype=rec.dtype, device=rec.device),
                               rec.height, rec.width, rec.origin, rec.config.voxel_size)

@@ -1,7 +1,7 @@
 """`python -m fast.train`: train FlowNet3D with the FlowNet3D++ losses.
 
 With no arguments it trains a scaled-down FlowNet3D on the built-in procedural data set
-(`fast.synthetic`, generated and cached on first use) in a few minutes on 2 CPU cores and ends with a
+(`fast.data.synthetic`, generated and cached on first use) in a few minutes on 2 CPU cores and ends with a
 table of held-out metrics beside the zero-flow baseline. With `--data DIR` (FlowNet3D's processed
 FlyingThings3D, or any folder of that format with `train/` and `test/`) the defaults are FlowNet3D's
 training recipe, which FlowNet3D++ keeps:
@@ -11,7 +11,7 @@ training recipe, which FlowNet3D++ keeps:
   from the file's 8192, afresh every epoch; 151 epochs; no weight decay, no augmentation.
 * BatchNorm momentum following TensorFlow's `bn_decay` schedule, 0.5 -> 0.99 in TF's terms
   (PyTorch momentum 0.5, halved with every learning-rate step, floored at 0.01).
-* Xavier-initialised weights (in `fast.model`).
+* Xavier-initialised weights (in `fast.flownet3d`).
 
 The loss is selectable: `l2` (the paper's L2, the mean norm of the error), `sql2` (FlowNet3D's original
 `mean ||error||^2 / 2`), each optionally plus `pp` (point-to-plane, Eq. 2, weight 1.3) and `cos` (cosine
@@ -168,8 +168,8 @@ class TrainConfig:
         self.model_config()  # the network must accept the sizes (its own checks name the field)
 
     def model_config(self):
-        """The `fast.model.FlowNet3DConfig` of this run: the paper's widths, these point counts."""
-        from .model import FlowNet3DConfig
+        """The `fast.flownet3d.FlowNet3DConfig` of this run: the paper's widths, these point counts."""
+        from .flownet3d import FlowNet3DConfig
 
         try:
             return FlowNet3DConfig(features=self.input, sa_npoints=self.sa_npoints, sa_radii=self.sa_radii,
@@ -228,8 +228,8 @@ def lr_factor(cfg: TrainConfig, epoch: int) -> float:
 def bn_momentum(cfg: TrainConfig, epoch: int) -> float:
     r"""BatchNorm momentum at `epoch` (PyTorch's convention): TF FlowNet3D's staircase
     `bn_decay = min(0.99, 1 - 0.5 \cdot 0.5^{\lfloor s / S_d \rfloor})` as `1 - bn_decay`, its steps
-    counted in epochs like the learning rate's (`fast.model.bn_momentum_at` with epochs for samples)."""
-    from .model import bn_momentum_at
+    counted in epochs like the learning rate's (`fast.flownet3d.bn_momentum_at` with epochs for samples)."""
+    from .flownet3d import bn_momentum_at
 
     return bn_momentum_at(epoch, cfg.bn_momentum, cfg.bn_momentum_decay, every=cfg.lr_decay_epochs,
                           floor=cfg.bn_momentum_min)
@@ -375,7 +375,7 @@ def data_root(cfg: TrainConfig, ctx: Dist) -> Path:
         if not root.is_dir():
             raise ValueError(f"--data {cfg.data}: not a folder")
         return root
-    from .synthetic import builtin_dataset
+    from .data.synthetic import builtin_dataset
 
     def make():
         return builtin_dataset(n_train=cfg.synthetic_train, n_test=cfg.synthetic_test, seed=0,
@@ -492,7 +492,7 @@ def train(cfg: TrainConfig, resume: str | os.PathLike | None = None, dry_run: bo
     from torch.nn.parallel import DistributedDataParallel
     from tqdm import tqdm
 
-    from .model import FlowNet3D
+    from .flownet3d import FlowNet3D
 
     ctx = init_distributed(cfg)
     threads = set_threads(cfg, ctx)

@@ -7,7 +7,7 @@ Conventions (SPEC.md, Dynamic reconstruction):
   (x_w = R x_c + t). Open3D's `extrinsic` is its inverse.
 - Depth maps are `(H, W)` float arrays in metres along the optical axis (z, not ray length);
   0 means "no measurement". NaN, inf and negative depths are rejected: a reader that meets a
-  sensor's invalid marker must turn it into 0 (`fast.io.read_depth` does).
+  sensor's invalid marker must turn it into 0 (`fast.data.io.read_depth` does).
 """
 from __future__ import annotations
 

@@ -3,7 +3,7 @@ r"""FlowNet3D's forward pass in eval mode, NumPy float64, one layer (one equatio
 The TF `model_concat_upsa` of FlowNet3D (Liu, Qi & Guibas, CVPR 2019), the network FlowNet3D++
 trains (SPEC.md, "FlowNet3D"); the numbers are `FlowNet3DConfig` (`flownet3d_config.py`). Weights
 come as ``params``, the fast model's ``state_dict`` names mapped to arrays
-(``{k: v.numpy() for k, v in model.state_dict().items()}``, or `load_npz` of `fast.model.save_npz`'s
+(``{k: v.numpy() for k, v in model.state_dict().items()}``, or `load_npz` of `fast.flownet3d.save_npz`'s
 file). BatchNorm uses its running statistics (eval mode).
 
 Notation: :math:`x_i` a point of the level being computed, :math:`x_j` a neighbour, :math:`f` features,
@@ -266,6 +266,6 @@ def flownet3d_forward(params, pc1, pc2, feat1=None, feat2=None, config: FlowNet3
 
 
 def load_npz(path) -> tuple[dict, FlowNet3DConfig]:
-    """(params, config) from a ``.npz`` written by ``fast.model.save_npz``, without torch; pass
+    """(params, config) from a ``.npz`` written by ``fast.flownet3d.save_npz``, without torch; pass
     both to `flownet3d_forward`. Format: `flownet3d_config.read_weights_npz`."""
     return read_weights_npz(path)

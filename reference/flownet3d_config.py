@@ -59,7 +59,7 @@ class FlowNet3DConfig:
     ``sa_*`` are per set-abstraction level (sa1..sa4); ``upconv_mlps[i]`` / ``upconv_mlp2s[i]`` are
     set-upconv ``i + 1``'s MLP before the max-pool and after the skip concatenation. ``bn_momentum``
     is PyTorch's (``1 - decay`` in TensorFlow's terms; TF FlowNet3D starts at 0.5 and decays it to
-    0.01, see `fast.model.bn_momentum_at`). ``FlowNet3DConfig.small()`` is the scaled-down net the
+    0.01, see `fast.flownet3d.bn_momentum_at`). ``FlowNet3DConfig.small()`` is the scaled-down net the
     tests use.
     """
 
@@ -221,7 +221,7 @@ CONFIG_KEY = "__config__"
 def read_weights_npz(path) -> tuple[dict, FlowNet3DConfig]:
     """Read a FlowNet3D weights file: (name -> array, config), with NumPy alone.
 
-    The format (written by ``fast.model.save_npz``): an uncompressed ``.npz`` holding every
+    The format (written by ``fast.flownet3d.save_npz``): an uncompressed ``.npz`` holding every
     ``state_dict`` entry under its name, and the `FlowNet3DConfig` as a JSON string under
     ``"__config__"``. Nothing is unpickled.
     """
@@ -232,7 +232,7 @@ def read_weights_npz(path) -> tuple[dict, FlowNet3DConfig]:
     except (OSError, ValueError, EOFError) as exc:
         raise ValueError(f"{path}: not a readable .npz file ({exc})") from None
     if CONFIG_KEY not in arrays:
-        raise ValueError(f"{path}: no {CONFIG_KEY!r} entry; not a FlowNet3D weights file (fast.model.save_npz)")
+        raise ValueError(f"{path}: no {CONFIG_KEY!r} entry; not a FlowNet3D weights file (fast.flownet3d.save_npz)")
     try:
         config = FlowNet3DConfig.from_json(str(arrays.pop(CONFIG_KEY)))
     except ValueError as exc:

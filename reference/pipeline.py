@@ -58,7 +58,7 @@ from .refine import band_mask, fuse, refine_energy, refine_field, warp_volume
 from .tsdf import integrate_tsdf, raycast
 
 AUTO_EXTENT = 8.0                                   # metres an object spans after automatic scaling
-OPENCV_TO_FLYINGTHINGS = np.diag([1.0, -1.0, 1.0])  # y down (OpenCV) -> y up (FlyingThings3D, fast.synthetic)
+OPENCV_TO_FLYINGTHINGS = np.diag([1.0, -1.0, 1.0])  # y down (OpenCV) -> y up (FlyingThings3D, fast.data.synthetic)
 BASELINES = ("killing", "sobolev")
 
 

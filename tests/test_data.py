@@ -9,8 +9,8 @@ import torch
 from hypothesis import given, settings, strategies as st
 
 import fast
-import fast.data
-from fast.data import KITTI, FlyingThings3D, cached_normals, full_cloud_normals, load_pair
+import fast.data.datasets
+from fast.data.datasets import KITTI, FlyingThings3D, cached_normals, full_cloud_normals, load_pair
 
 
 def ft3d_arrays(rng, n1=600, n2=500):
@@ -297,12 +297,12 @@ def test_nan_rows_are_exactly_the_dropped_ones(tmp_path_factory, seed, n_bad, n)
 
 def test_cli_checks_a_folder_and_fills_the_cache(ft3d_dir, tmp_path, capsys):
     cache = tmp_path / "cache"
-    assert fast.data.main([str(ft3d_dir), "--cache-dir", str(cache), "--normals-k", "10"]) == 0
+    assert fast.data.datasets.main([str(ft3d_dir), "--cache-dir", str(cache), "--normals-k", "10"]) == 0
     assert "3 good files (3 FlyingThings3D, 0 KITTI), 0 bad" in capsys.readouterr().out
     assert len(list(cache.glob("*-k10.npy"))) == 3
     bad, _ = corrupt(ft3d_dir, "missing_key", np.random.default_rng(8))
-    assert fast.data.main([str(ft3d_dir), "--cache-dir", str(cache)]) == 1
+    assert fast.data.datasets.main([str(ft3d_dir), "--cache-dir", str(cache)]) == 1
     out = capsys.readouterr().out
     assert "1 bad" in out and f"bad: {bad}" in out
     with pytest.raises(SystemExit):
-        fast.data.main([str(tmp_path / "empty_nothing_here")])
+        fast.data.datasets.main([str(tmp_path / "empty_nothing_here")])

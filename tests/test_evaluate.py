@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from fast.evaluate import detect_format, load_state_strict, main, predict_flow
-from fast.model import FlowNet3D, FlowNet3DConfig
+from fast.evaluate import detect_format, load_state_strict, main
+from fast.flownet3d import FlowNet3D, FlowNet3DConfig, predict_flow
 
 N = 300          # points per frame in the files
 NPOINTS = 256    # points the evaluation draws

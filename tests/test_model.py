@@ -1,4 +1,4 @@
-"""FlowNet3D: the torch model (`fast.model`) against the NumPy reference forward (`reference.flownet3d`).
+"""FlowNet3D: the torch model (`fast.flownet3d`) against the NumPy reference forward (`reference.flownet3d`).
 
 Everything runs at `FlowNet3DConfig.small()` (clouds of 256 points, npoint 1024 -> 128, 256 -> 64,
 64 -> 16, 16 -> 8) with the paper's radii and widths, on random well-spread clouds in a 4 m cube:
@@ -17,7 +17,7 @@ from hypothesis import given, settings, strategies as st
 
 import reference
 import reference.flownet3d as rf
-from fast.model import (
+from fast.flownet3d import (
     FeaturePropagation, FlowEmbedding, FlowHead, FlowNet3D, FlowNet3DConfig, Grouped, SetAbstraction, SetUpConv,
     SharedMLP,
     bn_momentum_at, flownet3d_forward as fast_forward, load_npz, load_params, save_npz,

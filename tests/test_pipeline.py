@@ -10,9 +10,9 @@ from hypothesis import strategies as st
 
 import fast.pipeline as fp
 import reference.pipeline as rp
-from fast.frames import open_frames
-from fast.model import FlowNet3D, FlowNet3DConfig, save_npz
-from fast.sequences import generate_sequence
+from fast.data.frames import open_frames
+from fast.flownet3d import FlowNet3D, FlowNet3DConfig, save_npz
+from fast.data.sequences import generate_sequence
 from reference.flownet3d import load_npz
 from tests.conftest import shared_data_path
 

@@ -7,7 +7,7 @@ import pytest
 from PIL import Image
 
 from conftest import shared_data_path
-from fast import prepare_kitti as pk
+from fast.data import prepare_kitti as pk
 from fast.data import KITTI
 
 # A small synthetic KITTI frame: 200 px focal length, 0.5 m baseline, 48 x 120 pixels.

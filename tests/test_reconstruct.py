@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from fast import reconstruct
-from fast.model import FlowNet3D, FlowNet3DConfig
-from fast.sequences import generate_sequence
+from fast.flownet3d import FlowNet3D, FlowNet3DConfig
+from fast.data.sequences import generate_sequence
 from tests.conftest import shared_data_path
 
 SMALL = ["--volume", "24", "--voxel", "0.016", "--downsample", "8", "--no-progress", "--baseline-iterations", "2"]

@@ -1,4 +1,4 @@
-"""The deforming-sequence generator (`fast.sequences`) and the depth-frame folder reader (`fast.frames`)."""
+"""The deforming-sequence generator (`fast.data.sequences`) and the depth-frame folder reader (`fast.data.frames`)."""
 from __future__ import annotations
 
 import json
@@ -11,9 +11,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 from PIL import Image
 
-from fast import frames as fr
-from fast import sequences as sq
-from fast.io import read_calibration
+from fast.data import frames as fr
+from fast.data import sequences as sq
+from fast.data.io import read_calibration
 from tests.conftest import shared_data_path
 
 

@@ -8,7 +8,7 @@ import pytest
 import trimesh
 from hypothesis import given, settings, strategies as st
 
-from fast import synthetic
+from fast.data import synthetic
 from fast.data import FlyingThings3D, load_pair
 
 NPTS = 1024  # small frames keep the suite fast; the geometry does not depend on the count

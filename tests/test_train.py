@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from fast.model import FlowNet3D
+from fast.flownet3d import FlowNet3D
 from fast.train import QUICK, TrainConfig, bn_momentum, lr_factor, main, verdict
 
 N_FILE = 320  # points per frame in the test files (>= the 256 the runs draw)

@@ -41,7 +41,7 @@ import torch
 
 from _tutorial import SMALL, pick, save, table
 from fast import FlowNet3D
-from fast.synthetic import make_pair
+from fast.data.synthetic import make_pair
 from reference import (
     FlowNet3DConfig, feature_propagation, flow_embedding, flow_head, flownet3d_forward, parameter_shapes,
     set_abstraction, set_upconv,
@@ -51,7 +51,7 @@ from reference.flownet3d import _mlp  # the list of ConvBN layers under one stat
 # %% [markdown]
 # ## The input: a pair in FlowNet3D's FlyingThings3D format
 #
-# `fast.synthetic.make_pair` renders a procedural scene (rigid objects before a floor and a wall) from
+# `fast.data.synthetic.make_pair` renders a procedural scene (rigid objects before a floor and a wall) from
 # two camera poses, as FlyingThings3D's processed files: frame 2 sampled independently of frame 1,
 # colours in [0, 1]. As FlowNet3D does, both clouds are centred on frame 1's mean. The paper's
 # network takes 2048 points a frame; `TUTORIAL_SMALL` uses its scaled-down copy

@@ -20,7 +20,7 @@
 # improves the flow and "speeds up and stabilises the training procedure". This tutorial trains the
 # same network twice from the same initial weights on the same pairs, once with $\mathcal L_2$ alone
 # and once with $\mathcal L$, with `fast.train` (the same code as `python -m fast.train`), and plots
-# the curves. The data is the built-in procedural FlyingThings3D-like set (`fast.synthetic`); the run
+# the curves. The data is the built-in procedural FlyingThings3D-like set (`fast.data.synthetic`); the run
 # is tiny (a few hundred pairs, a scaled-down point hierarchy), so read the curves as a demonstration
 # of the mechanics, not as a reproduction of the paper's table, which took 151-200 epochs on 20k
 # FlyingThings3D pairs.
@@ -36,7 +36,7 @@ import matplotlib.pyplot as plt
 import torch
 
 from _tutorial import SMALL, pick, save, table
-from fast.synthetic import generate
+from fast.data.synthetic import generate
 from fast.train import TrainConfig, build_datasets, init_distributed, loss_terms, train
 from reference import combined_loss, scene_flow_metrics
 
@@ -46,7 +46,7 @@ print("run folders under", runs_dir)
 # %% [markdown]
 # ## The data
 #
-# `fast.synthetic.generate` writes pairs in FlowNet3D's processed FlyingThings3D format
+# `fast.data.synthetic.generate` writes pairs in FlowNet3D's processed FlyingThings3D format
 # (`points1`, `points2`, `color1`, `color2`, `flow`, `valid_mask1`), which `fast.data.FlyingThings3D`
 # reads, with the frame-2 normals the point-to-plane term needs (PCA, cached). FlowNet3D draws
 # 2048 of each file's 8192 points; we store fewer points per file to keep this quick.

@@ -39,7 +39,7 @@ import matplotlib.pyplot as plt
 from scipy.spatial import cKDTree
 
 from _tutorial import pick, save, shared_data, table
-from fast.io import read_depth, read_intrinsics, read_pose
+from fast.data.io import read_depth, read_intrinsics, read_pose
 from reference import depth_to_points, estimate_normals, point_to_plane_icp
 from reference.icp import rodrigues
 

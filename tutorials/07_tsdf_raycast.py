@@ -38,7 +38,7 @@ import matplotlib.pyplot as plt
 from scipy.spatial import cKDTree
 
 from _tutorial import pick, save, shared_data, table
-from fast.io import read_depth, read_intrinsics, read_mask
+from fast.data.io import read_depth, read_intrinsics, read_mask
 from reference import depth_to_points, estimate_normals
 from reference.icp import rodrigues
 from reference.tsdf import empty_volume, integrate_tsdf, raycast, sdf_gradient, trilinear_sample

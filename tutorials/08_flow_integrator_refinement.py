@@ -34,7 +34,7 @@
 # `reference.project_to_depth`, `integrate_tsdf`, `refine_energy` (Eq. 6), `refine_energy_grad`
 # (Eq. 8), `refine_field` (Eq. 7), `warp_volume`.
 #
-# The data is a generated deforming sequence (`fast.sequences`: an arm bending in front of the
+# The data is a generated deforming sequence (`fast.data.sequences`: an arm bending in front of the
 # Snoopy camera) whose ground-truth flow and surface are exact, so we can see what each step does to
 # the error.
 
@@ -44,7 +44,7 @@ import matplotlib.pyplot as plt
 import trimesh
 
 from _tutorial import pick, save, table
-from fast.sequences import SequenceSpec, intrinsics, render_frame, rest_shape
+from fast.data.sequences import SequenceSpec, intrinsics, render_frame, rest_shape
 from reference import (
     band_mask, depth_to_points, empty_volume, extract_mesh, integrate_tsdf, mesh_error, project_to_depth,
     refine_energy, refine_energy_grad, refine_field, warp_volume,

@@ -25,7 +25,7 @@
 #
 # `reference/pipeline.py::Reconstruction.process_frame` runs these six steps (tutorials 6-8 take them
 # apart). The error of the final model against the true canonical surface is the benchmark's number.
-# Here the sequence is generated (`fast.sequences`: an arm bending and drifting in front of the Snoopy
+# Here the sequence is generated (`fast.data.sequences`: an arm bending and drifting in front of the Snoopy
 # camera), so the true surface and the true flow are known exactly. We compare three ways of
 # bringing each live frame into the model:
 #
@@ -41,7 +41,7 @@ import matplotlib.pyplot as plt
 import trimesh
 
 from _tutorial import SMALL, pick, save, table
-from fast.sequences import SequenceSpec, intrinsics, render_frame, rest_shape
+from fast.data.sequences import SequenceSpec, intrinsics, render_frame, rest_shape
 from reference import depth_to_points, extract_mesh, mesh_error
 from reference.pipeline import PipelineConfig, Reconstruction, downsample, oracle_flow
 

@@ -1,6 +1,6 @@
 """A procedural scene-flow data set in FlowNet3D's FlyingThings3D `.npz` format, deterministic from a seed.
 
-``python -m fast.synthetic OUT [--train N] [--test N] [--seed S]`` writes ``OUT/train/000000.npz ...`` and
+``python -m fast.data.synthetic OUT [--train N] [--test N] [--seed S]`` writes ``OUT/train/000000.npz ...`` and
 ``OUT/test/...``; `fast.data.FlyingThings3D` reads them like FlowNet3D's processed FlyingThings3D.
 
 A scene is what FlyingThings3D is made of, in miniature: 4 to 9 rigid objects (trimesh primitives:
@@ -53,7 +53,7 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from ._checks import as_int, as_positive
+from .._checks import as_int, as_positive
 
 WIDTH, HEIGHT = 960, 540        # FlyingThings3D's image size
 FOCAL = 1050.0                  # its focal length in pixels
@@ -453,7 +453,7 @@ def builtin_dataset(cache_dir=None, n_train: int = 256, n_test: int = 64, seed: 
     `crop` < 1: the central window of the image only (`crop_window`; part of the hash).
     Returns the folder (holding ``train/``, ``test/`` and ``params.json``).
     """
-    from .data import default_cache_dir
+    from .datasets import default_cache_dir
 
     _, _, width, height = crop_window(crop)
     params = {"version": FORMAT_VERSION, "n_train": as_int(n_train, "n_train", low=0),
@@ -485,7 +485,7 @@ def builtin_dataset(cache_dir=None, n_train: int = 256, n_test: int = 64, seed: 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m fast.synthetic",
+        prog="python -m fast.data.synthetic",
         description="Write the procedural scene-flow data set (FlowNet3D's FlyingThings3D .npz format).")
     parser.add_argument("out", type=Path, help="output folder (gets train/ and test/)")
     parser.add_argument("--train", type=int, default=256, help="training pairs (default 256)")

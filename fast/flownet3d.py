@@ -45,12 +45,12 @@ from torch import nn
 # the plain layer table and its weights-file format (torch-free, no forward computation)
 from reference.flownet3d_config import CONFIG_KEY, FlowNet3DConfig, read_weights_npz
 
-from ._checks import as_batched, same_batch
+from ._checks import as_batched, as_int, as_positive, same_batch
 from .neighbours import ball_query, farthest_point_sample, interpolate_three_nn, knn
 
 __all__ = ["FlowNet3D", "FlowNet3DConfig", "SetAbstraction", "FlowEmbedding", "SetUpConv",
            "FeaturePropagation", "FlowHead", "SharedMLP", "flownet3d_forward", "load_params",
-           "save_npz", "load_npz", "bn_momentum_at"]
+           "save_npz", "load_npz", "bn_momentum_at", "predict_flow"]
 
 
 def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -614,3 +614,46 @@ def load_npz(path, map_location="cpu") -> FlowNet3D:
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
     return model.to(map_location)
+
+
+def predict_flow(model: torch.nn.Module, pc1, pc2, feat1=None, feat2=None, reorderings: int = 1,
+                 scale=None, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Flow `(B, N, 3)` predicted by `model` for frame 1 `pc1 (B, N, 3)` towards frame 2 `pc2 (B, M, 3)`.
+
+    `scale` (3 floats, or None for 1, 1, 1) multiplies the coordinates of both clouds per axis before
+    the network; the predicted flow is divided by it, so the result is in the input's units.
+    `reorderings` > 1 averages the predictions over that many independent random permutations of
+    both clouds (drawn from `generator`), each mapped back to the input order before averaging
+    (FlowNet3D's test-time averaging); 1 uses the input order. The model is called as it is (set
+    `model.eval()` for running BatchNorm statistics) under the caller's grad mode.
+    """
+    pc1, _ = as_batched(pc1, "pc1")
+    pc2, _ = as_batched(pc2, "pc2")
+    same_batch(pc1, pc2, "pc1", "pc2")
+    if feat1 is not None or feat2 is not None:
+        if feat1 is None or feat2 is None:
+            raise ValueError("feat1 and feat2 must be given together (or both None)")
+        feat1, _ = as_batched(feat1, "feat1", dim=None)
+        feat2, _ = as_batched(feat2, "feat2", dim=None)
+        if feat1.shape[:2] != pc1.shape[:2] or feat2.shape[:2] != pc2.shape[:2]:
+            raise ValueError(f"feat1 {tuple(feat1.shape)} / feat2 {tuple(feat2.shape)} must have one row "
+                             f"per point of pc1 {tuple(pc1.shape)} / pc2 {tuple(pc2.shape)}")
+    reorderings = as_int(reorderings, "reorderings", low=1)
+    s = torch.ones(3, dtype=pc1.dtype, device=pc1.device)
+    if scale is not None:
+        scale = [as_positive(v, "scale") for v in scale]
+        if len(scale) != 3:
+            raise ValueError(f"scale must have 3 factors (x, y, z), got {len(scale)}")
+        s = torch.tensor(scale, dtype=pc1.dtype, device=pc1.device)  # (3,)
+    pc1, pc2 = pc1 * s, pc2 * s
+    if reorderings == 1:
+        return model(pc1, pc2, feat1, feat2) / s  # (B, N, 3)
+    b, n, m = pc1.shape[0], pc1.shape[1], pc2.shape[1]
+    total = torch.zeros_like(pc1)  # (B, N, 3)
+    for _ in range(reorderings):
+        order1 = torch.argsort(torch.rand(b, n, generator=generator), dim=1).to(pc1.device)  # (B, N)
+        order2 = torch.argsort(torch.rand(b, m, generator=generator), dim=1).to(pc1.device)  # (B, M)
+        feats = (None, None) if feat1 is None else (gather(feat1, order1), gather(feat2, order2))
+        flow = model(gather(pc1, order1), gather(pc2, order2), *feats)  # (B, N, 3), permuted
+        total.scatter_add_(1, order1.unsqueeze(-1).expand(-1, -1, 3), flow)  # back to the input order
+    return total / reorderings / s

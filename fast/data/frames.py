@@ -2,7 +2,7 @@ r"""Depth-frame folders: the input of `python -m fast.reconstruct` (README, "Dep
 
 Two layouts are read, found automatically:
 
-* **folder** (what `fast.sequences` writes; DeepDeform's layout)::
+* **folder** (what `fast.data.sequences` writes; DeepDeform's layout)::
 
       DATA/depth/NNNNNN.png    16-bit depth in millimetres, 0 = no measurement   (required)
       DATA/mask/NNNNNN.png     object mask, 8 or 16 bit, nonzero = object         (optional)
@@ -47,7 +47,7 @@ _ID = re.compile(r"(\d+)$")
 
 
 def read_depth_png(path, depth_scale: float = 1000.0) -> np.ndarray:
-    """A 16-bit depth PNG as `(H, W)` float64 metres (`fast.io.read_depth`: 0 = no measurement)."""
+    """A 16-bit depth PNG as `(H, W)` float64 metres (`fast.data.io.read_depth`: 0 = no measurement)."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"depth file {path} does not exist")
@@ -55,12 +55,12 @@ def read_depth_png(path, depth_scale: float = 1000.0) -> np.ndarray:
 
 
 def write_depth_png(path, depth_m) -> None:
-    """Write `(H, W)` metres as a 16-bit PNG in millimetres (`fast.io.write_depth`)."""
+    """Write `(H, W)` metres as a 16-bit PNG in millimetres (`fast.data.io.write_depth`)."""
     io.write_depth(path, depth_m)
 
 
 def read_mask_png(path) -> np.ndarray:
-    """An object mask PNG as `(H, W)` bool (`fast.io.read_mask`: True where the first channel is nonzero)."""
+    """An object mask PNG as `(H, W)` bool (`fast.data.io.read_mask`: True where the first channel is nonzero)."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"mask file {path} does not exist")

@@ -1,6 +1,6 @@
 """KITTI Scene Flow 2015 (raw ground truth) to FlowNet3D's processed KITTI `.npz` (``pos1``, ``pos2``, ``gt``).
 
-``python -m fast.prepare_kitti RAW OUT`` reads, for every frame ``XXXXXX`` of ``RAW`` (the ``training/``
+``python -m fast.data.prepare_kitti RAW OUT`` reads, for every frame ``XXXXXX`` of ``RAW`` (the ``training/``
 folder of the KITTI Scene Flow 2015 download, or a folder laid out like it):
 
 * ``disp_occ_0/XXXXXX_10.png``: frame-1 disparity, uint16 / 256 px, 0 = no ground truth;
@@ -50,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._checks import as_int, as_positive
+from .._checks import as_int, as_positive
 
 MAX_DEPTH = 35.0
 GROUND_Y = -1.4                # FlowNet3D's ground threshold (y up, metres)
@@ -256,9 +256,9 @@ def prepare(raw, out, max_depth: float = MAX_DEPTH, ground: str = "height", grou
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m fast.prepare_kitti",
+        prog="python -m fast.data.prepare_kitti",
         description="KITTI Scene Flow 2015 ground truth -> FlowNet3D's KITTI .npz (pos1, pos2, gt); "
-                    "preprocessing documented in fast/prepare_kitti.py.")
+                    "preprocessing documented in fast/data/prepare_kitti.py.")
     parser.add_argument("raw", type=Path, help="KITTI Scene Flow 2015 training/ folder (disp_occ_0, disp_occ_1, "
                                                "flow_occ, calib_cam or calib_cam_to_cam)")
     parser.add_argument("out", type=Path, help="output folder for XXXXXX.npz")

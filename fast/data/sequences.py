@@ -1,7 +1,7 @@
 r"""Procedural deforming sequences with ground truth, for the dynamic-reconstruction benchmark.
 
-``python -m fast.sequences OUT --shape arm --motion bend --frames 8 --seed 0`` writes a depth-frame
-folder (the format `fast.frames` reads; README, "Depth-frame folders"):
+``python -m fast.data.sequences OUT --shape arm --motion bend --frames 8 --seed 0`` writes a depth-frame
+folder (the format `fast.data.frames` reads; README, "Depth-frame folders"):
 
     OUT/depth/000000.png   16-bit depth in millimetres (0 = no measurement)
     OUT/mask/000000.png    8-bit object mask (255 = object, 0 = background wall)
@@ -48,7 +48,7 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from ._checks import as_int, as_positive
+from .._checks import as_int, as_positive
 
 WIDTH, HEIGHT = 640, 480
 FX = FY = 517.0                 # the KillingFusion Snoopy camera (../shared/data/snoopy/snoopy_calib.txt)
@@ -263,7 +263,7 @@ def generate_sequence(out_dir, shape: str = "arm", motion: str = "bend", frames:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m fast.sequences", description=__doc__.split("\n")[0],
+    p = argparse.ArgumentParser(prog="python -m fast.data.sequences", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("out", help="output folder")
     p.add_argument("--shape", choices=SHAPES, default="arm")

@@ -8,7 +8,7 @@ Two on-disk formats, one `.npz` per frame pair (what users of FlowNet3D have on 
   coordinates (x right, y up, z forward = depth, metres), so camera motion shows up as flow of the
   static background; frame 2 is sampled independently of frame 1 (no point-to-point correspondence).
 * **KITTI** (FlowNet3D's ``kitti_rm_ground``): ``pos1``, ``pos2``, ``gt`` (``(N_i, 3)``), ground removed,
-  no colours, every point valid. `fast.prepare_kitti` writes this format from the KITTI raw data.
+  no colours, every point valid. `fast.data.prepare_kitti` writes this format from the KITTI raw data.
 
 What a sample is (`FlyingThings3D.__getitem__`, `KITTI.__getitem__`), a dict of tensors:
 
@@ -77,7 +77,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ._checks import as_int, as_positive
+from .._checks import as_int, as_positive
 
 FT3D_KEYS = ("points1", "points2", "color1", "color2", "flow", "valid_mask1")
 KITTI_KEYS = ("pos1", "pos2", "gt")
@@ -255,7 +255,7 @@ def _list_files(root, split: str | None) -> list[Path]:
             raise ValueError(f"root: {root} is not a folder (pass a folder or a list of .npz files)")
         files = sorted(root.glob("*.npz"))
         if split is not None and split != "all":
-            if (root / split).is_dir():  # out_dir/train, out_dir/test (fast.synthetic's layout)
+            if (root / split).is_dir():  # out_dir/train, out_dir/test (fast.data.synthetic's layout)
                 files = sorted((root / split).glob("*.npz"))
             elif any(f.name.upper().startswith(("TRAIN", "TEST")) for f in files):  # FlowNet3D's TRAIN_*/TEST_*
                 files = [f for f in files if f.name.upper().startswith(split.upper())]
@@ -333,10 +333,10 @@ class _PairDataset(Dataset):
 
 
 class FlyingThings3D(_PairDataset):
-    """FlowNet3D's processed FlyingThings3D `.npz` files (or `fast.synthetic`'s) as a torch Dataset.
+    """FlowNet3D's processed FlyingThings3D `.npz` files (or `fast.data.synthetic`'s) as a torch Dataset.
 
     root: a folder or a list of `.npz` files. A folder with `train/` and `test/` subfolders
-    (`fast.synthetic`'s layout) gives the one of `split`; a folder of FlowNet3D's ``TRAIN_*.npz`` and
+    (`fast.data.synthetic`'s layout) gives the one of `split`; a folder of FlowNet3D's ``TRAIN_*.npz`` and
     ``TEST_*.npz`` the files with that prefix; any other folder all its `.npz` files. `split` defaults
     to "train" when `train` else "test" ("all" takes every file of the folder itself).
     npoints: points per frame (2048 in FlowNet3D). train: random subsets per epoch (see `set_epoch`),
@@ -363,7 +363,7 @@ class FlyingThings3D(_PairDataset):
 
 
 class KITTI(_PairDataset):
-    """FlowNet3D's processed KITTI `.npz` files (``pos1``, ``pos2``, ``gt``; `fast.prepare_kitti`'s output).
+    """FlowNet3D's processed KITTI `.npz` files (``pos1``, ``pos2``, ``gt``; `fast.data.prepare_kitti`'s output).
 
     Features are zeros and every point is valid (FlowNet3D's KITTI evaluation). Each sample is a
     fixed random subset of `npoints` per frame, drawn from ``default_rng((seed, index))``. A file with
@@ -431,9 +431,3 @@ def main(argv=None) -> int:
     for message in bad:
         print(f"  bad: {message}")
     return 1 if bad else 0
-
-
-if __name__ == "__main__":
-    import sys
-
-    sys.exit(main())

@@ -12,7 +12,7 @@ import numpy as np
 import png
 import torch
 
-from .camera import check_depth, check_intrinsics, check_pose
+from ..camera import check_depth, check_intrinsics, check_pose
 
 
 def _read_png(path) -> np.ndarray:

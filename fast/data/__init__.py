@@ -1,0 +1,18 @@
+"""Data: what reads, writes and generates the inputs of `fast`'s computations (no computation of its own).
+
+==================  ===========================================================================
+module              what
+==================  ===========================================================================
+`datasets`          FlowNet3D's processed FlyingThings3D and KITTI ``.npz`` files as torch Datasets,
+                    with the frame-2 normals cache (``python -m fast.data ROOT`` checks a folder)
+`synthetic`         the procedural FlyingThings3D-format set (``python -m fast.data.synthetic OUT``)
+`prepare_kitti`     KITTI Scene Flow 2015 to FlowNet3D's KITTI ``.npz``
+                    (``python -m fast.data.prepare_kitti RAW OUT``)
+`frames`            depth-frame folders, the input of ``python -m fast.reconstruct``
+`sequences`         generated deforming sequences in that format (``python -m fast.data.sequences OUT``)
+`io`                single files: 16-bit depth PNGs, masks, intrinsics, poses
+==================  ===========================================================================
+"""
+from .datasets import KITTI, FlyingThings3D, load_pair
+
+__all__ = ["FlyingThings3D", "KITTI", "load_pair"]
