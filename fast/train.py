@@ -44,9 +44,18 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler, Subset
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
 
-from .evaluate import PROTOCOLS, evaluate_model, format_table, summarise, summary_rows
+from ._checks import as_int, as_positive
+from .data.datasets import FlyingThings3D
+from .data.synthetic import builtin_dataset
+from .evaluate import (
+    PROTOCOLS, evaluate_model, format_table, load_checkpoint, load_state_strict, summarise, summary_rows,
+)
+from .flownet3d import FlowNet3D, FlowNet3DConfig, bn_momentum_at
 from .losses import cosine_loss, l2_loss, point_to_plane_loss, squared_l2_loss
 
 LOSSES = ("l2", "l2+pp", "l2+cos", "l2+pp+cos", "sql2", "sql2+pp", "sql2+cos", "sql2+pp+cos")
@@ -119,8 +128,6 @@ class TrainConfig:
     name: str = _opt("", "run folder name (empty = made from the data, input, loss, sizes and seed)")
 
     def __post_init__(self):
-        from ._checks import as_int, as_positive
-
         def flag(name):
             return "--" + name.replace("_", "-")
 
@@ -169,8 +176,6 @@ class TrainConfig:
 
     def model_config(self):
         """The `fast.flownet3d.FlowNet3DConfig` of this run: the paper's widths, these point counts."""
-        from .flownet3d import FlowNet3DConfig
-
         try:
             return FlowNet3DConfig(features=self.input, sa_npoints=self.sa_npoints, sa_radii=self.sa_radii,
                                    embedding_k=self.embedding_k, bn_momentum=self.bn_momentum)
@@ -229,8 +234,6 @@ def bn_momentum(cfg: TrainConfig, epoch: int) -> float:
     r"""BatchNorm momentum at `epoch` (PyTorch's convention): TF FlowNet3D's staircase
     `bn_decay = min(0.99, 1 - 0.5 \cdot 0.5^{\lfloor s / S_d \rfloor})` as `1 - bn_decay`, its steps
     counted in epochs like the learning rate's (`fast.flownet3d.bn_momentum_at` with epochs for samples)."""
-    from .flownet3d import bn_momentum_at
-
     return bn_momentum_at(epoch, cfg.bn_momentum, cfg.bn_momentum_decay, every=cfg.lr_decay_epochs,
                           floor=cfg.bn_momentum_min)
 
@@ -289,6 +292,25 @@ def set_threads(cfg: TrainConfig, ctx: Dist) -> int:
         n = max(1, cores // ctx.local_world)
     torch.set_num_threads(n)
     return n
+
+
+def keep_freed_memory() -> bool:
+    """glibc only: serve every allocation from the heap (``M_MMAP_MAX`` 0) and never trim it
+    (``M_TRIM_THRESHOLD`` 2 GiB), so a freed tensor's pages are reused by the next one instead of
+    being returned to the kernel and faulted in, zero-filled, again (by default glibc maps blocks
+    above 32 MiB, such as every ``(B, M, K, C)`` tensor at batch 16, fresh each time). Measured on 2
+    cores, 1 thread, the paper network at 2048 points and batch 16, median of 4 steps: 5.3-5.5 s a
+    step against 7.5-8.1 s, in fresh processes with and without the setting (2 runs each; 1.1x at
+    batch 4). `benchmarks/train.py`, which switches it on mid-process, saw the opposite once (7.6
+    against 5.7 s), so read it as a measured gain on this machine, not a law. The same as
+    ``MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=2147483647`` in the environment; the process keeps
+    its peak memory. `train` calls it on CPU. False where unavailable (not glibc)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_mmap_max = -1, -4
+        return bool(libc.mallopt(m_mmap_max, 0)) and bool(libc.mallopt(m_trim_threshold, 2**31 - 1))
+    except (OSError, AttributeError):
+        return False
 
 
 def seed_everything(seed: int) -> None:
@@ -375,7 +397,6 @@ def data_root(cfg: TrainConfig, ctx: Dist) -> Path:
         if not root.is_dir():
             raise ValueError(f"--data {cfg.data}: not a folder")
         return root
-    from .data.synthetic import builtin_dataset
 
     def make():
         return builtin_dataset(n_train=cfg.synthetic_train, n_test=cfg.synthetic_test, seed=0,
@@ -388,8 +409,8 @@ def data_root(cfg: TrainConfig, ctx: Dist) -> Path:
 
 
 def build_datasets(cfg: TrainConfig, ctx: Dist):
-    from .data import FlyingThings3D
-
+    """`(root, training set, held-out set)`: the FlyingThings3D-format pairs of `data_root`, the
+    held-out ones cut to --val-samples; too few pairs for the batch or the processes is an error."""
     root = data_root(cfg, ctx)
     train_set = FlyingThings3D(root, npoints=cfg.npoints, train=True, seed=cfg.seed)
     val_set = FlyingThings3D(root, npoints=cfg.npoints, train=False, seed=cfg.seed)
@@ -403,7 +424,7 @@ def build_datasets(cfg: TrainConfig, ctx: Dist):
 
 
 # --------------------------------------------------------------------------------------------------
-# the loop
+# losses, validation, results
 # --------------------------------------------------------------------------------------------------
 def loss_terms(cfg: TrainConfig, batch: dict, pred: torch.Tensor) -> dict[str, torch.Tensor]:
     r"""The loss and its terms: `{"loss": total, "l2" | "sql2": ..., "pp": ..., "cos": ...}`,
@@ -483,18 +504,62 @@ def _summary_of(results: dict) -> dict[str, float]:
             "val_outliers": s["outliers"], "val_epe_zero": summarise(results["zero"]["flownet3d"])["epe"]}
 
 
+# --------------------------------------------------------------------------------------------------
+# training: `train`, then its steps in the order it takes them
+# --------------------------------------------------------------------------------------------------
 def train(cfg: TrainConfig, resume: str | os.PathLike | None = None, dry_run: bool = False,
           progress: bool | None = None) -> TrainResult:
     """Train FlowNet3D as `cfg` says (continuing the run folder `resume` if given; see the module
     docstring). `dry_run` takes one batch through everything (data, forward, loss, backward, step,
     validation, checkpoint, logs) into `<name>-dry-run/`. `progress` (default: stderr is a terminal)
     shows a tqdm bar with the loss. Works in a single process and under torchrun (DDP)."""
-    from torch.nn.parallel import DistributedDataParallel
-    from tqdm import tqdm
-
-    from .flownet3d import FlowNet3D
-
     ctx = init_distributed(cfg)
+    threads = set_up_process(cfg, ctx)
+    run_dir = run_folder(cfg, resume, dry_run)
+    root, train_set, val_set = build_datasets(cfg, ctx)
+    seed_everything(cfg.seed)
+    model, optimizer, scheduler = build_model(cfg, ctx.device)  # same initial weights in every process
+    at = resume_run(run_dir / "last.pt", model, optimizer, scheduler, ctx) if resume is not None else Position()
+    net = DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None,
+                                  broadcast_buffers=True) if ctx.world > 1 else model
+    batches = TrainBatches(train_set, cfg, ctx)
+    log = RunLog(run_dir, cfg, ctx, at if resume is not None else None)
+    log.say(f"run {run_dir}: {len(train_set)} training / {len(val_set)} held-out pairs from {root}, "
+            f"{ctx.world} process(es) on {ctx.device}, {threads} thread(s) each\n{describe(cfg)}")
+    progress = sys.stderr.isatty() if progress is None else progress
+    history, results = [], None
+    for epoch in range(at.epoch, at.epoch + 1) if dry_run else range(at.epoch, cfg.epochs):
+        t0 = time.perf_counter()
+        lr, momentum = optimizer.param_groups[0]["lr"], bn_momentum(cfg, epoch)
+        model.set_bn_momentum(momentum)
+        means, n_batches = train_epoch(net, batches.epoch(epoch), optimizer, cfg, ctx, at, log,
+                                       progress=progress and ctx.main, one_batch=dry_run)
+        train_time = time.perf_counter() - t0
+        scheduler.step()
+        sync_buffers(model, ctx)
+        results = validate(model, val_set, cfg, ctx, max_batches=1 if dry_run else None)
+        row = {"epoch": epoch + 1, "step": at.step, "lr": lr, "bn_momentum": momentum,
+               **{f"train_{t}": v for t, v in means.items()}, **_summary_of(results),
+               "train_samples_per_s": n_batches * cfg.batch_size / train_time,
+               "epoch_time_s": time.perf_counter() - t0}
+        history.append(row)
+        improved = row["val_epe"] < at.best_epe
+        at = Position(epoch + 1, at.step, min(at.best_epe, row["val_epe"]))
+        log.epoch(row, checkpoint(cfg, model, optimizer, scheduler, at, row, rng_states(ctx)), improved)
+    if results is None:  # resumed a finished run: report its final weights
+        sync_buffers(model, ctx)
+        results = validate(model, val_set, cfg, ctx)
+    rows = summary_rows(results, model_label=f"FlowNet3D ({cfg.loss})")
+    log.close(f"\n{describe(cfg)}\nheld-out pairs ({len(val_set)}), final weights of {run_dir}:\n"
+              f"{format_table(rows)}\n{verdict(rows)}")
+    if ctx.world > 1:
+        dist.barrier()
+    return TrainResult(run_dir, model, history, rows)
+
+
+def set_up_process(cfg: TrainConfig, ctx: Dist) -> int:
+    """This process's torch threads (`set_threads`, returned), glibc's allocator on CPU
+    (`keep_freed_memory`) and, with --deterministic, torch's deterministic algorithms."""
     threads = set_threads(cfg, ctx)
     if ctx.device.type == "cpu":
         keep_freed_memory()
@@ -502,140 +567,181 @@ def train(cfg: TrainConfig, resume: str | os.PathLike | None = None, dry_run: bo
         torch.use_deterministic_algorithms(True)
         torch.backends.cudnn.benchmark = False
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-    progress = sys.stderr.isatty() if progress is None else progress
+    return threads
+
+
+def run_folder(cfg: TrainConfig, resume, dry_run: bool) -> Path:
+    """`resume`, else `<runs_dir>/<run name>` (`-dry-run` appended for a dry run), which must not
+    hold a checkpoint yet (a dry run may overwrite its own)."""
     if resume is not None:
-        run_dir = Path(resume)
-    else:
-        run_dir = Path(cfg.runs_dir) / (cfg.run_name() + ("-dry-run" if dry_run else ""))
-    if resume is None and not dry_run and (run_dir / "last.pt").exists():
+        return Path(resume)
+    run_dir = Path(cfg.runs_dir) / (cfg.run_name() + ("-dry-run" if dry_run else ""))
+    if not dry_run and (run_dir / "last.pt").exists():
         raise ValueError(f"run folder {run_dir} already holds a checkpoint: continue it with --resume {run_dir}, "
                          f"or pick another --name")
+    return run_dir
 
-    root, train_set, val_set = build_datasets(cfg, ctx)
-    seed_everything(cfg.seed)
-    model = FlowNet3D(cfg.model_config()).to(ctx.device)  # same initial weights in every process
+
+def build_model(cfg: TrainConfig, device: torch.device):
+    """FlowNet3D at its initial weights (`--embedding-init`), its Adam optimiser and the staircase
+    learning-rate schedule (`lr_factor`, stepped once an epoch)."""
+    model = FlowNet3D(cfg.model_config()).to(device)
     if cfg.embedding_init == "zero-features":
         model.zero_embedding_feature_weights()
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda e: lr_factor(cfg, e))
-    start_epoch, step, best_epe = 0, 0, math.inf
-    if resume is not None:
-        from .evaluate import load_checkpoint, load_state_strict
+    return model, optimizer, scheduler
 
-        ckpt = load_checkpoint(run_dir / "last.pt", map_location="cpu")  # RNG states must stay on the CPU
-        load_state_strict(model, ckpt["model"], f"checkpoint {run_dir / 'last.pt'}")
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        start_epoch, step, best_epe = ckpt["epoch"], ckpt["step"], ckpt["best_epe"]
-        rngs = ckpt["rng"]
-        set_rng_state(rngs[ctx.rank] if len(rngs) == ctx.world else rngs[0])
-    net = model
-    if ctx.world > 1:
-        net = DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None,
-                                      broadcast_buffers=True)
 
-    sampler = DistributedSampler(train_set, num_replicas=ctx.world, rank=ctx.rank, shuffle=True, seed=cfg.seed,
-                                 drop_last=True)
-    loader_gen = torch.Generator()
-    loader = DataLoader(train_set, batch_size=cfg.batch_size // ctx.world, sampler=sampler, drop_last=True,
-                        num_workers=cfg.workers, worker_init_fn=_worker_init, generator=loader_gen,
-                        pin_memory=ctx.device.type == "cuda")
-    terms = ["loss", *cfg.loss.split("+")]
-    columns = ["epoch", "step", "lr", "bn_momentum", *(f"train_{t}" for t in terms),
-               "val_epe", "val_acc05", "val_acc10", "val_ade", "val_outliers", "val_epe_zero",
-               "train_samples_per_s", "epoch_time_s"]
-    writer = csv_log = None
-    if ctx.main:
+@dataclass
+class Position:
+    """Where a run stands: the epochs done, the optimiser steps taken, the lowest validation EPE yet."""
+
+    epoch: int = 0
+    step: int = 0
+    best_epe: float = math.inf
+
+
+def resume_run(path: Path, model, optimizer, scheduler, ctx: Dist) -> Position:
+    """Load the checkpoint `path` into the model, the optimiser, the schedule and this process's RNGs
+    (its own where the run had as many processes, else the first's); returns where it stood."""
+    ckpt = load_checkpoint(path, map_location="cpu")  # RNG states must stay on the CPU
+    load_state_strict(model, ckpt["model"], f"checkpoint {path}")
+    optimizer.load_state_dict(ckpt["optimizer"])
+    scheduler.load_state_dict(ckpt["scheduler"])
+    rngs = ckpt["rng"]
+    set_rng_state(rngs[ctx.rank] if len(rngs) == ctx.world else rngs[0])
+    return Position(ckpt["epoch"], ckpt["step"], ckpt["best_epe"])
+
+
+class TrainBatches:
+    """The training DataLoader: this process's share of the pairs (`DistributedSampler`, in one
+    process too), reshuffled, given fresh point subsets and re-seeded workers each `epoch`, all from
+    the run's seed, so a resumed run sees the batches an uninterrupted one would."""
+
+    def __init__(self, train_set, cfg: TrainConfig, ctx: Dist):
+        self.dataset, self.seed, self.rank = train_set, cfg.seed, ctx.rank
+        self.sampler = DistributedSampler(train_set, num_replicas=ctx.world, rank=ctx.rank, shuffle=True,
+                                          seed=cfg.seed, drop_last=True)
+        self.generator = torch.Generator()
+        self.loader = DataLoader(train_set, batch_size=cfg.batch_size // ctx.world, sampler=self.sampler,
+                                 drop_last=True, num_workers=cfg.workers, worker_init_fn=_worker_init,
+                                 generator=self.generator, pin_memory=ctx.device.type == "cuda")
+
+    def epoch(self, epoch: int) -> DataLoader:
+        self.sampler.set_epoch(epoch)
+        self.dataset.set_epoch(epoch)  # fresh point subsets (fast.data draws them from (seed, epoch, index))
+        self.generator.manual_seed(self.seed * 100_003 + epoch * 101 + self.rank)  # worker seeds of this epoch
+        return self.loader
+
+
+def loss_names(cfg: TrainConfig) -> list[str]:
+    """The logged loss values: the total, then each term of --loss (`l2` or `sql2`, `pp`, `cos`)."""
+    return ["loss", *cfg.loss.split("+")]
+
+
+def train_epoch(net, loader, optimizer, cfg: TrainConfig, ctx: Dist, at: Position, log: RunLog,
+                progress: bool, one_batch: bool = False) -> tuple[dict[str, float], int]:
+    """One pass over `loader` (epoch `at.epoch`), one optimiser step a batch, each counted in
+    `at.step` and logged; a non-finite loss stops the run. Returns each loss value's mean over the
+    batches and the processes, and the number of batches (`one_batch`: stop after the first)."""
+    net.train()
+    dtype = next(net.parameters()).dtype
+    names = loss_names(cfg)
+    sums, n_batches = dict.fromkeys(names, 0.0), 0
+    bar = tqdm(loader, desc=f"epoch {at.epoch + 1}/{cfg.epochs}", unit="batch", leave=False, disable=not progress,
+               dynamic_ncols=True)
+    for batch in bar:
+        values = train_step(net, _to(batch, ctx.device, dtype), optimizer, cfg)
+        at.step += 1
+        if not math.isfinite(values["loss"]):
+            raise FloatingPointError(f"training loss is {values['loss']} at epoch {at.epoch + 1}, step {at.step}")
+        for name in names:
+            sums[name] += values[name]
+        n_batches += 1
+        bar.set_postfix(loss=f"{values['loss']:.4f}")
+        log.step(values, at.step)
+        if one_batch:
+            break
+    bar.close()
+    return _mean_over_processes({name: sums[name] / max(n_batches, 1) for name in names}, ctx), n_batches
+
+
+def train_step(net, batch: dict, optimizer, cfg: TrainConfig) -> dict[str, float]:
+    """Forward, loss, backward and one optimiser step on `batch`; the loss values (`loss_names`)."""
+    feats = (batch["feat1"], batch["feat2"]) if cfg.input == "rgb" else (None, None)
+    pred = net(batch["pc1"], batch["pc2"], *feats)  # (B, N, 3)
+    losses = loss_terms(cfg, batch, pred)
+    optimizer.zero_grad(set_to_none=True)
+    losses["loss"].backward()
+    optimizer.step()
+    return {name: float(value.detach()) for name, value in losses.items()}
+
+
+def rng_states(ctx: Dist) -> list[dict]:
+    """Every process's RNG states (`rng_state`), gathered, so a resumed run continues each stream."""
+    if ctx.world == 1:
+        return [rng_state()]
+    states = [None] * ctx.world
+    dist.all_gather_object(states, rng_state())
+    return states
+
+
+def checkpoint(cfg: TrainConfig, model, optimizer, scheduler, at: Position, row: dict, rngs: list) -> dict:
+    """What `last.pt` and `best.pt` hold: everything `resume_run` restores, the configurations (the
+    model's for `fast.evaluate`) and the epoch's metrics row."""
+    return {"version": CHECKPOINT_VERSION, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(), "epoch": at.epoch, "step": at.step, "best_epe": at.best_epe,
+            "config": cfg.to_dict(), "model_config": cfg.model_config().to_dict(), "rng": rngs, "metrics": row}
+
+
+class RunLog:
+    """What the main process writes: `config.json`, `metrics.csv`, TensorBoard scalars, the
+    checkpoints and the printed lines (the other processes write nothing). `resumed`: the position
+    of the checkpoint a resumed run starts from, whose later rows and scalars are dropped."""
+
+    def __init__(self, run_dir: Path, cfg: TrainConfig, ctx: Dist, resumed: Position | None = None):
+        self.run_dir, self.cfg, self.main = run_dir, cfg, ctx.main
+        if not self.main:
+            return
+        columns = ["epoch", "step", "lr", "bn_momentum", *(f"train_{t}" for t in loss_names(cfg)),
+                   "val_epe", "val_acc05", "val_acc10", "val_ade", "val_outliers", "val_epe_zero",
+                   "train_samples_per_s", "epoch_time_s"]
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
-        csv_log = MetricsCSV(run_dir / "metrics.csv", columns, keep_epochs=start_epoch if resume else None)
-        from torch.utils.tensorboard import SummaryWriter
+        self.csv = MetricsCSV(run_dir / "metrics.csv", columns, keep_epochs=None if resumed is None else resumed.epoch)
+        self.writer = SummaryWriter(log_dir=str(run_dir / "tensorboard"), purge_step=None if resumed is None else resumed.step)
 
-        writer = SummaryWriter(log_dir=str(run_dir / "tensorboard"), purge_step=step if resume else None)
-        print(f"run {run_dir}: {len(train_set)} training / {len(val_set)} held-out pairs from {root}, "
-              f"{ctx.world} process(es) on {ctx.device}, {threads} thread(s) each\n{describe(cfg)}", flush=True)
+    def say(self, text: str) -> None:
+        if self.main:
+            print(text, flush=True)
 
-    dtype = next(model.parameters()).dtype
-    history, results = [], None
-    epochs = range(start_epoch, start_epoch + 1) if dry_run else range(start_epoch, cfg.epochs)
-    for epoch in epochs:
-        t0 = time.perf_counter()
-        lr, momentum = optimizer.param_groups[0]["lr"], bn_momentum(cfg, epoch)
-        model.set_bn_momentum(momentum)
-        sampler.set_epoch(epoch)
-        train_set.set_epoch(epoch)  # fresh point subsets (fast.data draws them from (seed, epoch, index))
-        loader_gen.manual_seed(cfg.seed * 100_003 + epoch * 101 + ctx.rank)  # worker seeds of this epoch
-        net.train()
-        sums, n_batches = {t: 0.0 for t in terms}, 0
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch", leave=False,
-                   disable=not (progress and ctx.main), dynamic_ncols=True)
-        for batch in bar:
-            batch = _to(batch, ctx.device, dtype)
-            feats = (batch["feat1"], batch["feat2"]) if cfg.input == "rgb" else (None, None)
-            pred = net(batch["pc1"], batch["pc2"], *feats)  # (B, N, 3)
-            losses = loss_terms(cfg, batch, pred)
-            optimizer.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            optimizer.step()
-            step += 1
-            values = {t: float(losses[t].detach()) for t in terms}
-            if not math.isfinite(values["loss"]):
-                raise FloatingPointError(f"training loss is {values['loss']} at epoch {epoch + 1}, step {step}")
-            for t in terms:
-                sums[t] += values[t]
-            n_batches += 1
-            bar.set_postfix(loss=f"{values['loss']:.4f}")
-            if writer is not None:
-                for t in terms:
-                    writer.add_scalar(f"train/{t}", values[t], step)
-            if dry_run:
-                break
-        bar.close()
-        train_time = time.perf_counter() - t0
-        scheduler.step()
-        sync_buffers(model, ctx)
-        train_means = _mean_over_processes({t: sums[t] / max(n_batches, 1) for t in terms}, ctx)
-        results = validate(model, val_set, cfg, ctx, max_batches=1 if dry_run else None)
-        row = {"epoch": epoch + 1, "step": step, "lr": lr, "bn_momentum": momentum,
-               **{f"train_{t}": v for t, v in train_means.items()}, **_summary_of(results),
-               "train_samples_per_s": n_batches * cfg.batch_size / train_time,
-               "epoch_time_s": time.perf_counter() - t0}
-        history.append(row)
-        improved = row["val_epe"] < best_epe
-        best_epe = min(best_epe, row["val_epe"])
-        rngs = [rng_state()]
-        if ctx.world > 1:
-            rngs = [None] * ctx.world
-            dist.all_gather_object(rngs, rng_state())
-        if ctx.main:
-            csv_log.append(row)
-            for k, v in row.items():
-                if k not in ("epoch", "step"):
-                    writer.add_scalar(k.replace("_", "/", 1) if k.startswith(("train_", "val_")) else f"opt/{k}",
-                                      v, step)
-            writer.flush()
-            ckpt = {"version": CHECKPOINT_VERSION, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                    "scheduler": scheduler.state_dict(), "epoch": epoch + 1, "step": step, "best_epe": best_epe,
-                    "config": cfg.to_dict(), "model_config": cfg.model_config().to_dict(), "rng": rngs,
-                    "metrics": row}
-            atomic_save(ckpt, run_dir / "last.pt")
-            if improved:
-                atomic_save(ckpt, run_dir / "best.pt")
-            print(f"epoch {epoch + 1}/{cfg.epochs}: loss {row['train_loss']:.4f}  val EPE {row['val_epe']:.4f} "
-                  f"(zero flow {row['val_epe_zero']:.4f})  ACC05 {100 * row['val_acc05']:.1f} %  "
-                  f"{row['train_samples_per_s']:.1f} samples/s", flush=True)
-    if results is None:  # resumed a finished run: report its final weights
-        sync_buffers(model, ctx)
-        results = validate(model, val_set, cfg, ctx)
-    rows = summary_rows(results, model_label=f"FlowNet3D ({cfg.loss})")
-    if ctx.main:
-        writer.close()
-        print(f"\n{describe(cfg)}\nheld-out pairs ({len(val_set)}), final weights of {run_dir}:")
-        print(format_table(rows), flush=True)
-        print(verdict(rows), flush=True)
-    if ctx.world > 1:
-        dist.barrier()
-    return TrainResult(run_dir, model, history, rows)
+    def step(self, values: dict[str, float], step: int) -> None:
+        if self.main:
+            for name, value in values.items():
+                self.writer.add_scalar(f"train/{name}", value, step)
+
+    def epoch(self, row: dict, ckpt: dict, improved: bool) -> None:
+        """The epoch's row in metrics.csv and TensorBoard, `last.pt` (and `best.pt` if `improved`), a line."""
+        if not self.main:
+            return
+        self.csv.append(row)
+        for k, v in row.items():
+            if k not in ("epoch", "step"):
+                self.writer.add_scalar(k.replace("_", "/", 1) if k.startswith(("train_", "val_")) else f"opt/{k}",
+                                       v, row["step"])
+        self.writer.flush()
+        atomic_save(ckpt, self.run_dir / "last.pt")
+        if improved:
+            atomic_save(ckpt, self.run_dir / "best.pt")
+        self.say(f"epoch {row['epoch']}/{self.cfg.epochs}: loss {row['train_loss']:.4f}  val EPE {row['val_epe']:.4f} "
+                 f"(zero flow {row['val_epe_zero']:.4f})  ACC05 {100 * row['val_acc05']:.1f} %  "
+                 f"{row['train_samples_per_s']:.1f} samples/s")
+
+    def close(self, text: str) -> None:
+        if self.main:
+            self.writer.close()
+            self.say(text)
 
 
 def verdict(rows: list[tuple[str, dict[str, float]]]) -> str:
@@ -726,25 +832,6 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         print("no --data: the quick run on the built-in synthetic data (a scaled-down FlowNet3D, --preset quick; "
               "see --help)", flush=True)
     return TrainConfig(**{**PRESETS[preset], **given})
-
-
-def keep_freed_memory() -> bool:
-    """glibc only: serve every allocation from the heap (``M_MMAP_MAX`` 0) and never trim it
-    (``M_TRIM_THRESHOLD`` 2 GiB), so a freed tensor's pages are reused by the next one instead of
-    being returned to the kernel and faulted in, zero-filled, again (by default glibc maps blocks
-    above 32 MiB, such as every ``(B, M, K, C)`` tensor at batch 16, fresh each time). Measured on 2
-    cores, 1 thread, the paper network at 2048 points and batch 16, median of 4 steps: 5.3-5.5 s a
-    step against 7.5-8.1 s, in fresh processes with and without the setting (2 runs each; 1.1x at
-    batch 4). `benchmarks/train.py`, which switches it on mid-process, saw the opposite once (7.6
-    against 5.7 s), so read it as a measured gain on this machine, not a law. The same as
-    ``MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=2147483647`` in the environment; the process keeps
-    its peak memory. `train` calls it on CPU. False where unavailable (not glibc)."""
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        m_trim_threshold, m_mmap_max = -1, -4
-        return bool(libc.mallopt(m_mmap_max, 0)) and bool(libc.mallopt(m_trim_threshold, 2**31 - 1))
-    except (OSError, AttributeError):
-        return False
 
 
 def main(argv: list[str] | None = None) -> TrainResult:
