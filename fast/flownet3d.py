@@ -429,7 +429,7 @@ class FlowNet3D(nn.Module):
         bn = dict(eps=c.bn_eps, momentum=c.bn_momentum)
 
         def sa(level: int, c_in: int) -> SetAbstraction:
-            return SetAbstraction(c.sa_npoints[level], c.sa_radii[level], c.sa_nsamples[level], c_in,
+            return SetAbstraction(c.sa_npoints[level], c.sa_radii[level] / c.length_unit, c.sa_nsamples[level], c_in,
                                   c.sa_mlps[level], **bn)
 
         self.sa1 = sa(0, c.in_channels)                                   # shared by both frames
@@ -447,6 +447,8 @@ class FlowNet3D(nn.Module):
 
     def forward(self, pc1, pc2, feat1=None, feat2=None) -> torch.Tensor:
         pc1, pc2, feat1, feat2, unbatched = self._check_inputs(pc1, pc2, feat1, feat2)
+        unit = self.config.length_unit                                    # u: lengths in the net's unit
+        pc1, pc2 = pc1 / unit, pc2 / unit
         l1_xyz1, l1_f1, l2_xyz1, l2_f1, l2_xyz2, l2_f2 = self._encode(pc1, pc2, feat1, feat2)
         emb = self.embedding(l2_xyz1, l2_xyz2, l2_f1, l2_f2)              # (B, 256, 128)
         l3_xyz, l3_f = self.sa3(l2_xyz1, emb)                             # (B, 64, 3), (B, 64, 256)
@@ -455,7 +457,7 @@ class FlowNet3D(nn.Module):
         up = self.up2(l2_xyz1, l3_xyz, torch.cat([l2_f1, emb], dim=-1), up)  # (B, 256, 256)
         up = self.up3(l1_xyz1, l2_xyz1, l1_f1, up)                        # (B, 1024, 256)
         x = self.fp(pc1, l1_xyz1, feat1, up)                              # (B, N, 256)
-        flow = self.head(x)                                               # (B, N, 3)
+        flow = self.head(x) * unit                                        # (B, N, 3), back to input units
         return flow[0] if unbatched else flow
 
     def _encode(self, pc1, pc2, feat1, feat2):

@@ -98,6 +98,9 @@ class TrainConfig:
                                          "displacement's kept: a much shorter zero-flow plateau on the "
                                          "translation probe, benchmarks/results/learnability.md)",
                                choices=("xavier", "zero-features"))
+    length_unit: float = _opt(1.0, "the network's unit of length in metres: it computes on coordinates / unit and "
+                                   "returns unit x its output (FlowNet3D: 1; the quick preset: 0.1, which cuts "
+                                   "the zero-flow plateau, benchmarks/results/learnability.md)")
     # --- loss
     loss: str = _opt("l2+pp+cos", "training loss: l2 (mean error norm, the paper's), sql2 (FlowNet3D's "
                                   "mean squared error / 2), +pp point-to-plane, +cos cosine distance; "
@@ -137,7 +140,7 @@ class TrainConfig:
             setattr(self, name, as_int(getattr(self, name), flag(name), low=low))
         for name, allow_zero in (("lambda_pp", True), ("lambda_cos", True), ("lr", False), ("lr_min", True),
                                  ("lr_decay", False), ("bn_momentum", False), ("bn_momentum_decay", False),
-                                 ("bn_momentum_min", True), ("synthetic_crop", False)):
+                                 ("bn_momentum_min", True), ("synthetic_crop", False), ("length_unit", False)):
             setattr(self, name, as_positive(getattr(self, name), flag(name), allow_zero=allow_zero))
         for name in ("lr_decay", "bn_momentum", "bn_momentum_decay", "bn_momentum_min", "synthetic_crop"):
             if getattr(self, name) > 1:
@@ -178,9 +181,10 @@ class TrainConfig:
         """The `fast.flownet3d.FlowNet3DConfig` of this run: the paper's widths, these point counts."""
         try:
             return FlowNet3DConfig(features=self.input, sa_npoints=self.sa_npoints, sa_radii=self.sa_radii,
-                                   embedding_k=self.embedding_k, bn_momentum=self.bn_momentum)
+                                   embedding_k=self.embedding_k, bn_momentum=self.bn_momentum,
+                                   length_unit=self.length_unit)
         except ValueError as e:
-            raise ValueError(f"--sa-npoints / --sa-radii / --embedding-k: {e}") from None
+            raise ValueError(f"--sa-npoints / --sa-radii / --embedding-k / --length-unit: {e}") from None
 
     def to_dict(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))

@@ -210,8 +210,11 @@ def flownet3d_forward(params, pc1, pc2, feat1=None, feat2=None, config: FlowNet3
         U_3 &= \mathrm{UP}_1(X_3, X_4, F_3, F_4), \quad
             U_2 = \mathrm{UP}_2(X^1_2, X_3, [F^1_2, E], U_3), \quad
             U_1 = \mathrm{UP}_3(X^1_1, X^1_2, F^1_1, U_2) \\
-        V &= \mathrm{head}(\mathrm{FP}(X^1_0, X^1_1, F^1_0, U_1))
+        V &= u\,\mathrm{head}(\mathrm{FP}(X^1_0, X^1_1, F^1_0, U_1))
         \end{aligned}
+
+    with :math:`X^1_0 = \mathrm{pc1} / u`, :math:`X^2_0 = \mathrm{pc2} / u` and every radius divided by
+    :math:`u`, ``config.length_unit`` (1 in FlowNet3D: the network computes in the data's unit).
 
     ``config`` defaults to the paper's with the variant read off the call: ``rgb`` when ``feat1``
     is given, ``xyz`` (no input features) otherwise. pc1: (N1, 3); pc2: (N2, 3), each with at least
@@ -241,9 +244,11 @@ def flownet3d_forward(params, pc1, pc2, feat1=None, feat2=None, config: FlowNet3
         same_length(pc1, feat1, "pc1", "feat1")
         same_length(pc2, feat2, "pc2", "feat2")
     eps = as_positive(c.bn_eps, "config.bn_eps")
+    unit = as_positive(c.length_unit, "config.length_unit")
+    pc1, pc2 = pc1 / unit, pc2 / unit                                 # X_0 in the network's unit
 
     def sa(level, xyz, features):
-        return set_abstraction(xyz, features, c.sa_npoints[level], c.sa_radii[level],
+        return set_abstraction(xyz, features, c.sa_npoints[level], c.sa_radii[level] / unit,
                                c.sa_nsamples[level], mlp_layers(p, f"sa{level + 1}.mlp"), eps)
 
     l1_xyz1, l1_f1 = sa(0, pc1, feat1)                                # X^1_1, F^1_1
@@ -262,7 +267,7 @@ def flownet3d_forward(params, pc1, pc2, feat1=None, feat2=None, config: FlowNet3
     u = up(2, l2_xyz1, l3_xyz, np.concatenate([l2_f1, emb], axis=-1), u)   # U_2
     u = up(3, l1_xyz1, l2_xyz1, l1_f1, u)                             # U_1
     g = feature_propagation(pc1, l1_xyz1, feat1, u, mlp_layers(p, "fp.mlp"), eps)
-    return flow_head(g, mlp_layers(p, "head.mlp"), p["head.conv.weight"], p["head.conv.bias"], eps)
+    return unit * flow_head(g, mlp_layers(p, "head.mlp"), p["head.conv.weight"], p["head.conv.bias"], eps)
 
 
 def load_npz(path) -> tuple[dict, FlowNet3DConfig]:

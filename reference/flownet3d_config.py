@@ -54,13 +54,24 @@ def _int_tuple(v, name: str) -> tuple:
 
 @dataclass(frozen=True)
 class FlowNet3DConfig:
-    """Every number of the FlowNet3D network; the defaults are the paper's (TF `model_concat_upsa`).
+    r"""Every number of the FlowNet3D network; the defaults are the paper's (TF `model_concat_upsa`).
 
     ``sa_*`` are per set-abstraction level (sa1..sa4); ``upconv_mlps[i]`` / ``upconv_mlp2s[i]`` are
     set-upconv ``i + 1``'s MLP before the max-pool and after the skip concatenation. ``bn_momentum``
     is PyTorch's (``1 - decay`` in TensorFlow's terms; TF FlowNet3D starts at 0.5 and decays it to
     0.01, see `fast.flownet3d.bn_momentum_at`). ``FlowNet3DConfig.small()`` is the scaled-down net the
     tests use.
+
+    ``length_unit`` :math:`u` is the unit in which the network measures lengths: it computes on
+    :math:`X / u` (radii :math:`r / u`, so every neighbourhood holds the same points) and returns
+    :math:`u` times its head's output, :math:`V = u\,\mathrm{net}(X^1 / u, X^2 / u)`. TensorFlow's
+    FlowNet3D computes in the data's own unit, metres (:math:`u = 1`, the default). A smaller unit
+    makes the relative coordinates and displacements that carry the motion large against the
+    BatchNorm-normalised features they are concatenated with, and the head's initial output small
+    against the flow (`benchmarks/results/learnability.md` measures the effect on the zero-flow
+    plateau). Every layer but the head ends in BatchNorm, so a layer fed coordinates alone (sa1 of
+    the ``xyz`` variant) does not see :math:`u`; the others see it through the balance of their
+    inputs.
     """
 
     features: str = "rgb"                    # input variant: "rgb" (3 colour channels) or "xyz" (none)
@@ -77,6 +88,7 @@ class FlowNet3DConfig:
     head_mlp: tuple = (128,)                 # then a plain 1x1 conv to the 3 flow components
     bn_eps: float = 1e-3                     # TF `tf.contrib.layers.batch_norm`'s epsilon
     bn_momentum: float = 0.5                 # PyTorch convention; TF's initial 1 - bn_decay
+    length_unit: float = 1.0                 # the network's unit of length in input units (TF: 1, metres)
 
     def __post_init__(self):
         if self.features not in INPUT_CHANNELS:
@@ -117,7 +129,8 @@ class FlowNet3DConfig:
             if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= high:
                 raise ValueError(f"{name} must be an integer in [1, {high}] (the points of the level it "
                                  f"searches), got {v!r}")
-        for name, ok in (("bn_eps", lambda x: x > 0), ("bn_momentum", lambda x: 0 <= x <= 1)):
+        for name, ok in (("bn_eps", lambda x: x > 0), ("bn_momentum", lambda x: 0 <= x <= 1),
+                         ("length_unit", lambda x: x > 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not ok(v):
                 raise ValueError(f"{name} out of range, got {v!r}")

@@ -107,6 +107,23 @@ def test_reference_forward_equals_fast_forward_float64(features):
         assert rel <= 1e-6, f"sample {b}: relative error {rel:.3e}"
 
 
+@pytest.mark.parametrize("unit", [0.1, 3.0])
+def test_length_unit_is_a_change_of_units(unit):
+    """``length_unit`` u: the net at u on X equals u times the net at 1 on X / u with radii / u (the
+    same weights), in the reference and the fast model alike; u = 1 is FlowNet3D's."""
+    model = random_model("xyz", seed=3, length_unit=unit)
+    params = numpy_params(model)
+    pc1, pc2, _, _ = inputs("xyz", seed=4)
+    got = run(model, pc1, pc2)[0]
+    plain = dataclasses.replace(model.config, length_unit=1.0,
+                                sa_radii=tuple(r / unit for r in model.config.sa_radii))
+    want = unit * flownet3d_forward(params, pc1[0] / unit, pc2[0] / unit, config=plain)
+    ref = flownet3d_forward(params, pc1[0], pc2[0], config=model.config)
+    assert np.abs(ref - want).max() <= 1e-9 * np.abs(want).max()
+    assert np.abs(got - ref).max() <= 1e-6 * np.abs(ref).max()
+    assert np.abs(ref - unit * flownet3d_forward(params, pc1[0], pc2[0], config=plain)).max() > 1e-3 * np.abs(ref).max()
+
+
 def test_reference_infers_the_variant_from_the_call():
     """config=None means the paper's network, the `rgb` variant when colours are passed: weights of
     the `xyz` variant then do not fit, and the error lists the layers that differ."""
@@ -369,7 +386,7 @@ def test_config_defaults_are_the_papers_and_round_trip():
     assert c.sa_mlps == ((32, 32, 64), (64, 64, 128), (128, 128, 256), (256, 256, 512))
     assert (c.embedding_k, c.embedding_mlp, c.upconv_k) == (64, (128, 128, 128), 8)
     assert c.upconv_mlps == ((), (128, 128, 256), (128, 128, 256)) and c.upconv_mlp2s == ((256, 256), (256,), (256,))
-    assert (c.fp_mlp, c.head_mlp, c.bn_eps) == ((256, 256), (128,), 1e-3)
+    assert (c.fp_mlp, c.head_mlp, c.bn_eps, c.length_unit) == ((256, 256), (128,), 1e-3, 1.0)
     small = FlowNet3DConfig.small("xyz")
     assert FlowNet3DConfig.from_dict(small.to_dict()) == small
     assert FlowNet3DConfig.from_json(small.to_json()) == small
@@ -384,6 +401,7 @@ def test_config_defaults_are_the_papers_and_round_trip():
     (dict(sa_nsamples=(16, 0, 8, 8)), "sa_nsamples"), (dict(embedding_k=65), "embedding_k"),
     (dict(upconv_k=9), "upconv_k"), (dict(sa_mlps=((32,), (64,), (), (256,))), r"sa_mlps\[2\]"),
     (dict(fp_mlp=()), "fp_mlp"), (dict(bn_eps=0.0), "bn_eps"), (dict(bn_momentum=1.5), "bn_momentum"),
+    (dict(length_unit=0.0), "length_unit"), (dict(length_unit=float("inf")), "length_unit"),
     (dict(sa_npoints=(2, 2, 2, 2), embedding_k=1, upconv_k=1), "sa_npoints"),
 ])
 def test_bad_config_raises_naming_the_field(change, field):
