@@ -21,8 +21,12 @@ Each run writes `runs/<name>/` (the name made of the data, the input, the loss, 
 `config.json`, `metrics.csv` (one row per epoch: training loss terms, validation EPE / ACC05 / ACC10 /
 ADE / outliers, learning rate, time), TensorBoard scalars (`tensorboard --logdir runs`), and the
 checkpoints `last.pt` (every epoch) and `best.pt` (lowest validation EPE) with model, optimiser,
-scheduler, step, epoch, configuration and RNG states, each written atomically. `--resume RUN_DIR`
-continues a run to the same weights an uninterrupted run reaches. Under `torchrun --nproc_per_node=N`
+scheduler, step, epoch, configuration and RNG states, each written atomically (a temporary file
+renamed into place; a full disk or a kill mid-save leaves the previous file). A run folder is locked
+by the process writing it, and a new run refuses a folder that holds a run, so two runs never share
+one. `--resume RUN_DIR` continues a run of the same configuration (only `RESUME_OVERRIDES` may
+change, `--epochs` only upwards; never a `--dry-run` folder) to the same weights an uninterrupted
+run reaches. Under `torchrun --nproc_per_node=N`
 the same command trains with DistributedDataParallel (gloo on CPU, nccl on GPU); `--batch-size` stays
 the global batch, split over the processes.
 """
@@ -30,12 +34,15 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import ctypes
 import dataclasses
+import fcntl
 import json
 import math
 import os
 import random
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -50,6 +57,8 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from ._checks import as_int, as_positive
+from ._cli import USER_ERRORS, ArgumentParser
+from ._files import FileError, reading, remove_stale_temporaries, save_torch, write_atomic
 from .data.datasets import FlyingThings3D
 from .data.synthetic import builtin_dataset
 from .evaluate import (
@@ -58,8 +67,13 @@ from .evaluate import (
 from .flownet3d import FlowNet3D, FlowNet3DConfig, bn_momentum_at
 from .losses import cosine_loss, l2_loss, point_to_plane_loss, squared_l2_loss
 
+#: What --resume may change: --epochs (only upwards: extending a run) and how it is run (processes
+#: and device), none of which changes what an epoch computes (--val-samples would: it changes the
+#: validation that picks best.pt, so it is fixed like the rest).
+RESUME_OVERRIDES = ("epochs", "workers", "threads", "device")
 LOSSES = ("l2", "l2+pp", "l2+cos", "l2+pp+cos", "sql2", "sql2+pp", "sql2+cos", "sql2+pp+cos")
 CHECKPOINT_VERSION = 1
+RESUME_KEYS = ("model", "optimizer", "scheduler", "epoch", "step", "best_epe", "rng", "config")
 
 
 def _opt(default, help: str, **meta):
@@ -359,36 +373,27 @@ def _tuples(x):
 # --------------------------------------------------------------------------------------------------
 # files
 # --------------------------------------------------------------------------------------------------
-def atomic_save(obj, path: Path) -> None:
-    """`torch.save` to a temporary file beside `path`, then rename: a crash never leaves half a file."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 class MetricsCSV:
-    """`metrics.csv`: one row per epoch; on resume, rows after the checkpoint's epoch are dropped."""
+    """`metrics.csv`: one row per epoch, the whole file rewritten atomically at each row (a kill
+    never leaves half a row); on resume, rows after the checkpoint's epoch are dropped."""
 
     def __init__(self, path: Path, columns: list[str], keep_epochs: int | None = None):
-        self.path, self.columns = path, columns
-        rows = []
+        self.path, self.columns, self.rows = path, columns, []
         if keep_epochs is not None and path.exists():
-            with open(path, newline="") as f:
-                rows = [r for r in csv.DictReader(f) if int(r["epoch"]) <= keep_epochs]
-        with open(path, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=columns)
-            w.writeheader()
-            w.writerows({k: r.get(k, "") for k in columns} for r in rows)
+            with reading(path, "metrics file") as p, open(p, newline="") as f:
+                self.rows = [r for r in csv.DictReader(f) if int(r["epoch"]) <= keep_epochs]
+        self._write()
 
     def append(self, row: dict) -> None:
-        with open(self.path, "a", newline="") as f:
-            csv.DictWriter(f, fieldnames=self.columns).writerow({k: row.get(k, "") for k in self.columns})
+        self.rows.append(row)
+        self._write()
+
+    def _write(self) -> None:
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=self.columns, lineterminator="\n")
+        w.writeheader()
+        w.writerows({k: r.get(k, "") for k in self.columns} for r in self.rows)
+        write_atomic(self.path, buf.getvalue())
 
 
 # --------------------------------------------------------------------------------------------------
@@ -414,10 +419,13 @@ def data_root(cfg: TrainConfig, ctx: Dist) -> Path:
 
 def build_datasets(cfg: TrainConfig, ctx: Dist):
     """`(root, training set, held-out set)`: the FlyingThings3D-format pairs of `data_root`, the
-    held-out ones cut to --val-samples; too few pairs for the batch or the processes is an error."""
+    held-out ones cut to --val-samples; every file is read once first (a bad one is a `ValueError`
+    naming it); too few pairs for the batch or the processes is an error."""
     root = data_root(cfg, ctx)
     train_set = FlyingThings3D(root, npoints=cfg.npoints, train=True, seed=cfg.seed)
     val_set = FlyingThings3D(root, npoints=cfg.npoints, train=False, seed=cfg.seed)
+    for dataset in (train_set, val_set):
+        dataset.check()  # a bad file is found now, not when first drawn epochs later
     if cfg.val_samples:
         val_set = Subset(val_set, range(min(cfg.val_samples, len(val_set))))
     if len(val_set) < ctx.world:
@@ -519,46 +527,47 @@ def train(cfg: TrainConfig, resume: str | os.PathLike | None = None, dry_run: bo
     shows a tqdm bar with the loss. Works in a single process and under torchrun (DDP)."""
     ctx = init_distributed(cfg)
     threads = set_up_process(cfg, ctx)
-    run_dir = run_folder(cfg, resume, dry_run)
-    root, train_set, val_set = build_datasets(cfg, ctx)
-    seed_everything(cfg.seed)
-    model, optimizer, scheduler = build_model(cfg, ctx.device)  # same initial weights in every process
-    at = resume_run(run_dir / "last.pt", model, optimizer, scheduler, ctx) if resume is not None else Position()
-    net = DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None,
-                                  broadcast_buffers=True) if ctx.world > 1 else model
-    batches = TrainBatches(train_set, cfg, ctx)
-    log = RunLog(run_dir, cfg, ctx, at if resume is not None else None)
-    log.say(f"run {run_dir}: {len(train_set)} training / {len(val_set)} held-out pairs from {root}, "
-            f"{ctx.world} process(es) on {ctx.device}, {threads} thread(s) each\n{describe(cfg)}")
-    progress = sys.stderr.isatty() if progress is None else progress
-    history, results = [], None
-    for epoch in range(at.epoch, at.epoch + 1) if dry_run else range(at.epoch, cfg.epochs):
-        t0 = time.perf_counter()
-        lr, momentum = optimizer.param_groups[0]["lr"], bn_momentum(cfg, epoch)
-        model.set_bn_momentum(momentum)
-        means, n_batches = train_epoch(net, batches.epoch(epoch), optimizer, cfg, ctx, at, log,
-                                       progress=progress and ctx.main, one_batch=dry_run)
-        train_time = time.perf_counter() - t0
-        scheduler.step()
-        sync_buffers(model, ctx)
-        results = validate(model, val_set, cfg, ctx, max_batches=1 if dry_run else None)
-        row = {"epoch": epoch + 1, "step": at.step, "lr": lr, "bn_momentum": momentum,
-               **{f"train_{t}": v for t, v in means.items()}, **_summary_of(results),
-               "train_samples_per_s": n_batches * cfg.batch_size / train_time,
-               "epoch_time_s": time.perf_counter() - t0}
-        history.append(row)
-        improved = row["val_epe"] < at.best_epe
-        at = Position(epoch + 1, at.step, min(at.best_epe, row["val_epe"]))
-        log.epoch(row, checkpoint(cfg, model, optimizer, scheduler, at, row, rng_states(ctx)), improved)
-    if results is None:  # resumed a finished run: report its final weights
-        sync_buffers(model, ctx)
-        results = validate(model, val_set, cfg, ctx)
-    rows = summary_rows(results, model_label=f"FlowNet3D ({cfg.loss})")
-    log.close(f"\n{describe(cfg)}\nheld-out pairs ({len(val_set)}), final weights of {run_dir}:\n"
-              f"{format_table(rows)}\n{verdict(rows)}")
-    if ctx.world > 1:
-        dist.barrier()
-    return TrainResult(run_dir, model, history, rows)
+    with open_run_folder(cfg, resume, dry_run, main=ctx.main) as run:  # locked until the run ends
+        run_dir = run.path
+        root, train_set, val_set = build_datasets(cfg, ctx)
+        seed_everything(cfg.seed)
+        model, optimizer, scheduler = build_model(cfg, ctx.device)  # same initial weights in every process
+        at = resume_run(run_dir / "last.pt", cfg, model, optimizer, scheduler, ctx) if resume is not None else Position()
+        net = DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None,
+                                      broadcast_buffers=True) if ctx.world > 1 else model
+        batches = TrainBatches(train_set, cfg, ctx)
+        log = RunLog(run_dir, cfg, ctx, at if resume is not None else None, dry_run=dry_run)
+        log.say(f"run {run_dir}: {len(train_set)} training / {len(val_set)} held-out pairs from {root}, "
+                f"{ctx.world} process(es) on {ctx.device}, {threads} thread(s) each\n{describe(cfg)}")
+        progress = sys.stderr.isatty() if progress is None else progress
+        history, results = [], None
+        for epoch in range(at.epoch, at.epoch + 1) if dry_run else range(at.epoch, cfg.epochs):
+            t0 = time.perf_counter()
+            lr, momentum = optimizer.param_groups[0]["lr"], bn_momentum(cfg, epoch)
+            model.set_bn_momentum(momentum)
+            means, n_batches = train_epoch(net, batches.epoch(epoch), optimizer, cfg, ctx, at, log,
+                                           progress=progress and ctx.main, one_batch=dry_run)
+            train_time = time.perf_counter() - t0
+            scheduler.step()
+            sync_buffers(model, ctx)
+            results = validate(model, val_set, cfg, ctx, max_batches=1 if dry_run else None)
+            row = {"epoch": epoch + 1, "step": at.step, "lr": lr, "bn_momentum": momentum,
+                   **{f"train_{t}": v for t, v in means.items()}, **_summary_of(results),
+                   "train_samples_per_s": n_batches * cfg.batch_size / train_time,
+                   "epoch_time_s": time.perf_counter() - t0}
+            history.append(row)
+            improved = row["val_epe"] < at.best_epe
+            at = Position(epoch + 1, at.step, min(at.best_epe, row["val_epe"]))
+            log.epoch(row, checkpoint(cfg, model, optimizer, scheduler, at, row, rng_states(ctx), dry_run), improved)
+        if results is None:  # resumed a finished run: report its final weights
+            sync_buffers(model, ctx)
+            results = validate(model, val_set, cfg, ctx)
+        rows = summary_rows(results, model_label=f"FlowNet3D ({cfg.loss})")
+        log.close(f"\n{describe(cfg)}\nheld-out pairs ({len(val_set)}), final weights of {run_dir}:\n"
+                  f"{format_table(rows)}\n{verdict(rows)}")
+        if ctx.world > 1:
+            dist.barrier()
+        return TrainResult(run_dir, model, history, rows)
 
 
 def set_up_process(cfg: TrainConfig, ctx: Dist) -> int:
@@ -574,16 +583,151 @@ def set_up_process(cfg: TrainConfig, ctx: Dist) -> int:
     return threads
 
 
-def run_folder(cfg: TrainConfig, resume, dry_run: bool) -> Path:
-    """`resume`, else `<runs_dir>/<run name>` (`-dry-run` appended for a dry run), which must not
-    hold a checkpoint yet (a dry run may overwrite its own)."""
+RUN_FILES = ("config.json", "metrics.csv", "last.pt", "best.pt", "tensorboard", "DRY_RUN")  # what a run writes
+LOCATION_FIELDS = ("runs_dir", "name")  # where a run folder was made: not part of what it computes
+
+
+def config_differences(saved: dict, cfg: TrainConfig, allowed=RESUME_OVERRIDES) -> list[str]:
+    """The options (as flags) on which `cfg` differs from the saved config dict `saved`, leaving out
+    `allowed` and `LOCATION_FIELDS`: ``--sa-npoints 32 16 8 8 (now 64 32 16 8)``."""
+    try:
+        old = TrainConfig.from_dict(saved).to_dict()
+    except (TypeError, ValueError) as e:
+        return [f"(the saved configuration is not valid: {e})"]
+    new = cfg.to_dict()
+    flag = lambda k: "--" + k.replace("_", "-")  # noqa: E731
+    return [f"{flag(k)} {_show(tuple(old[k]) if isinstance(old[k], list) else old[k])} "
+            f"(now {_show(tuple(new[k]) if isinstance(new[k], list) else new[k])})"
+            for k in new if k not in allowed and k not in LOCATION_FIELDS and old.get(k) != new[k]]
+
+
+class RunFolder:
+    """A run folder opened for writing by this process (`open_run_folder`): held under an exclusive
+    lock (``flock`` on ``<folder>/.lock``, released when the process ends, however it ends) until
+    `close`, so no second process can write into it."""
+
+    def __init__(self, path: Path, lock_fd: int | None):
+        self.path, self._fd = path, lock_fd
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> "RunFolder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _lock(path: Path) -> int:
+    """An exclusive, non-blocking ``flock`` on ``path/.lock`` (its pid written in), or a ValueError."""
+    lock = path / ".lock"
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise ValueError(f"run folder {path} is in use by another process (pid {holder}): wait for it to end, "
+                         f"or pick another --name") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return fd
+
+
+def _saved_config(path: Path) -> dict:
+    with reading(path / "config.json", "run config") as p:
+        saved = json.loads(p.read_text())
+    if not isinstance(saved, dict):
+        raise FileError(p, f"run config {p} is not a JSON object")
+    return saved
+
+
+def open_run_folder(cfg: TrainConfig, resume, dry_run: bool, main: bool = True) -> RunFolder:
+    """The run folder, locked for this process (`RunFolder`), after checking that it may be written:
+
+    * `resume`: the folder must hold a run (``config.json`` and ``last.pt``) of the same configuration
+      as `cfg` (only `RESUME_OVERRIDES` may differ; ``--epochs`` only grow) that is not a dry run;
+    * else ``<runs_dir>/<run name>`` (``-dry-run`` appended for a dry run), created if absent. A new
+      run refuses a folder holding anything but the start of a run of the same configuration that
+      never finished an epoch (no ``last.pt``: it is started afresh); a dry run refuses all but an
+      earlier dry run (replaced).
+
+    Temporary files left by a process killed mid-write are deleted. Processes other than the main
+    one (`main` False) only get the path: they write nothing."""
     if resume is not None:
-        return Path(resume)
-    run_dir = Path(cfg.runs_dir) / (cfg.run_name() + ("-dry-run" if dry_run else ""))
-    if not dry_run and (run_dir / "last.pt").exists():
-        raise ValueError(f"run folder {run_dir} already holds a checkpoint: continue it with --resume {run_dir}, "
-                         f"or pick another --name")
-    return run_dir
+        path = Path(resume)
+        if dry_run:
+            raise ValueError(f"--dry-run cannot be combined with --resume {resume} (a dry run writes its own folder)")
+        if not (path / "config.json").is_file():
+            raise ValueError(f"--resume {resume}: no config.json there (not a run folder)")
+    else:
+        runs_dir = Path(cfg.runs_dir)
+        if runs_dir.exists() and not runs_dir.is_dir():
+            raise ValueError(f"--runs-dir {cfg.runs_dir} is a file, not a folder")
+        path = runs_dir / (cfg.run_name() + ("-dry-run" if dry_run else ""))
+        if path.exists() and not path.is_dir():
+            raise ValueError(f"run folder {path} is a file, not a folder")
+    if not main:
+        return RunFolder(path, None)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd = _lock(path)
+    except OSError as e:
+        raise ValueError(f"run folder {path} cannot be written ({e.strerror or e})") from None
+    folder = RunFolder(path, fd)
+    try:
+        remove_stale_temporaries(path, include_own=True)  # we hold the lock: no other writer is there
+        _check_run_folder(folder.path, cfg, resume is not None, dry_run)
+    except BaseException:
+        folder.close()
+        raise
+    return folder
+
+
+def _check_run_folder(path: Path, cfg: TrainConfig, resume: bool, dry_run: bool) -> None:
+    """`open_run_folder`'s rules for what `path` holds (see there); clears what a fresh start replaces."""
+    held = sorted(e.name for e in path.iterdir() if e.name != ".lock")
+    is_dry = (path / "DRY_RUN").exists()
+    if resume:
+        if is_dry:
+            raise ValueError(f"--resume {path}: a --dry-run folder cannot be resumed (run without --dry-run)")
+        diff = config_differences(_saved_config(path), cfg)
+        if diff:
+            raise ValueError(f"--resume {path}: the run's configuration differs: {'; '.join(diff)} "
+                             f"(only {', '.join('--' + k.replace('_', '-') for k in RESUME_OVERRIDES)} may change)")
+        saved_epochs = int(_saved_config(path).get("epochs", cfg.epochs))
+        if cfg.epochs < saved_epochs:
+            raise ValueError(f"--resume {path}: --epochs {cfg.epochs} is fewer than the run's {saved_epochs}; "
+                             f"a resumed run can only be extended")
+        if not (path / "last.pt").is_file():
+            raise ValueError(f"--resume {path}: no last.pt (the run ended before its first epoch did): start it "
+                             f"again with the same options")
+        return
+    if not held:
+        return
+    if dry_run:
+        if not is_dry:
+            raise ValueError(f"run folder {path} holds something other than a dry run ({', '.join(held[:3])}); "
+                             f"pick another --name")
+    else:
+        if is_dry:
+            raise ValueError(f"run folder {path} holds a dry run; pick another --name")
+        if (path / "last.pt").exists():
+            raise ValueError(f"run folder {path} already holds a checkpoint: continue it with --resume {path}, "
+                             f"or pick another --name")
+        if not (path / "config.json").is_file() or set(held) - set(RUN_FILES):
+            raise ValueError(f"run folder {path} is not empty and holds no run ({', '.join(held[:3])}); "
+                             f"pick another --name")
+        diff = config_differences(_saved_config(path), cfg, allowed=())
+        if diff:
+            raise ValueError(f"run folder {path} holds a run of another configuration ({'; '.join(diff)}); "
+                             f"pick another --name")
+    for name in held:  # an earlier dry run, or a start of this run that never finished an epoch
+        target = path / name
+        shutil.rmtree(target) if target.is_dir() and not target.is_symlink() else target.unlink()
 
 
 def build_model(cfg: TrainConfig, device: torch.device):
@@ -606,11 +750,13 @@ class Position:
     best_epe: float = math.inf
 
 
-def resume_run(path: Path, model, optimizer, scheduler, ctx: Dist) -> Position:
+def resume_run(path: Path, cfg: TrainConfig, model, optimizer, scheduler, ctx: Dist) -> Position:
     """Load the checkpoint `path` into the model, the optimiser, the schedule and this process's RNGs
-    (its own where the run had as many processes, else the first's); returns where it stood."""
+    (its own where the run had as many processes, else the first's); returns where it stood. A
+    checkpoint of another configuration than `cfg` (beyond `RESUME_OVERRIDES`) or of a dry run is a
+    `ValueError`."""
     ckpt = load_checkpoint(path, map_location="cpu")  # RNG states must stay on the CPU
-    load_state_strict(model, ckpt["model"], f"checkpoint {path}")
+    load_state_strict(model, ckpt["model"], f"checkpoint {path}", ckpt.get("model_config"))
     optimizer.load_state_dict(ckpt["optimizer"])
     scheduler.load_state_dict(ckpt["scheduler"])
     rngs = ckpt["rng"]
@@ -691,12 +837,14 @@ def rng_states(ctx: Dist) -> list[dict]:
     return states
 
 
-def checkpoint(cfg: TrainConfig, model, optimizer, scheduler, at: Position, row: dict, rngs: list) -> dict:
+def checkpoint(cfg: TrainConfig, model, optimizer, scheduler, at: Position, row: dict, rngs: list,
+               dry_run: bool = False) -> dict:
     """What `last.pt` and `best.pt` hold: everything `resume_run` restores, the configurations (the
     model's for `fast.evaluate`) and the epoch's metrics row."""
     return {"version": CHECKPOINT_VERSION, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
             "scheduler": scheduler.state_dict(), "epoch": at.epoch, "step": at.step, "best_epe": at.best_epe,
-            "config": cfg.to_dict(), "model_config": cfg.model_config().to_dict(), "rng": rngs, "metrics": row}
+            "config": cfg.to_dict(), "model_config": cfg.model_config().to_dict(), "rng": rngs, "metrics": row,
+            "dry_run": bool(dry_run)}
 
 
 class RunLog:
@@ -704,15 +852,17 @@ class RunLog:
     checkpoints and the printed lines (the other processes write nothing). `resumed`: the position
     of the checkpoint a resumed run starts from, whose later rows and scalars are dropped."""
 
-    def __init__(self, run_dir: Path, cfg: TrainConfig, ctx: Dist, resumed: Position | None = None):
+    def __init__(self, run_dir: Path, cfg: TrainConfig, ctx: Dist, resumed: Position | None = None,
+                 dry_run: bool = False):
         self.run_dir, self.cfg, self.main = run_dir, cfg, ctx.main
         if not self.main:
             return
         columns = ["epoch", "step", "lr", "bn_momentum", *(f"train_{t}" for t in loss_names(cfg)),
                    "val_epe", "val_acc05", "val_acc10", "val_ade", "val_outliers", "val_epe_zero",
                    "train_samples_per_s", "epoch_time_s"]
-        run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
+        if dry_run:  # marks the folder: never resumed, replaced by the next dry run
+            write_atomic(run_dir / "DRY_RUN", "a --dry-run of python -m fast.train: not a run to resume\n")
+        write_atomic(run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
         self.csv = MetricsCSV(run_dir / "metrics.csv", columns, keep_epochs=None if resumed is None else resumed.epoch)
         self.writer = SummaryWriter(log_dir=str(run_dir / "tensorboard"), purge_step=None if resumed is None else resumed.step)
 
@@ -735,9 +885,9 @@ class RunLog:
                 self.writer.add_scalar(k.replace("_", "/", 1) if k.startswith(("train_", "val_")) else f"opt/{k}",
                                        v, row["step"])
         self.writer.flush()
-        atomic_save(ckpt, self.run_dir / "last.pt")
+        save_torch(ckpt, self.run_dir / "last.pt")
         if improved:
-            atomic_save(ckpt, self.run_dir / "best.pt")
+            save_torch(ckpt, self.run_dir / "best.pt")
         self.say(f"epoch {row['epoch']}/{self.cfg.epochs}: loss {row['train_loss']:.4f}  val EPE {row['val_epe']:.4f} "
                  f"(zero flow {row['val_epe_zero']:.4f})  ACC05 {100 * row['val_acc05']:.1f} %  "
                  f"{row['train_samples_per_s']:.1f} samples/s")
@@ -763,11 +913,10 @@ def verdict(rows: list[tuple[str, dict[str, float]]]) -> str:
 # --------------------------------------------------------------------------------------------------
 # command line
 # --------------------------------------------------------------------------------------------------
-RESUME_OVERRIDES = ("epochs", "workers", "threads", "device", "val_samples")  # may change on --resume
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="python -m fast.train", description="\n\n".join(__doc__.split("\n\n")[:4]),
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="Defaults are FlowNet3D's recipe; [quick: ...] is what the no-argument run on the built-in "
@@ -777,7 +926,8 @@ def build_parser() -> argparse.ArgumentParser:
                              "flownet3d (default with --data: FlowNet3D's recipe); explicit options override it")
     parser.add_argument("--resume", metavar="RUN_DIR", default=None,
                         help=f"continue the run in RUN_DIR from its last.pt with its config.json (only "
-                             f"{', '.join('--' + k.replace('_', '-') for k in RESUME_OVERRIDES)} may change)")
+                             f"{', '.join('--' + k.replace('_', '-') for k in RESUME_OVERRIDES)} may change, "
+                             f"--epochs only upwards; a --dry-run folder is not resumed)")
     parser.add_argument("--dry-run", action="store_true",
                         help="one batch through everything (data, forward, loss, backward, step, validation, "
                              "checkpoint, logs), written to <run name>-dry-run/")
@@ -830,7 +980,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         if fixed:
             raise ValueError(f"--resume keeps the run's config; these options cannot change: "
                              f"{', '.join('--' + k.replace('_', '-') for k in fixed)}")
-        return TrainConfig.from_dict({**json.loads(cfg_path.read_text()), **given})
+        return TrainConfig.from_dict({**_saved_config(Path(args.resume)), **given})
     preset = getattr(args, "preset", "flownet3d" if "data" in given else "quick")
     if preset == "quick" and not hasattr(args, "preset"):
         print("no --data: the quick run on the built-in synthetic data (a scaled-down FlowNet3D, --preset quick; "
@@ -844,7 +994,7 @@ def main(argv: list[str] | None = None) -> TrainResult:
     try:
         cfg = config_from_args(args)
         return train(cfg, resume=args.resume, dry_run=args.dry_run, progress=False if args.no_progress else None)
-    except ValueError as e:
+    except USER_ERRORS as e:
         parser.error(str(e))
     finally:
         if dist.is_initialized():

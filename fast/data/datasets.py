@@ -293,6 +293,19 @@ class _PairDataset(Dataset):
                 raise ValueError(f"root: every file of {root} failed validation")
             self.files = good
 
+    def check(self) -> None:
+        """Read every file once (as `__getitem__` will): the first bad one is a `ValueError` naming
+        it and counting the others, so a broken file is found before training, not when first drawn."""
+        bad = []
+        for f in self.files:
+            try:
+                self._load(f)
+            except ValueError as exc:
+                bad.append(str(exc))
+        if bad:
+            more = f" (and {len(bad) - 1} more bad file(s))" if len(bad) > 1 else ""
+            raise ValueError(bad[0] + more)
+
     def _min_points(self) -> int:
         """The fewest points a frame may have (each subclass's sampling draws `npoints` from it)."""
         return self.npoints
