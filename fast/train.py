@@ -228,14 +228,18 @@ class TrainConfig:
         return f"{data}-{self.input}-{self.loss}-n{self.npoints}-b{self.batch_size}-e{self.epochs}-s{self.seed}"
 
 
-#: The built-in quick run (`python -m fast.train` with neither --data nor --preset): FlowNet3D's
-#: recipe on smaller problems so that it finishes in minutes on 2 CPU cores: 160 + 32 generated pairs
-#: of 1024 points a frame, 256 drawn per frame, the point hierarchy of `FlowNet3DConfig.small()`
-#: (npoint 128 64 16 8, flow-embedding k 16; radii and layer widths unchanged), batch 8 (twice the
-#: steps of batch 16 for the same work), 24 epochs with the learning-rate and BatchNorm steps every 8.
-#: Doubling the radii for the sparser clouds was tried and did worse (held-out EPE 0.51 against 0.38).
-QUICK = dict(synthetic_train=160, synthetic_test=32, synthetic_points=1024, npoints=256, sa_npoints=(128, 64, 16, 8),
-             embedding_k=16, epochs=24, batch_size=8, lr_decay_epochs=8, workers=0)
+#: The built-in quick run (`python -m fast.train` with neither --data nor --preset): XYZ-FlowNet3D++
+#: (`xyz` input, loss l2+pp+cos) with FlowNet3D's recipe on smaller problems, so that it ends below
+#: zero flow within 10 minutes on 2 CPU cores: 640 + 64 generated pairs of 1024 points a frame in the
+#: central half of the image (`--synthetic-crop 0.5`: 4x denser views, the flow large against the
+#: point spacing), 256 drawn per frame, the point hierarchy of `FlowNet3DConfig.small()` (npoint 128
+#: 64 16 8, flow-embedding k 16; radii and layer widths unchanged), batch 8, 20 epochs with the
+#: learning-rate and BatchNorm steps every 8, and the network measuring lengths in decimetres
+#: (`--length-unit 0.1`; FlowNet3D's 1 m leaves it at zero flow's EPE for thousands of steps:
+#: benchmarks/results/plateau.md). Doubling the radii for the sparse clouds did worse (0.51 vs 0.38).
+QUICK = dict(synthetic_train=640, synthetic_test=64, synthetic_points=1024, synthetic_crop=0.5, npoints=256,
+             input="xyz", sa_npoints=(128, 64, 16, 8), embedding_k=16, length_unit=0.1, epochs=20, batch_size=8,
+             lr_decay_epochs=8, workers=0)
 PRESETS = {"flownet3d": {}, "quick": QUICK}
 
 
