@@ -12,7 +12,7 @@ import torch.nn.functional as F
 
 from ._checks import as_int, as_positive, as_tensor, check_finite
 from .refine import check_field, check_pair, refine_energy, voxel_grid
-from .tsdf import _sdf_gradient, _trilinear, check_volume
+from .tsdf import sdf_gradient_unchecked, trilinear_unchecked, check_volume
 
 
 def data_energy(phi_live, phi_global, u) -> torch.Tensor:
@@ -29,8 +29,8 @@ def data_energy_grad(phi_live, phi_global, u) -> torch.Tensor:
 def _data_grad(phi_live, phi_global, u):
     x = (voxel_grid(phi_live.shape, phi_live) + u).reshape(-1, 3)            # (N, 3)
     live = phi_live[..., None]
-    residual = _trilinear(live, x)[:, 0] - phi_global.reshape(-1)             # (N,)
-    return (residual[:, None] * _trilinear(live, x, derivative=True)[:, 0]).reshape(u.shape)
+    residual = trilinear_unchecked(live, x)[:, 0] - phi_global.reshape(-1)             # (N,)
+    return (residual[:, None] * trilinear_unchecked(live, x, derivative=True)[:, 0]).reshape(u.shape)
 
 
 def _forward_diff(f: torch.Tensor, axis: int) -> torch.Tensor:
@@ -88,20 +88,20 @@ def level_set_energy(phi_live, u, omega_s=0.2, target=1.0) -> torch.Tensor:
     phi_live = check_volume(phi_live, "phi_live")
     u = check_field(u, phi_live, "u")
     x = (voxel_grid(phi_live.shape, phi_live) + u).reshape(-1, 3)
-    g = _trilinear(_sdf_gradient(phi_live), x)
+    g = trilinear_unchecked(sdf_gradient_unchecked(phi_live), x)
     return 0.5 * omega_s * ((g.norm(dim=1) - target) ** 2).sum()
 
 
 def level_set_energy_grad(phi_live, u, omega_s=0.2, target=1.0) -> torch.Tensor:
     """omega_s (|g| - target) H^T g / |g| with g the interpolated gradient and H its exact derivative."""
     phi_live = check_volume(phi_live, "phi_live")
-    return _level_set_grad(phi_live, _sdf_gradient(phi_live), check_field(u, phi_live, "u"), omega_s, target)
+    return _level_set_grad(phi_live, sdf_gradient_unchecked(phi_live), check_field(u, phi_live, "u"), omega_s, target)
 
 
 def _level_set_grad(phi_live, G, u, omega_s, target):
     x = (voxel_grid(phi_live.shape, phi_live) + u).reshape(-1, 3)            # (N, 3)
-    g = _trilinear(G, x)                                                      # (N, 3)
-    H = _trilinear(G, x, derivative=True)                                     # (N, 3 components, 3 axes)
+    g = trilinear_unchecked(G, x)                                                      # (N, 3)
+    H = trilinear_unchecked(G, x, derivative=True)                                     # (N, 3 components, 3 axes)
     norm = g.norm(dim=1)
     scale = torch.where(norm > 1e-12, omega_s * (norm - target) / norm.clamp(min=1e-12), torch.zeros_like(norm))
     return (scale[:, None] * torch.einsum("nca,nc->na", H, g)).reshape(u.shape)
@@ -125,12 +125,12 @@ class _Sampler:
     r"""The data and level-set gradients of the solvers in one pass, on component-major fields `(3, X, Y, Z)`.
 
     Both terms sample at the same points :math:`\mathbf x + \mathbf u`: :math:`\psi_l` and its exact
-    derivative (data term), :math:`G = \nabla\psi_l` (central differences, `_sdf_gradient`) and its exact
+    derivative (data term), :math:`G = \nabla\psi_l` (central differences, `sdf_gradient_unchecked`) and its exact
     derivative H (level-set term). So the four channels :math:`V = [\psi_l, G_0, G_1, G_2]` are stacked,
     `(4, X, Y, Z)`, once per solve, and per iteration one gather (int32 indices below 2^31) of the 8
     corners of each point's cell in every channel fetches all of them; the value and the three axis
     derivatives of each channel's interpolant come from lerps along z, then y, then x (the cell, the clamping and the
-    `inside` mask of `fast.tsdf._trilinear`, so the same functions; the sums run in another order, so
+    `inside` mask of `fast.tsdf.trilinear_unchecked`, so the same functions; the sums run in another order, so
     they agree to rounding). With :math:`r = \psi_l(\mathbf x + \mathbf u) - \psi_g(\mathbf x)`,
     :math:`\mathbf g` the interpolated G and :math:`s = \omega_s (|\mathbf g| - 1) / |\mathbf g|`
     (0 where :math:`|\mathbf g| \le 10^{-12}`), the two gradients summed, along axis b, are
@@ -148,7 +148,7 @@ class _Sampler:
         N = X * Y * Z
         self.shape = (X, Y, Z)
         self.omega_s = float(omega_s)
-        self.volume = torch.cat([psi_l[None], _sdf_gradient(psi_l).permute(3, 0, 1, 2)]).reshape(-1)  # (4N,)
+        self.volume = torch.cat([psi_l[None], sdf_gradient_unchecked(psi_l).permute(3, 0, 1, 2)]).reshape(-1)  # (4N,)
         self.target = psi_g.reshape(X * Y, Z)                                  # (rows, Z)
         self.index = torch.int32 if 4 * N < 2 ** 31 else torch.int64
         rows = torch.arange(X * Y, device=dev)

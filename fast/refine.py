@@ -3,7 +3,7 @@
 Fields `v` are `(X, Y, Z, 3)` tensors in voxel units. `refine_field` gathers the band (voxels inside
 both truncation bands, observed in both when weights are given) once, by flat index, and iterates on it
 alone, so an iteration costs O(band), not O(volume); the gradient of phi_live at x + v is interpolated
-from central differences taken on the fly at the cell's corners (`_trilinear_with_gradient`), so no
+from central differences taken on the fly at the cell's corners (`trilinear_with_gradient`), so no
 (X, Y, Z, 3) gradient volume is built either.
 """
 from __future__ import annotations
@@ -13,7 +13,7 @@ import math
 import torch
 
 from ._checks import as_int, as_positive, as_tensor, check_finite
-from .tsdf import _shaped_volume, _trilinear, _trilinear_with_gradient, check_max_weight, check_volume, finite_range
+from .tsdf import check_volume_shape, trilinear_unchecked, trilinear_with_gradient, check_max_weight, check_volume, finite_range
 
 _SLAB = 1 << 18        # voxels per pass of the band test (a few MiB of temporaries)
 _BAND_CHUNK = 1 << 13  # band voxels iterated together (their temporaries and phi's cells stay in the L2 cache)
@@ -55,14 +55,14 @@ def _checked_band(phi_live, phi_global, weight_live=None, weight_global=None):
     max(|phi_l|, |phi_g|) - 1 < 0 and -min(w_l, w_g) < 0, folded into max(max|phi| - 1, -min w) < 0,
     which is exact (t - 1 < 0 iff t < 1 for floats) and cheaper than boolean ops on the CPU."""
     names = ["phi_live", "phi_global"]
-    vols = [_shaped_volume(phi_live, "phi_live"), _shaped_volume(phi_global, "phi_global")]
+    vols = [check_volume_shape(phi_live, "phi_live"), check_volume_shape(phi_global, "phi_global")]
     if vols[1].shape != vols[0].shape:
         raise ValueError(f"phi_global has shape {tuple(vols[1].shape)} but phi_live has {tuple(vols[0].shape)}; "
                          "they must match")
     vols[1] = vols[1].to(vols[0].device, vols[0].dtype)
     for w, name in ((weight_live, "weight_live"), (weight_global, "weight_global")):
         if w is not None:
-            w = _shaped_volume(w, name)
+            w = check_volume_shape(w, name)
             if w.shape != vols[0].shape:
                 raise ValueError(f"{name} has shape {tuple(w.shape)} but phi_live has {tuple(vols[0].shape)}; "
                                  "they must match")
@@ -109,7 +109,7 @@ def refine_energy(phi_live, phi_global, v, mask=None) -> torch.Tensor:
     v = check_field(v, phi_live)
     flat, idx = _band(_check_mask(mask, phi_live))
     x = idx.T.to(v.dtype) + v.reshape(-1, 3).index_select(0, flat)           # (M, 3)
-    residual = _trilinear(phi_live[..., None], x)[:, 0] - phi_global.reshape(-1).index_select(0, flat)
+    residual = trilinear_unchecked(phi_live[..., None], x)[:, 0] - phi_global.reshape(-1).index_select(0, flat)
     return 0.5 * (residual ** 2).sum()
 
 
@@ -128,7 +128,7 @@ def refine_energy_grad(phi_live, phi_global, v, mask=None) -> torch.Tensor:
 
 def _band_grad(live: torch.Tensor, target: torch.Tensor, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """Eq. 8 on M band voxels: live (X, Y, Z), x (3, M) voxel coordinates, v (3, M), target (M,) -> (3, M)."""
-    value, grad = _trilinear_with_gradient(live, x + v)                       # phi_live(x + v), grad phi_live(x + v)
+    value, grad = trilinear_with_gradient(live, x + v)                       # phi_live(x + v), grad phi_live(x + v)
     return (value - target) * grad                                            # (3, M)
 
 
@@ -166,7 +166,7 @@ def warp_volume(phi, v) -> torch.Tensor:
     out = phi.clone(memory_format=torch.contiguous_format)
     if flat.numel():
         coords = idx.T.to(phi.dtype) + v.reshape(-1, 3).index_select(0, flat)  # (M, 3) voxel coordinates
-        out.view(-1).index_copy_(0, flat, _trilinear(phi[..., None], coords)[:, 0])
+        out.view(-1).index_copy_(0, flat, trilinear_unchecked(phi[..., None], coords)[:, 0])
     return out
 
 

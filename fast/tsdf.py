@@ -37,7 +37,9 @@ def finite_range(x: torch.Tensor, name: str) -> tuple[float, float]:
     return lo, hi
 
 
-def _shaped_volume(volume, name: str, channels: bool = False) -> torch.Tensor:
+def check_volume_shape(volume, name: str, channels: bool = False) -> torch.Tensor:
+    """`check_volume` without the finiteness pass: a floating `(X, Y, Z)` (or `(X, Y, Z, C)`) tensor
+    with every side at least 2, for callers that check the values themselves."""
     vol = as_tensor(volume, name)
     if vol.dim() != (4 if channels else 3) or min(vol.shape[:3]) < 2:
         want = "(X, Y, Z, C)" if channels else "(X, Y, Z)"
@@ -47,15 +49,15 @@ def _shaped_volume(volume, name: str, channels: bool = False) -> torch.Tensor:
 
 def check_volume(volume, name: str, channels: bool = False) -> torch.Tensor:
     """A finite floating `(X, Y, Z)` (or `(X, Y, Z, C)`) tensor with every side at least 2."""
-    vol = _shaped_volume(volume, name, channels)
+    vol = check_volume_shape(volume, name, channels)
     finite_range(vol, name)
     return vol
 
 
 def check_tsdf(tsdf, weight) -> tuple[torch.Tensor, torch.Tensor]:
-    tsdf = _shaped_volume(tsdf, "tsdf")
+    tsdf = check_volume_shape(tsdf, "tsdf")
     t_lo, t_hi = finite_range(tsdf, "tsdf")
-    weight = _shaped_volume(weight, "weight")
+    weight = check_volume_shape(weight, "weight")
     w_lo, _ = finite_range(weight, "weight")
     if weight.shape != tsdf.shape:
         raise ValueError(f"weight has shape {tuple(weight.shape)} but tsdf has {tuple(tsdf.shape)}; they must match")
@@ -337,8 +339,10 @@ def integrate_tsdf(tsdf, weight, depth, K, cam_to_world, origin, voxel_size, tru
 
 # --- interpolation and gradients -------------------------------------------------------------------
 
-def _trilinear(volume: torch.Tensor, coords: torch.Tensor, derivative: bool = False) -> torch.Tensor:
-    """Trilinear value `(N, C)` (or its coordinate derivative `(N, C, 3)`) of a `(X, Y, Z, C)` volume."""
+def trilinear_unchecked(volume: torch.Tensor, coords: torch.Tensor, derivative: bool = False) -> torch.Tensor:
+    """Trilinear value `(N, C)` (or its coordinate derivative `(N, C, 3)`) of a `(X, Y, Z, C)` volume at
+    voxel coordinates `(N, 3)` clamped into it: `trilinear_sample` / `trilinear_derivative` on
+    checked tensors of one dtype and device."""
     X, Y, Z, C = volume.shape
     size = torch.tensor([X, Y, Z], dtype=coords.dtype, device=coords.device)
     clamped = torch.minimum(torch.clamp(coords, min=0.0), size - 1)           # (N, 3)
@@ -363,8 +367,8 @@ def _trilinear(volume: torch.Tensor, coords: torch.Tensor, derivative: bool = Fa
     return torch.stack(out, dim=-1)                                           # (N, C, 3)
 
 
-def _trilinear_with_gradient(phi: torch.Tensor, coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """`_trilinear(phi, p)[:, 0]` and `_trilinear(_sdf_gradient(phi), p).T` at the points p = `coords.T`
+def trilinear_with_gradient(phi: torch.Tensor, coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """`trilinear_unchecked(phi, p)[:, 0]` and `trilinear_unchecked(sdf_gradient_unchecked(phi), p).T` at the points p = `coords.T`
     of an `(X, Y, Z)` volume, `coords` `(3, N)`: `(N,)` and `(3, N)`, without the `(X, Y, Z, 3)`
     gradient volume. Points along the last axis, so every elementwise step runs over N contiguous values.
 
@@ -381,7 +385,7 @@ def _trilinear_with_gradient(phi: torch.Tensor, coords: torch.Tensor) -> tuple[t
     X, Y, Z = phi.shape
     dev, dt = coords.device, coords.dtype
     size = torch.tensor([[X], [Y], [Z]], dtype=dt, device=dev)
-    clamped = torch.minimum(torch.clamp(coords, min=0.0), size - 1)           # (3, N), as _trilinear
+    clamped = torch.minimum(torch.clamp(coords, min=0.0), size - 1)           # (3, N), as trilinear_unchecked
     lower = torch.minimum(torch.floor(clamped), size - 2)
     f = clamped - lower                                                       # (3, N) in [0, 1]
     L = lower.long()
@@ -427,18 +431,19 @@ def _as_channels(volume) -> tuple[torch.Tensor, bool]:
 def trilinear_sample(volume, coords_vox) -> torch.Tensor:
     """Trilinear interpolation at voxel coordinates `(N, 3)`, clamped to [0, n - 1]: `(N,)` or `(N, C)`."""
     vol, scalar = _as_channels(volume)
-    out = _trilinear(vol, _coords(coords_vox, vol))
+    out = trilinear_unchecked(vol, _coords(coords_vox, vol))
     return out[:, 0] if scalar else out
 
 
 def trilinear_derivative(volume, coords_vox) -> torch.Tensor:
     """Exact derivative of `trilinear_sample` with respect to the coordinates: `(N, 3)` or `(N, C, 3)`."""
     vol, scalar = _as_channels(volume)
-    out = _trilinear(vol, _coords(coords_vox, vol), derivative=True)
+    out = trilinear_unchecked(vol, _coords(coords_vox, vol), derivative=True)
     return out[:, 0] if scalar else out
 
 
-def _sdf_gradient(phi: torch.Tensor) -> torch.Tensor:
+def sdf_gradient_unchecked(phi: torch.Tensor) -> torch.Tensor:
+    """`sdf_gradient` of a checked `(X, Y, Z)` volume (`check_volume`), without the checks."""
     grad = torch.empty(phi.shape + (3,), dtype=phi.dtype, device=phi.device)  # (X, Y, Z, 3)
     for axis in range(3):
         p = phi.movedim(axis, 0)
@@ -451,7 +456,7 @@ def _sdf_gradient(phi: torch.Tensor) -> torch.Tensor:
 
 def sdf_gradient(volume) -> torch.Tensor:
     """Central differences per voxel (one-sided at the border), `(X, Y, Z, 3)`, TSDF units per voxel."""
-    return _sdf_gradient(check_volume(volume, "volume"))
+    return sdf_gradient_unchecked(check_volume(volume, "volume"))
 
 
 # --- ray casting ------------------------------------------------------------------------------------
@@ -496,7 +501,7 @@ def raycast(tsdf, weight, K, cam_to_world, height, width, origin, voxel_size):
         t = t_near[active, None] + k * step                                   # (A, S)
         p = (o + t[..., None] * d[active, None] - origin) / voxel_size        # (A, S, 3) voxel coords
         flat = p.reshape(-1, 3)
-        f = _trilinear(values, flat)[:, 0].reshape(t.shape)                   # (A, S)
+        f = trilinear_unchecked(values, flat)[:, 0].reshape(t.shape)                   # (A, S)
         ok = _all_corners(observed, flat).reshape(t.shape)
         pair = k[:, :-1]                                                      # pair number of (s, s + 1)
         crossing = ok[:, :-1] & ok[:, 1:] & (f[:, :-1] > 0) & (f[:, 1:] <= 0) & (pair < n_pairs[active, None])
@@ -514,7 +519,7 @@ def raycast(tsdf, weight, K, cam_to_world, height, width, origin, voxel_size):
     hit = torch.isfinite(t_hit)
     if bool(hit.any()):
         ph = o + t_hit[hit, None] * d[hit]
-        g = _trilinear(_sdf_gradient(tsdf), (ph - origin) / voxel_size)
+        g = trilinear_unchecked(sdf_gradient_unchecked(tsdf), (ph - origin) / voxel_size)
         norm = g.norm(dim=1, keepdim=True)
         points[hit] = ph
         normals[hit] = torch.where(norm > 1e-12, g / norm.clamp(min=1e-12), -d[hit])
