@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 
 from ._checks import as_batched, as_batched_mask, as_positive, same_batch, same_shape
-from .neighbours import _knn
+from .neighbours import knn_unchecked
 
 
 def _safe_norm(v: torch.Tensor) -> torch.Tensor:
@@ -87,7 +87,7 @@ def point_to_plane_loss(pc1, pred, pc2, normals2, mask=None, anchor="pred", gt=N
             query = pc1 + gt.to(**like)  # (B, N, 3)
         else:
             query = w.detach()
-        _, j = _knn(pc2, query, 1)  # (B, N, 1)
+        _, j = knn_unchecked(pc2, query, 1)  # (B, N, 1)
     b, n, _ = pred.shape
     gather = j.expand(b, n, 3)  # (B, N, 3)
     q = torch.gather(pc2, 1, gather)  # (B, N, 3): pc2_j

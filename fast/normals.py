@@ -5,7 +5,7 @@ import numpy as np
 import torch
 
 from ._checks import as_batched, as_int, check_finite
-from .neighbours import _knn
+from .neighbours import knn_unchecked
 
 
 def _as_viewpoint(viewpoint) -> torch.Tensor:
@@ -99,7 +99,7 @@ def estimate_normals(points, k=16, viewpoint=(0.0, 0.0, 0.0)):
         raise ValueError(f"viewpoint must have shape (3,) or ({b}, 3), got {tuple(view.shape)}")
     check_finite(view, "viewpoint")
     with torch.no_grad():
-        _, idx = _knn(points, points, k)  # (B, N, k)
+        _, idx = knn_unchecked(points, points, k)  # (B, N, k)
     if torch.is_grad_enabled() and points.requires_grad:
         nb = torch.gather(points, 1, idx.reshape(b, n * k, 1).expand(b, n * k, 3)).view(b, n, k, 3)  # (B, N, k, 3)
         centred = nb - nb.mean(dim=2, keepdim=True)  # (B, N, k, 3)

@@ -1,9 +1,10 @@
 """The code paths of `fast.neighbours` that small parity cases do not reach, checked against `reference`.
 
 - FPS's two-level argmax (clouds of >= 1024 points, padded to a multiple of the group size);
-- queries split over several chunks, the last one ragged (the chunk size is patched down);
-- both ball-query paths (CPU: Z-order boxes against x-slabs; accelerators: certified matrix-product
-  prefilter), which must agree exactly with each other and with the reference;
+- queries split over several chunks, the last one ragged (the chunk sizes are patched down);
+- both searches of ball query and kNN (the chunked default, certified matrix-product prefilter;
+  the CPU's Z-order block search, `fast.neighbours_blocks`), which must agree exactly with each
+  other and with the reference;
 - kNN candidate selection with heavy ties (an integer grid, `k` up to `N`);
 - kNN distances differentiable when a coordinate requires a gradient, 0 (not NaN) at distance 0;
 - the same results on CUDA, when there is one.
@@ -16,6 +17,7 @@ import torch
 
 import fast
 import fast.neighbours as fn
+import fast.neighbours_blocks as fb
 import reference
 
 
@@ -40,36 +42,38 @@ def test_fps_duplicates_large_cloud_distinct_and_reference():
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_chunked_ball_query_and_knn_match_reference(monkeypatch, dtype):
     monkeypatch.setattr(fn, "_CHUNK_ELEMENTS", 3 * 2 * 300)  # 3 query rows per chunk; 50 = 16 * 3 + 2
+    monkeypatch.setattr(fb, "_GROUP_ELEMENTS", 3 * 2 * 300)  # the block search in small groups too
     pts = np.stack([cloud(3, 300), cloud(4, 300)])
     qs = np.stack([cloud(5, 50), cloud(6, 50)])
     if dtype == torch.float32:  # compare where float32 rounding cannot move a point across
         pts, qs = pts.astype(np.float32).astype(np.float64), qs.astype(np.float32).astype(np.float64)
     p, q = torch.from_numpy(pts).to(dtype), torch.from_numpy(qs).to(dtype)
-    bq = fast.ball_query(p, q, 3.0, 8).numpy()
-    dist, idx = fast.knn(p, q, 7)
-    for b in range(2):
-        np.testing.assert_array_equal(bq[b], reference.ball_query(pts[b], qs[b], 3.0, 8))
-        rd, ri = reference.knn(pts[b], qs[b], 7)
-        np.testing.assert_array_equal(idx[b].numpy(), ri)
-        np.testing.assert_allclose(dist[b].numpy(), rd, rtol=1e-6 if dtype == torch.float32 else 1e-14)
+    for bq, (dist, idx) in ((fn.ball_query_chunked(p, q, 3.0, 8), fn.knn_chunked(p, q, 7)),
+                            (fast.ball_query(p, q, 3.0, 8), fast.knn(p, q, 7))):  # the block search on CPU
+        for b in range(2):
+            np.testing.assert_array_equal(bq[b].numpy(), reference.ball_query(pts[b], qs[b], 3.0, 8))
+            rd, ri = reference.knn(pts[b], qs[b], 7)
+            np.testing.assert_array_equal(idx[b].numpy(), ri)
+            np.testing.assert_allclose(dist[b].numpy(), rd, rtol=1e-6 if dtype == torch.float32 else 1e-14)
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_ball_query_paths_agree(dtype):
+def test_block_search_equals_chunked_search(dtype):
     rng = np.random.default_rng(11)
     pts = torch.from_numpy(np.stack([cloud(12, 2000), cloud(13, 2000)])).to(dtype)
     centers = pts[:, rng.choice(2000, 300, replace=False)] + torch.from_numpy(rng.normal(0, 0.3, (2, 300, 3))).to(dtype)
     radius = 1.0
-    r2 = torch.tensor(radius * radius, dtype=dtype)
-    slabs = torch.empty(2, 300, 16, dtype=torch.int64)
-    dense = torch.empty_like(slabs)
-    fn._ball_query_slabs(pts, centers, radius, r2, slabs)
-    fn._ball_query_dense(pts, centers, radius, r2, dense)
-    assert torch.equal(slabs, dense)
-    assert len(torch.unique(slabs[:, :, 1:] != slabs[:, :, :1])) == 2  # some balls full, some padded
+    blocks = fb.ball_query_blocks(pts, centers, torch.tensor(radius * radius, dtype=dtype), 16)
+    chunked = fn.ball_query_chunked(pts, centers, radius, 16)
+    assert torch.equal(blocks, chunked)
+    assert len(torch.unique(blocks[:, :, 1:] != blocks[:, :, :1])) == 2  # some balls full, some padded
     if dtype == torch.float64:
         for b in range(2):
-            np.testing.assert_array_equal(slabs[b].numpy(), reference.ball_query(pts[b].numpy(), centers[b].numpy(), radius, 16))
+            np.testing.assert_array_equal(blocks[b].numpy(), reference.ball_query(pts[b].numpy(), centers[b].numpy(), radius, 16))
+    for k in (1, 3, 16, 40):  # each block size and bound of `_knn_config`
+        for queries in (centers, pts):  # other points, and the points themselves (their Morton order reused)
+            (d_blocks, i_blocks), (d_chunked, i_chunked) = fb.knn_blocks(pts, queries, k), fn.knn_chunked(pts, queries, k)
+            assert torch.equal(i_blocks, i_chunked) and torch.equal(d_blocks, d_chunked), k
 
 
 @pytest.mark.parametrize("k", [1, 3, 10, 27, 64])
