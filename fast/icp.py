@@ -1,7 +1,7 @@
 """Point-to-plane ICP in torch (twin of reference/icp.py, paper Eq. 1).
 
 Two exact, radius-limited nearest-neighbour searches, both built once per call on `dst`:
-- `KDTreeSearch` (the CPU default): SciPy's cKDTree, queried again only for the points whose match the
+- `kdtree_search` (the CPU default): SciPy's cKDTree, queried again only for the points whose match the
   triangle inequality cannot prove unchanged since their last query (see its docstring).
 - `HashGrid` / `nearest_within` (any device, pure torch): uniform grids of cell sides max_distance,
   max_distance / 2, ..., down to about two points per occupied cell. A query searches the 27 cells
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree  # SciPy is a dependency of the project; no torch kernel here
 
 from ._checks import as_int, as_points, as_positive, as_tensor
 from .camera import check_pose
@@ -201,12 +202,11 @@ class _ReusingSearch:
         return dist.to(queries.dtype), index
 
 
-def KDTreeSearch(dst: torch.Tensor, max_distance: float) -> _ReusingSearch:
+def kdtree_search(dst: torch.Tensor, max_distance: float) -> _ReusingSearch:
     """The CPU correspondence search: SciPy's cKDTree over `dst` (built once), k = 2 queries up to
     2 max_distance, with the certified reuse of `_ReusingSearch`. A tie at a query (r1 = r2) goes to
     the lower of the two indices returned (so the lower index of any two-way tie; the tree picks the
     two among three or more)."""
-    from scipy.spatial import cKDTree  # SciPy is a dependency of the project; no torch kernel here
     tree = cKDTree(dst.detach().cpu().double().numpy())
     workers = torch.get_num_threads()                                         # the same cores torch may use
     bound = 2.0 * max_distance
@@ -223,7 +223,7 @@ def KDTreeSearch(dst: torch.Tensor, max_distance: float) -> _ReusingSearch:
     return _ReusingSearch(dst, query, torch.float64)
 
 
-def GridSearch(dst: torch.Tensor, max_distance: float) -> _ReusingSearch:
+def grid_search(dst: torch.Tensor, max_distance: float) -> _ReusingSearch:
     """The torch correspondence search (any device): `HashGrid` levels over `dst`, with the certified
     reuse of `_ReusingSearch`; distances in the dtype of the points."""
     grids = _grids(dst, max_distance)
@@ -256,9 +256,9 @@ def point_to_plane_icp(src, dst, dst_normals, init=None, iterations=20, max_dist
     if search not in ("auto", "grid", "kdtree"):
         raise ValueError(f"search must be 'auto', 'grid' or 'kdtree', got {search!r}")
     if search == "kdtree" or (search == "auto" and src.device.type == "cpu"):
-        match = KDTreeSearch(dst, max_distance)
+        match = kdtree_search(dst, max_distance)
     else:
-        match = GridSearch(dst, max_distance)
+        match = grid_search(dst, max_distance)
     info = {}
     for it in range(1, iterations + 1):
         Tc = T.to(src.dtype)

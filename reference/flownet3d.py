@@ -3,8 +3,9 @@ r"""FlowNet3D's forward pass in eval mode, NumPy float64, one layer (one equatio
 The TF `model_concat_upsa` of FlowNet3D (Liu, Qi & Guibas, CVPR 2019), the network FlowNet3D++
 trains (SPEC.md, "FlowNet3D"); the numbers are `FlowNet3DConfig` (`flownet3d_config.py`). Weights
 come as ``params``, the fast model's ``state_dict`` names mapped to arrays
-(``{k: v.numpy() for k, v in model.state_dict().items()}``, or `load_npz` of `fast.flownet3d.save_npz`'s
-file). BatchNorm uses its running statistics (eval mode).
+(``{k: v.numpy() for k, v in model.state_dict().items()}``, or the ``params`` that
+`flownet3d_config.read_weights_npz` reads from `fast.flownet3d.save_npz`'s file). BatchNorm uses
+its running statistics (eval mode).
 
 Notation: :math:`x_i` a point of the level being computed, :math:`x_j` a neighbour, :math:`f` features,
 :math:`h` a `shared_mlp`, :math:`[\cdot, \cdot]` concatenation in TF's channel order. Channels-last:
@@ -17,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ._checks import as_float_array, as_int, as_points, as_positive, same_length
-from .flownet3d_config import FlowNet3DConfig, parameter_shapes, read_weights_npz
+from .flownet3d_config import FlowNet3DConfig, parameter_shapes
 from .neighbours import ball_query, farthest_point_sample, interpolate_three_nn, knn
 
 
@@ -268,9 +269,3 @@ def flownet3d_forward(params, pc1, pc2, feat1=None, feat2=None, config: FlowNet3
     u = up(3, l1_xyz1, l2_xyz1, l1_f1, u)                             # U_1
     g = feature_propagation(pc1, l1_xyz1, feat1, u, mlp_layers(p, "fp.mlp"), eps)
     return unit * flow_head(g, mlp_layers(p, "head.mlp"), p["head.conv.weight"], p["head.conv.bias"], eps)
-
-
-def load_npz(path) -> tuple[dict, FlowNet3DConfig]:
-    """(params, config) from a ``.npz`` written by ``fast.flownet3d.save_npz``, without torch; pass
-    both to `flownet3d_forward`. Format: `flownet3d_config.read_weights_npz`."""
-    return read_weights_npz(path)

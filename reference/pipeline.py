@@ -186,7 +186,7 @@ def flownet_flow(params, config: PipelineConfig, frame: int = 0, model_config=No
 
     on `npoints` sampled points of each cloud; the flow of every live point is the three-NN
     interpolation of the sampled ones. `frame` seeds the sampling (with `config.seed`). `params` and
-    `model_config` as `reference.flownet3d.load_npz` returns them; the model must be the `xyz` variant
+    `model_config` as `reference.flownet3d_config.read_weights_npz` returns them; the model must be the `xyz` variant
     (the input is depth only).
     """
     if model_config is not None and model_config.in_channels != 0:

@@ -22,8 +22,8 @@ from fast.flownet3d import (
     SharedMLP,
     bn_momentum_at, flownet3d_forward as fast_forward, load_npz, load_params, save_npz,
 )
-from reference.flownet3d import check_params, flownet3d_forward, load_npz as reference_load_npz, mlp_layers
-from reference.flownet3d_config import parameter_shapes
+from reference.flownet3d import check_params, flownet3d_forward, mlp_layers
+from reference.flownet3d_config import parameter_shapes, read_weights_npz
 
 N = 256            # points a frame in these tests
 VARIANTS = ("xyz", "rgb")
@@ -327,7 +327,7 @@ def test_npz_round_trip_for_fast_and_reference(tmp_path):
     loaded = load_npz(path).double().eval()
     assert loaded.config == model.config
     np.testing.assert_array_equal(run(loaded, pc1, pc2, f1, f2), run(model, pc1, pc2, f1, f2))
-    params, config = reference_load_npz(path)                                     # NumPy alone
+    params, config = read_weights_npz(path)                                     # NumPy alone
     assert config == model.config
     want = run(model, pc1, pc2, f1, f2)
     got = flownet3d_forward(params, pc1, pc2, f1, f2, config)
@@ -337,7 +337,7 @@ def test_npz_round_trip_for_fast_and_reference(tmp_path):
 def test_bad_weights_files_name_the_file(tmp_path):
     corrupt = tmp_path / "corrupt.npz"
     corrupt.write_bytes(b"not a zip archive")
-    for load in (load_npz, reference_load_npz):
+    for load in (load_npz, read_weights_npz):
         with pytest.raises(ValueError, match="corrupt.npz"):
             load(corrupt)
     plain = tmp_path / "plain.npz"

@@ -249,7 +249,7 @@ def test_grid_nearest_is_exact_within_the_radius(seed, radius):
     assert np.array_equal(i.numpy()[near], want[near])
 
 
-@pytest.mark.parametrize("kind", ["KDTreeSearch", "GridSearch"])
+@pytest.mark.parametrize("kind", ["kdtree_search", "grid_search"])
 @settings(max_examples=6)
 @given(seed=st.integers(0, 2**32 - 1), radius=st.floats(0.02, 0.3))
 def test_icp_searches_with_certified_reuse_are_exact_at_every_step(kind, seed, radius):
@@ -274,7 +274,7 @@ def test_icp_searches_with_certified_reuse_are_exact_at_every_step(kind, seed, r
         np.testing.assert_allclose(d.numpy()[near], dist.min(axis=1)[near], atol=1e-12)
 
 
-@pytest.mark.parametrize("kind", ["KDTreeSearch", "GridSearch"])
+@pytest.mark.parametrize("kind", ["kdtree_search", "grid_search"])
 def test_icp_searches_reuse_most_answers_under_small_moves(kind):
     import fast.icp
     rng = np.random.default_rng(0)
