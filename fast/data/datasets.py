@@ -75,6 +75,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch.utils.data import Dataset
 
 from .._checks import as_int, as_positive
@@ -101,6 +102,21 @@ def load_pair(path, npoints: int | None = None, max_bad_fraction: float = 0.01) 
     if npoints is not None:
         npoints = as_int(npoints, "npoints", low=1)
     max_bad_fraction = as_positive(max_bad_fraction, "max_bad_fraction", allow_zero=True)
+    raw, arrays = _read_npz(path)
+    fmt, (pc1, pc2, feat1, feat2, flow), mask = _pair_arrays(path, arrays)
+    pc1, pc2, feat1, feat2, flow, mask = _drop_non_finite(path, max_bad_fraction, pc1, pc2, feat1, feat2, flow, mask)
+    for n, frame in ((pc1.shape[0], 1), (pc2.shape[0], 2)):
+        if n == 0 or (npoints is not None and n < npoints):
+            raise ValueError(f"{path}: frame {frame} has {n} valid points, fewer than npoints={npoints or 1}")
+    f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+    return {
+        "format": fmt, "pc1": f64(pc1), "pc2": f64(pc2), "feat1": f64(feat1), "feat2": f64(feat2),
+        "flow": f64(flow), "mask": np.ascontiguousarray(mask), "sha": hashlib.blake2b(raw, digest_size=20).hexdigest(),
+    }
+
+
+def _read_npz(path: Path) -> tuple[bytes, dict[str, np.ndarray]]:
+    """The file's bytes and every array in it, decompressed (so corruption shows here), or a `ValueError`."""
     try:
         raw = path.read_bytes()
     except OSError as exc:
@@ -113,9 +129,14 @@ def load_pair(path, npoints: int | None = None, max_bad_fraction: float = 0.01) 
         raise ValueError(f"{path}: not an .npz archive (a single .npy array?)")
     try:
         with npz:
-            arrays = {key: npz[key] for key in npz.files}  # decompresses everything: corruption shows here
+            return raw, {key: npz[key] for key in npz.files}
     except (zipfile.BadZipFile, zlib.error, OSError, EOFError, ValueError, KeyError) as exc:
         raise ValueError(f"{path}: not a readable .npz file ({type(exc).__name__}: {exc})") from None
+
+
+def _pair_arrays(path: Path, arrays: dict) -> tuple[str, tuple, np.ndarray]:
+    """`(format, (pc1, pc2, feat1, feat2, flow), mask)` of a file's arrays, the format told by its keys,
+    every shape and dtype checked (KITTI: zero features, every point valid)."""
     if all(k in arrays for k in FT3D_KEYS):
         fmt = "ft3d"
         pc1, pc2, flow = arrays["points1"], arrays["points2"], arrays["flow"]
@@ -151,8 +172,12 @@ def load_pair(path, npoints: int | None = None, max_bad_fraction: float = 0.01) 
             raise ValueError(f"{path}: {name} has {arr.shape[0]} rows but {names[0]} has {pc1.shape[0]}")
     if feat2.shape[0] != pc2.shape[0]:
         raise ValueError(f"{path}: {names[3]} has {feat2.shape[0]} rows but {names[1]} has {pc2.shape[0]}")
+    return fmt, (pc1, pc2, feat1, feat2, flow), mask
 
-    # Non-finite rows: drop a few (with a warning), refuse many.
+
+def _drop_non_finite(path: Path, max_bad_fraction: float, pc1, pc2, feat1, feat2, flow, mask):
+    """The arrays without their non-finite rows: a few dropped with a warning, more than
+    `max_bad_fraction` of a frame a `ValueError` (the file is broken, not noisy)."""
     keep1 = np.isfinite(pc1).all(1) & np.isfinite(feat1).all(1) & np.isfinite(flow).all(1)
     keep2 = np.isfinite(pc2).all(1) & np.isfinite(feat2).all(1)
     for keep, frame in ((keep1, 1), (keep2, 2)):
@@ -164,19 +189,12 @@ def load_pair(path, npoints: int | None = None, max_bad_fraction: float = 0.01) 
                 f"{path}: {bad} of {keep.size} rows of frame {frame} are non-finite (NaN or inf), more than "
                 f"max_bad_fraction={max_bad_fraction:g}; the file is broken (leave it out, e.g. check_files=True)"
             )
-        warnings.warn(f"{path}: dropped {bad} non-finite row(s) of frame {frame} out of {keep.size}", stacklevel=2)
+        warnings.warn(f"{path}: dropped {bad} non-finite row(s) of frame {frame} out of {keep.size}", stacklevel=3)
     if not keep1.all():
         pc1, feat1, flow, mask = pc1[keep1], feat1[keep1], flow[keep1], mask[keep1]
     if not keep2.all():
         pc2, feat2 = pc2[keep2], feat2[keep2]
-    for n, frame in ((pc1.shape[0], 1), (pc2.shape[0], 2)):
-        if n == 0 or (npoints is not None and n < npoints):
-            raise ValueError(f"{path}: frame {frame} has {n} valid points, fewer than npoints={npoints or 1}")
-    f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
-    return {
-        "format": fmt, "pc1": f64(pc1), "pc2": f64(pc2), "feat1": f64(feat1), "feat2": f64(feat2),
-        "flow": f64(flow), "mask": np.ascontiguousarray(mask), "sha": hashlib.blake2b(raw, digest_size=20).hexdigest(),
-    }
+    return pc1, pc2, feat1, feat2, flow, mask
 
 
 # ----------------------------------------------------------------------------------------------
@@ -201,8 +219,6 @@ def full_cloud_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
     minutes each, against milliseconds here). Runs once per file, in NumPy float64.
     Returns (N, 3) float32 unit vectors.
     """
-    from scipy.spatial import cKDTree
-
     k = min(k, points.shape[0])
     _, idx = cKDTree(points).query(points, k)                        # (N, k) ascending distance
     nbrs = points[idx.reshape(points.shape[0], k)]                   # (N, k, 3)
