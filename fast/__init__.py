@@ -8,10 +8,10 @@ from .normals import estimate_normals
 from .losses import combined_loss, cosine_loss, l2_loss, point_to_plane_loss, squared_l2_loss
 from .metrics import scene_flow_metrics
 
-# --- model (issue 3): add imports below this line
+# --- the network
 from .flownet3d import FlowNet3D, FlowNet3DConfig, flownet3d_forward
 
-# --- reconstruction core (issue 4): add imports below this line
+# --- dynamic reconstruction
 from .camera import check_depth, check_intrinsics, check_pose, depth_to_points, project_to_depth
 from .icp import point_to_plane_icp
 from .tsdf import (
@@ -23,6 +23,7 @@ from .baselines import (
     data_energy, data_energy_grad, killing_energy, killing_energy_grad, killing_fusion, level_set_energy,
     level_set_energy_grad, sobolev_fusion, sobolev_kernel,
 )
+# --- depth-frame files (fast.data.io)
 from .data.io import read_depth, read_intrinsics, read_mask, read_pose, write_depth
 
 __version__ = "0.1.0"

@@ -12,14 +12,14 @@ from .losses import (
 )
 from .metrics import scene_flow_metrics
 
-# --- model (issue 3): add `from .flownet3d import ...` below this line
+# --- the network
 from .flownet3d_config import FlowNet3DConfig, parameter_shapes
 from .flownet3d import (
     batch_norm, conv1x1, feature_propagation, flow_embedding, flow_head, flownet3d_forward, set_abstraction,
     set_upconv, shared_mlp,
 )
 
-# --- reconstruction core (issue 4): add imports below this line
+# --- dynamic reconstruction
 from .camera import check_depth, check_intrinsics, check_pose, depth_to_points, project_to_depth
 from .icp import point_to_plane_icp
 from .tsdf import (

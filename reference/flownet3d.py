@@ -196,9 +196,6 @@ def mlp_layers(p: dict, prefix: str) -> list:
     return layers
 
 
-_mlp = mlp_layers  # the name tutorials/02_flownet3d_layers.py imports
-
-
 def flownet3d_forward(params, pc1, pc2, feat1=None, feat2=None, config: FlowNet3DConfig | None = None):
     r"""FlowNet3D in eval mode: the flow of each point of ``pc1`` towards ``pc2``.
 

@@ -118,7 +118,7 @@ def test_normals_are_the_full_cloud_normals_facing_the_camera_and_cached(ft3d_di
 @settings(max_examples=6)
 @given(seed=st.integers(0, 2**31 - 1), k=st.integers(3, 20))
 def test_full_cloud_normals_is_fast_estimate_normals(seed, k):
-    """The k-d-tree precompute and the foundation's brute-force estimator agree (a curved, noisy cloud)."""
+    """The k-d-tree precompute and fast.estimate_normals agree (a curved, noisy cloud)."""
     rng = np.random.default_rng(seed)
     ang = rng.uniform(0, 2 * np.pi, (300, 2))
     pts = np.c_[np.cos(ang[:, 0]) * 2, np.sin(ang[:, 0]) * 2, 5 + ang[:, 1]] + rng.normal(0, 0.01, (300, 3))

@@ -46,7 +46,7 @@ from reference import (
     FlowNet3DConfig, feature_propagation, flow_embedding, flow_head, flownet3d_forward, parameter_shapes,
     set_abstraction, set_upconv,
 )
-from reference.flownet3d import _mlp  # the list of ConvBN layers under one state_dict prefix
+from reference.flownet3d import mlp_layers  # the list of ConvBN layers under one state_dict prefix
 
 # %% [markdown]
 # ## The input: a pair in FlowNet3D's FlyingThings3D format
@@ -100,14 +100,14 @@ rows = []
 
 def sa(level, xyz, feats, name):
     out = set_abstraction(xyz, feats, config.sa_npoints[level], config.sa_radii[level], config.sa_nsamples[level],
-                          _mlp(params, f"sa{level + 1}.mlp"), eps)
+                          mlp_layers(params, f"sa{level + 1}.mlp"), eps)
     rows.append((name, f"{out[0].shape[0]} points", out[1].shape[1]))
     return out
 
 
 def up(i, xyz_dense, xyz_sparse, skip, feats, name):
-    out = set_upconv(xyz_dense, xyz_sparse, skip, feats, config.upconv_k, _mlp(params, f"up{i}.mlp"),
-                     _mlp(params, f"up{i}.mlp2"), eps)
+    out = set_upconv(xyz_dense, xyz_sparse, skip, feats, config.upconv_k, mlp_layers(params, f"up{i}.mlp"),
+                     mlp_layers(params, f"up{i}.mlp2"), eps)
     rows.append((name, f"{out.shape[0]} points", out.shape[1]))
     return out
 
@@ -117,16 +117,16 @@ l1_xyz1, l1_f1 = sa(0, pc1, rgb1, "sa1, frame 1")
 l2_xyz1, l2_f1 = sa(1, l1_xyz1, l1_f1, "sa2, frame 1")
 l1_xyz2, l1_f2 = sa(0, pc2, rgb2, "sa1, frame 2 (same weights)")
 l2_xyz2, l2_f2 = sa(1, l1_xyz2, l1_f2, "sa2, frame 2 (same weights)")
-emb = flow_embedding(l2_xyz1, l2_xyz2, l2_f1, l2_f2, config.embedding_k, _mlp(params, "embedding.mlp"), eps)
+emb = flow_embedding(l2_xyz1, l2_xyz2, l2_f1, l2_f2, config.embedding_k, mlp_layers(params, "embedding.mlp"), eps)
 rows.append(("flow embedding", f"{emb.shape[0]} points", emb.shape[1]))
 l3_xyz, l3_f = sa(2, l2_xyz1, emb, "sa3 (on the embedding)")
 l4_xyz, l4_f = sa(3, l3_xyz, l3_f, "sa4")
 u3 = up(1, l3_xyz, l4_xyz, l3_f, l4_f, "set upconv 1 (level 4 -> 3)")
 u2 = up(2, l2_xyz1, l3_xyz, np.concatenate([l2_f1, emb], axis=-1), u3, "set upconv 2 (3 -> 2)")
 u1 = up(3, l1_xyz1, l2_xyz1, l1_f1, u2, "set upconv 3 (2 -> 1)")
-g = feature_propagation(pc1, l1_xyz1, rgb1, u1, _mlp(params, "fp.mlp"), eps)
+g = feature_propagation(pc1, l1_xyz1, rgb1, u1, mlp_layers(params, "fp.mlp"), eps)
 rows.append(("feature propagation (1 -> 0)", f"{g.shape[0]} points", g.shape[1]))
-flow_layers = flow_head(g, _mlp(params, "head.mlp"), params["head.conv.weight"], params["head.conv.bias"], eps)
+flow_layers = flow_head(g, mlp_layers(params, "head.mlp"), params["head.conv.weight"], params["head.conv.bias"], eps)
 rows.append(("head", f"{flow_layers.shape[0]} points", flow_layers.shape[1]))
 print(table(rows, ("layer", "points", "channels")))
 

@@ -208,15 +208,14 @@ def default_cache_dir() -> Path:
 
 
 def full_cloud_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
-    r"""`fast.estimate_normals`'s estimator for clouds of any size, with a k-d tree: O(N log N).
+    r"""`fast.estimate_normals`'s estimator in NumPy float64 with SciPy's k-d tree, for whole files.
 
     For each point, its `k` nearest neighbours (the point included) with mean :math:`\bar p`; the
     normal is the eigenvector of the smallest eigenvalue of
     :math:`\sum_j (p_j - \bar p)(p_j - \bar p)^\top`, flipped to face the camera at the origin. The
-    same estimator as `fast.estimate_normals` (the tests check they agree), but that one searches
-    neighbours by brute force, quadratic in N: right for a batch of 2048 points, far too slow to
-    precompute 20k FlyingThings3D frames of 8192 points or KITTI frames of 40-90k (seconds to
-    minutes each, against milliseconds here). Runs once per file, in NumPy float64.
+    same estimator as `fast.estimate_normals` (the tests check they agree); this one runs once per
+    file, outside any training graph, on the full frame-2 cloud (8192 FlyingThings3D points, 40-90k
+    for KITTI) while a DataLoader worker reads the file, with no torch in the way.
     Returns (N, 3) float32 unit vectors.
     """
     k = min(k, points.shape[0])
