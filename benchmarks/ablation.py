@@ -128,7 +128,7 @@ def pct(values) -> str:
 def machine() -> str:
     cpu = "unknown CPU"
     try:
-        cpu = next(l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name"))
+        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
     except (OSError, StopIteration):
         pass
     import torch
@@ -184,8 +184,8 @@ def main(argv=None) -> None:
         with ThreadPoolExecutor(max_workers=args.jobs) as pool:
             dirs = dict(zip(jobs, pool.map(lambda j: train_one(args, data, *j), jobs)))
 
-    table, kitti_table, curves, epochs_to = {}, {}, {}, {}
-    for (loss, seed), d in dirs.items():
+    table, kitti_table, curves = {}, {}, {}
+    for (loss, _seed), d in dirs.items():
         hist = read_csv(d / "metrics.csv")
         curves.setdefault(loss, []).append([float(r["val_epe"]) for r in hist])
         table.setdefault(loss, []).append(evaluate(d, data, "ft3d", "test"))
@@ -225,7 +225,7 @@ def main(argv=None) -> None:
     if zero:
         lines += ["", f"Zero-flow baseline on the same pairs: EPE {zero['epe']:.4f} m, ACC(0.10) {100 * zero['acc10']:.2f} %."]
     if kitti_table:
-        lines += ["", f"## KITTI (sample 000002 of ../shared/data/kitti_sf2015, converted by `fast.data.prepare_kitti`; "
+        lines += ["", "## KITTI (sample 000002 of ../shared/data/kitti_sf2015, converted by `fast.data.prepare_kitti`; "
                       "one scene, so a noisy figure)", "",
                   "| loss | outliers % | EPE (m) | ADE (deg) | ACC(0.10) % | paper outliers / EPE / ADE |",
                   "| --- | --- | --- | --- | --- | --- |"]
@@ -248,7 +248,7 @@ def main(argv=None) -> None:
         lines.append(f"| {loss} | " + " | ".join(f"{v:.4f}" for v in mean) + f" | {hit[0] + 1 if hit.size else '-'} |")
     summary = {loss: {k: [r["model"][k] for r in table[loss]] for k in METRICS} for loss in args.losses}
     (args.out / f"ablation_{args.input}.json").write_text(json.dumps(
-        {"test": summary, "kitti": {l: [r["model"] for r in v] for l, v in kitti_table.items()},
+        {"test": summary, "kitti": {loss: [r["model"] for r in v] for loss, v in kitti_table.items()},
          "curves": curves, "wall_s": wall}, indent=1) + "\n")
     md = args.out / ("ablation.md" if args.input == "xyz" else f"ablation_{args.input}.md")
     write_keeping_findings(md, lines + [""])   # the hand-written reading (## Findings ...) is kept

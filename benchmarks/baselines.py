@@ -112,7 +112,8 @@ def main(argv=None) -> int:
         "Scene: two sphere TSDFs (radius n/4, truncation 4 voxels, normalised to [-1, 1]), the live one shifted by "
         "(1.3, -0.7, 0.4) voxels; default parameters; `min_update=0` so that every iteration runs. fast runs in "
         "float32, the reference in float64.", "",
-        "| solver | volume | reference (s / iteration) | fast (s / iteration) | reference / fast | a 1-iteration call, set-up included: reference, fast (s) "
+        "| solver | volume | reference (s / iteration) | fast (s / iteration) | reference / fast "
+        "| a 1-iteration call, set-up included: reference, fast (s) "
         "| max abs(u_fast - u_ref), fast in float64 / float32 (voxels; max abs(u) in brackets) |",
         "| --- | --- | ---: | ---: | ---: | ---: | ---: |",
     ]
@@ -130,7 +131,8 @@ def main(argv=None) -> int:
         "float32 (as timed). The float32 gap is not the solvers' arithmetic: the derivative of a trilinear "
         "interpolant jumps across cell faces, and where a component of u is below float32's resolution of x + u "
         "(the Sobolev smoothing and the Killing term's Laplacian spread updates of ~1e-6 voxel next to the "
-        "truncation band; e.g. u_z = -8e-7 at z = 19 after one SobolevFusion iteration at 24^3), float32 rounds the point onto the face and takes the other cell's one-sided derivative (psi "
+        "truncation band; e.g. u_z = -8e-7 at z = 19 after one SobolevFusion iteration at 24^3), float32 rounds "
+        "the point onto the face and takes the other cell's one-sided derivative (psi "
         "truncated on one side: a different gradient there); the implementation before this one (commit 9200dde^), measured "
         "at 16^3, 24^3 and 64^3, gives the same float32 field to 1e-8.",
         "- `--threads 1` is the default: on this shared, oversubscribed 2-core machine torch's second thread waits "

@@ -306,12 +306,17 @@ def main(argv=None) -> None:
             return run
 
         losses = {
-            "l2_loss": (lambda: fast.l2_loss(pred, ag), lambda b: (reference.l2_loss(pred_np[b], gt_2k[b]), reference.l2_loss_grad(pred_np[b], gt_2k[b]))),
-            "squared_l2_loss": (lambda: fast.squared_l2_loss(pred, ag), lambda b: (reference.squared_l2_loss(pred_np[b], gt_2k[b]), reference.squared_l2_loss_grad(pred_np[b], gt_2k[b]))),
+            "l2_loss": (lambda: fast.l2_loss(pred, ag),
+                        lambda b: (reference.l2_loss(pred_np[b], gt_2k[b]), reference.l2_loss_grad(pred_np[b], gt_2k[b]))),
+            "squared_l2_loss": (lambda: fast.squared_l2_loss(pred, ag),
+                                lambda b: (reference.squared_l2_loss(pred_np[b], gt_2k[b]),
+                                           reference.squared_l2_loss_grad(pred_np[b], gt_2k[b]))),
             "point_to_plane_loss": (lambda: fast.point_to_plane_loss(a1, pred, a2, an),
                                     lambda b: (reference.point_to_plane_loss(pc1_2k[b], pred_np[b], pc2_2k[b], n2[b]),
                                                reference.point_to_plane_loss_grad(pc1_2k[b], pred_np[b], pc2_2k[b], n2[b]))),
-            "cosine_loss": (lambda: fast.cosine_loss(pred, ag), lambda b: (reference.cosine_loss(pred_np[b], gt_2k[b]), reference.cosine_loss_grad(pred_np[b], gt_2k[b]))),
+            "cosine_loss": (lambda: fast.cosine_loss(pred, ag),
+                            lambda b: (reference.cosine_loss(pred_np[b], gt_2k[b]),
+                                       reference.cosine_loss_grad(pred_np[b], gt_2k[b]))),
             "combined_loss": (lambda: fast.combined_loss(a1, pred, ag, a2, an),
                               lambda b: (reference.combined_loss(pc1_2k[b], pred_np[b], gt_2k[b], pc2_2k[b], n2[b]),
                                          reference.combined_loss_grad(pc1_2k[b], pred_np[b], gt_2k[b], pc2_2k[b], n2[b]))),
@@ -323,7 +328,8 @@ def main(argv=None) -> None:
             got = float(single(*args1))
             want = float(ref_fn(0)[0])
             add(f"{name} fwd+bwd, 2048 points", fwd_bwd(fast_fn), None, "-",
-                lambda: [ref_fn(b) for b in range(rc)], f"cloud 0: |fast - ref| / ref {abs(got - want) / abs(want):.1e}")
+                lambda ref_fn=ref_fn: [ref_fn(b) for b in range(rc)],
+                f"cloud 0: |fast - ref| / ref {abs(got - want) / abs(want):.1e}")
 
     load_after = os.getloadavg()
     write(args, rows, rc, load_before, load_after, dev)

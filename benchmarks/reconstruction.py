@@ -109,7 +109,8 @@ def write_report(a, table, timing, seconds, argv) -> None:
              f"Command: `python benchmarks/reconstruction.py {' '.join(map(str, argv))}` "
              f"({seconds / 60:.1f} min)", "",
              f"Machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, "
-             f"torch {torch.__version__}, {'CUDA ' + torch.cuda.get_device_name() if torch.cuda.is_available() else 'CPU only'}", "",
+             f"torch {torch.__version__}, "
+             f"{'CUDA ' + torch.cuda.get_device_name() if torch.cuda.is_available() else 'CPU only'}", "",
              f"Sequences: `fast.data.sequences`, {a.frames} frames each, seed {a.seed}, 640x480 Snoopy camera, "
              f"every {a.downsample}. pixel; volume {a.volume}^3 at {a.voxel * 1000:g} mm; 30 refinement "
              "iterations; baselines to their stopping rule (largest update < 0.01 voxel) or their cap of 100 iterations.", "",
@@ -117,10 +118,10 @@ def write_report(a, table, timing, seconds, argv) -> None:
              "parentheses; the last row averages the sequences' means):", "",
              "| sequence | " + " | ".join(labels) + " |", "|---" * (len(labels) + 1) + "|"]
     for n in names:
-        cells = [f"{table[(n, l)]['mesh_error_mm']['mean']:.3f} ({table[(n, l)]['mesh_error_mm']['median']:.3f})"
-                 if table[(n, l)] else "no checkpoint" for l in labels]
+        cells = [f"{table[(n, lab)]['mesh_error_mm']['mean']:.3f} ({table[(n, lab)]['mesh_error_mm']['median']:.3f})"
+                 if table[(n, lab)] else "no checkpoint" for lab in labels]
         lines.append(f"| {n} | " + " | ".join(cells) + " |")
-    means = [[table[(n, l)]["mesh_error_mm"]["mean"] for n in names if table[(n, l)]] for l in labels]
+    means = [[table[(n, lab)]["mesh_error_mm"]["mean"] for n in names if table[(n, lab)]] for lab in labels]
     lines.append("| **mean** | " + " | ".join(f"**{sum(m) / len(m):.3f}**" if len(m) == len(names) else "-"
                                              for m in means) + " |")
     lines += ["", "For orientation, the paper's Table 3 (real KillingFusion data, its own trained models; "
@@ -133,8 +134,8 @@ def write_report(a, table, timing, seconds, argv) -> None:
                       f"{timing['config']['volume']}^3 at 3 mm, 640x480, ground-truth flow): "
                       f"{timing['fps']:.3f} frames/s; share of each step: {share}."]
     write_keeping_findings(a.out, lines + [""])
-    (a.out.with_suffix(".json")).write_text(json.dumps({f"{n}|{l}": (s["mesh_error_mm"] if s else None)
-                                                        for (n, l), s in table.items()}, indent=2) + "\n")
+    (a.out.with_suffix(".json")).write_text(json.dumps({f"{n}|{lab}": (s["mesh_error_mm"] if s else None)
+                                                        for (n, lab), s in table.items()}, indent=2) + "\n")
     print(f"wrote {a.out}")
 
 

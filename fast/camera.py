@@ -29,7 +29,8 @@ def check_intrinsics(K, name: str = "K", like: torch.Tensor | None = None) -> to
     K = _matrix(K, name, (3, 3))
     k = K.detach().to("cpu", torch.float64)
     if k[0, 0] <= 0 or k[1, 1] <= 0:
-        raise ValueError(f"{name} must have positive focal lengths fx = K[0,0], fy = K[1,1], got {k[0, 0].item()}, {k[1, 1].item()}")
+        raise ValueError(f"{name} must have positive focal lengths fx = K[0,0], fy = K[1,1], "
+                         f"got {k[0, 0].item()}, {k[1, 1].item()}")
     if k[1, 0] != 0 or not torch.equal(k[2], torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)):
         raise ValueError(f"{name} must be a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {k.tolist()}")
     return K if like is None else K.to(like.device, like.dtype)

@@ -32,12 +32,12 @@ import math
 import sys
 import warnings
 from pathlib import Path
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 import torch
 
-from ._checks import as_batched, as_int, as_positive, same_batch
+from ._checks import as_int, as_positive
 from .flownet3d import predict_flow
 from .metrics import scene_flow_metrics
 

@@ -255,7 +255,7 @@ class SharedMLP(nn.Sequential):
                 for p, x, _ in blocks]                               # gathered, per centre, full
         grouped, small, full = ([b for b, t in zip(blocks, kind) if t == want] for want in range(3))
         parts, bias = [], conv.bias
-        for p, x, w in grouped + small:                              # W_q p_q (+ b) on the few rows
+        for _, x, w in grouped + small:                              # W_q p_q (+ b) on the few rows
             parts.append(torch.addmm(bias, x.reshape(-1, x.shape[-1]), w.T).view(*x.shape[:-1], -1)
                          if bias is not None else x @ w.T)
             bias = None

@@ -204,7 +204,7 @@ class TrainConfig:
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
+    def from_dict(cls, d: dict) -> TrainConfig:
         """Inverse of `to_dict`; unknown keys are an error, missing ones take the defaults."""
         if not isinstance(d, dict):
             raise ValueError(f"a training config must be a dict, got {type(d).__name__}")
@@ -618,7 +618,7 @@ class RunFolder:
             os.close(self._fd)
             self._fd = None
 
-    def __enter__(self) -> "RunFolder":
+    def __enter__(self) -> RunFolder:
         return self
 
     def __exit__(self, *exc) -> None:

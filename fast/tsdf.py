@@ -368,7 +368,8 @@ def trilinear_unchecked(volume: torch.Tensor, coords: torch.Tensor, derivative: 
 
 
 def trilinear_with_gradient(phi: torch.Tensor, coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """`trilinear_unchecked(phi, p)[:, 0]` and `trilinear_unchecked(sdf_gradient_unchecked(phi), p).T` at the points p = `coords.T`
+    """`trilinear_unchecked(phi, p)[:, 0]` and `trilinear_unchecked(sdf_gradient_unchecked(phi), p).T`
+    at the points p = `coords.T`
     of an `(X, Y, Z)` volume, `coords` `(3, N)`: `(N,)` and `(3, N)`, without the `(X, Y, Z, 3)`
     gradient volume. Points along the last axis, so every elementwise step runs over N contiguous values.
 

@@ -37,7 +37,8 @@ def data_energy(phi_live, phi_global, u) -> float:
 
 
 def data_energy_grad(phi_live, phi_global, u) -> np.ndarray:
-    r""":math:`\partial E_{data} / \partial \mathbf u = (\phi_l(\mathbf x + \mathbf u) - \phi_c(\mathbf x))\, \nabla\tilde\phi_l(\mathbf x + \mathbf u)`,
+    r""":math:`\partial E_{data} / \partial \mathbf u
+    = (\phi_l(\mathbf x + \mathbf u) - \phi_c(\mathbf x))\, \nabla\tilde\phi_l(\mathbf x + \mathbf u)`,
 
     with :math:`\nabla\tilde\phi_l` the exact gradient of the trilinear interpolant (`trilinear_derivative`).
     """
@@ -104,7 +105,8 @@ def killing_energy_grad(u, omega_k=0.5, gamma=0.1) -> np.ndarray:
 # --- level-set term ---------------------------------------------------------------------------------
 
 def level_set_energy(phi_live, u, omega_s=0.2, target=1.0) -> float:
-    r""":math:`E_{level} = \tfrac{\omega_s}{2} \sum_{\mathbf x} \big(|\nabla\phi_l(\mathbf x + \mathbf u)| - t\big)^2`, t = `target`.
+    r""":math:`E_{level} = \tfrac{\omega_s}{2} \sum_{\mathbf x} \big(|\nabla\phi_l(\mathbf x + \mathbf u)| - t\big)^2`,
+    t = `target`.
 
     :math:`\nabla\phi_l` is the central-difference gradient (`sdf_gradient`) interpolated trilinearly.
     """

@@ -88,7 +88,8 @@ def project_to_depth(points_world, K, cam_to_world, height, width) -> np.ndarray
     r"""Z-buffer rendering of world points into an `(height, width)` depth map.
 
     Each point with camera depth z > 0 lands on its nearest pixel
-    :math:`(\lfloor u + \tfrac12 \rfloor, \lfloor v + \tfrac12 \rfloor)`, :math:`(u, v, 1)^\top \propto K R^\top (\mathbf x_w - \mathbf t)`;
+    :math:`(\lfloor u + \tfrac12 \rfloor, \lfloor v + \tfrac12 \rfloor)`,
+    :math:`(u, v, 1)^\top \propto K R^\top (\mathbf x_w - \mathbf t)`;
     points off the image are dropped; where several land on one pixel the smallest depth wins;
     pixels no point reaches are 0.
     """

@@ -147,7 +147,7 @@ class FlowNet3DConfig:
         return self.sa_npoints[0]
 
     @classmethod
-    def small(cls, features: str = "rgb", **overrides) -> "FlowNet3DConfig":
+    def small(cls, features: str = "rgb", **overrides) -> FlowNet3DConfig:
         """The paper's network scaled down for tests: clouds of >= 128 points (256 in the tests),
         npoint 1024 -> 128, 256 -> 64, 64 -> 16, 16 -> 8, flow-embedding k 64 -> 16; radii and
         widths unchanged."""
@@ -160,7 +160,7 @@ class FlowNet3DConfig:
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
     @classmethod
-    def from_dict(cls, d: dict) -> "FlowNet3DConfig":
+    def from_dict(cls, d: dict) -> FlowNet3DConfig:
         """Inverse of `to_dict`; unknown keys are an error (a typo must not fall back to a default)."""
         if not isinstance(d, dict):
             raise ValueError(f"config must be a dict, got {type(d).__name__}")
@@ -178,7 +178,7 @@ class FlowNet3DConfig:
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
-    def from_json(cls, text: str) -> "FlowNet3DConfig":
+    def from_json(cls, text: str) -> FlowNet3DConfig:
         try:
             d = json.loads(text)
         except json.JSONDecodeError as exc:

@@ -41,7 +41,7 @@ def point_to_plane_step(p, q, n) -> np.ndarray:
     return -np.linalg.pinv(J.T @ J) @ (J.T @ r)
 
 
-def point_to_plane_icp(src, dst, dst_normals, init=np.eye(4), iterations=20, max_distance=0.05,
+def point_to_plane_icp(src, dst, dst_normals, init=None, iterations=20, max_distance=0.05,
                        tolerance=1e-10, return_info=False):
     r"""Rigid transform aligning `src` to the surface sampled by (`dst`, `dst_normals`): paper Eq. 1.
 
@@ -60,6 +60,7 @@ def point_to_plane_icp(src, dst, dst_normals, init=np.eye(4), iterations=20, max
     dst = as_points(dst, "dst")
     dst_normals = as_points(dst_normals, "dst_normals")
     same_length(dst, dst_normals, "dst", "dst_normals")
+    init = np.eye(4) if init is None else init
     T = check_pose(as_float_array(init, "init", shape=(4, 4)), "init").copy()
     iterations = as_int(iterations, "iterations", low=1)
     max_distance = as_positive(max_distance, "max_distance")

@@ -181,7 +181,8 @@ def combined_loss(pc1, pred, gt, pc2, normals2, mask=None, lambda_pp: float = 1.
 
 
 def combined_loss_grad(pc1, pred, gt, pc2, normals2, mask=None, lambda_pp: float = 1.3, lambda_cos: float = 0.9) -> np.ndarray:
-    r""":math:`\nabla \mathcal L = \nabla \mathcal L_2 + \lambda_p \nabla \mathcal L_{pp} + \lambda_{\cos} \nabla \mathcal L_{\cos}`."""
+    r""":math:`\nabla \mathcal L = \nabla \mathcal L_2 + \lambda_p \nabla \mathcal L_{pp}
+    + \lambda_{\cos} \nabla \mathcal L_{\cos}`."""
     lp = as_positive(lambda_pp, "lambda_pp", allow_zero=True)
     lc = as_positive(lambda_cos, "lambda_cos", allow_zero=True)
     return (l2_loss_grad(pred, gt, mask)

@@ -79,7 +79,7 @@ class PipelineConfig:
     npoints: int = 2048                 # points per cloud the network sees (FlowNet3D: 2048)
     scale: tuple | None = None          # (sx, sy, sz) into the FlyingThings3D range; None = automatic
     baseline: str = "killing"           # flow source "none": "killing" or "sobolev"
-    baseline_iterations: int = 100      # cap of the baseline's iterations (it stops earlier once the largest update is < 0.01 voxel)
+    baseline_iterations: int = 100      # cap of the baseline's iterations (it stops earlier: largest update < 0.01 voxel)
     baseline_step: float = 0.1          # the baseline's gradient step (NOTES.md: 0.1, on voxel-unit distances)
     seed: int = 0                       # the point sampling for the network
 

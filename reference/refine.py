@@ -51,7 +51,8 @@ def band_mask(phi_live, phi_global, weight_live=None, weight_global=None) -> np.
 
 
 def refine_energy(phi_live, phi_global, v, mask=None) -> float:
-    r"""Paper Eq. 6: :math:`E(\Psi_V) = \tfrac12 \sum_{\mathbf x} \big(\phi_n(\mathbf x + \mathbf v) - \phi_{global}(\mathbf x)\big)^2`.
+    r"""Paper Eq. 6:
+    :math:`E(\Psi_V) = \tfrac12 \sum_{\mathbf x} \big(\phi_n(\mathbf x + \mathbf v) - \phi_{global}(\mathbf x)\big)^2`.
 
     Summed over `mask` (`(X, Y, Z)` bool; None = every voxel); :math:`\phi_n(\mathbf x + \mathbf v)` is trilinear.
     """
@@ -64,7 +65,9 @@ def refine_energy(phi_live, phi_global, v, mask=None) -> float:
 
 
 def refine_energy_grad(phi_live, phi_global, v, mask=None) -> np.ndarray:
-    r"""Paper Eq. 8: :math:`E'(\mathbf v) = \big(\phi_n(\mathbf x + \mathbf v) - \phi_{global}(\mathbf x)\big)\, \nabla\phi_n(\mathbf x + \mathbf v)`.
+    r"""Paper Eq. 8:
+    :math:`E'(\mathbf v) = \big(\phi_n(\mathbf x + \mathbf v) - \phi_{global}(\mathbf x)\big)\,
+    \nabla\phi_n(\mathbf x + \mathbf v)`.
 
     :math:`\nabla\phi_n(\mathbf x + \mathbf v)` is the central-difference gradient (`sdf_gradient`) sampled
     trilinearly at :math:`\mathbf x + \mathbf v`, as the paper writes it (it approximates, but is not exactly,
@@ -105,7 +108,8 @@ def refine_field(phi_live, phi_global, v0, iterations=30, step=0.1, weight_live=
 
 
 def warp_volume(phi, v) -> np.ndarray:
-    r"""The volume resampled along a vector field: :math:`\phi'(\mathbf x) = \phi(\mathbf x + \mathbf v(\mathbf x))`, trilinear."""
+    r"""The volume resampled along a vector field: :math:`\phi'(\mathbf x) = \phi(\mathbf x + \mathbf v(\mathbf x))`,
+    trilinear."""
     phi = check_volume(phi, "phi")
     v = check_field(v, phi.shape)
     return trilinear_sample(phi, (voxel_grid(phi.shape) + v).reshape(-1, 3)).reshape(phi.shape)

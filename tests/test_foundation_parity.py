@@ -10,7 +10,7 @@ tolerance, and check validity elsewhere.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import pytest

@@ -536,9 +536,9 @@ def test_pooling_before_the_last_batchnorm_keeps_values_and_gradients(mode, grou
     g_plain = torch.autograd.grad((want * weights).sum(), inputs + list(plain_mlp.parameters()))
     names = ["feats", "centre", "dx"] + [name for name, _ in fast_mlp.named_parameters()]
     for name, a, e in zip(names, g_fast, g_plain):
-        torch.testing.assert_close(a, e, rtol=1e-9, atol=1e-10, msg=lambda s: f"{name}: {s}")
+        torch.testing.assert_close(a, e, rtol=1e-9, atol=1e-10, msg=lambda s, name=name: f"{name}: {s}")
     for (name, a), e in zip(fast_mlp.named_buffers(), plain_mlp.buffers()):
-        torch.testing.assert_close(a, e, rtol=1e-12, atol=1e-12, msg=lambda s: f"{name}: {s}")
+        torch.testing.assert_close(a, e, rtol=1e-12, atol=1e-12, msg=lambda s, name=name: f"{name}: {s}")
     with torch.no_grad():                                           # the no-gradient path (amax only)
         torch.testing.assert_close(fast_mlp.eval().forward_pool(pieces), _plain_pool(plain_mlp.eval(), pieces),
                                    rtol=1e-12, atol=1e-12)

@@ -339,7 +339,7 @@ def test_level_set_gradient_matches_finite_differences(impl):
 
 def test_sobolev_kernel_inverts_the_operator():
     for impl in ("reference", "fast"):
-        s = _np(getattr(__import__(impl), "sobolev_kernel")(0.1, 7))
+        s = _np(__import__(impl).sobolev_kernel(0.1, 7))
         lap = sum(np.roll(s, sh, axis=a) for a in range(3) for sh in (-1, 1)) - 6 * s
         residual = s - 0.1 * lap
         delta = np.zeros_like(s)

@@ -106,7 +106,7 @@ def test_cast_agrees_with_trimesh_ray_intersection(seed, frame):
     np.testing.assert_allclose(ours["t"], want, rtol=1e-7)
 
 
-def _box_scene(camera2=(np.eye(3), np.zeros(3)), shift=(0.6, 0.0, 0.0)) -> synthetic.Scene:
+def _box_scene(camera2=None, shift=(0.6, 0.0, 0.0)) -> synthetic.Scene:
     """A 1 m cube 5 m ahead moving by `shift`, a wall at z = 10 and a floor 3 m down."""
     box = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
     t1 = np.array([0.0, 0.0, 5.0])
@@ -114,6 +114,7 @@ def _box_scene(camera2=(np.eye(3), np.zeros(3)), shift=(0.6, 0.0, 0.0)) -> synth
                           ((np.eye(3), t1), (np.eye(3), t1 + np.asarray(shift))), np.array([[1, 0, 0], [0, 1, 0.0]]), 0.2)
     wall = synthetic.Plane(np.array([0.0, 0.0, -1.0]), -10.0, np.array([[0.2, 0.2, 0.2], [0.8, 0.8, 0.8]]), 1.0)
     floor = synthetic.Plane(np.array([0.0, 1.0, 0.0]), -3.0, np.array([[0.1, 0.5, 0.1], [0.3, 0.3, 0.3]]), 1.0)
+    camera2 = (np.eye(3), np.zeros(3)) if camera2 is None else camera2
     return synthetic.Scene([mesh], [floor, wall], camera2, np.array([0.0, 0.0, -1.0]))
 
 

@@ -35,7 +35,7 @@ import numpy as np
 import matplotlib.pyplot as plt
 import torch
 
-from _tutorial import SMALL, pick, save, table
+from _tutorial import pick, save, table
 from fast.data.synthetic import generate
 from fast.train import TrainConfig, build_datasets, init_distributed, loss_terms, train
 from reference import combined_loss, scene_flow_metrics

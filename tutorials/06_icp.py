@@ -80,7 +80,8 @@ def pose_error(T: np.ndarray) -> tuple[float, float]:
 
 
 print(f"src {len(src)} points, dst {len(dst)} points; depth {src[:, 2].min():.2f}-{src[:, 2].max():.2f} m")
-print("ground-truth motion between the frames: %.3f deg, %.1f mm" % pose_error(np.eye(4)))
+deg, mm = pose_error(np.eye(4))
+print(f"ground-truth motion between the frames: {deg:.3f} deg, {mm:.1f} mm")
 
 # %% [markdown]
 # ## From a wrong start
@@ -145,7 +146,7 @@ if o3d is not None:
     D = np.linalg.inv(np.asarray(reg.transformation)) @ T
     open3d_gap = (float(np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1)))),
                   float(1000 * np.linalg.norm(D[:3, 3])))
-    print("ours vs Open3D: %.4f deg, %.3f mm" % open3d_gap)
+    print(f"ours vs Open3D: {open3d_gap[0]:.4f} deg, {open3d_gap[1]:.3f} mm")
 else:
     open3d_gap = None
     print("open3d is not installed: skipping the comparison")

@@ -41,7 +41,7 @@ from _tutorial import pick, save, shared_data, table
 from fast.data.io import read_depth, read_intrinsics, read_mask
 from reference import depth_to_points, estimate_normals
 from reference.icp import rodrigues
-from reference.tsdf import empty_volume, integrate_tsdf, raycast, sdf_gradient, trilinear_sample
+from reference.tsdf import empty_volume, integrate_tsdf, raycast, trilinear_sample
 
 data = shared_data("snoopy")
 

@@ -40,7 +40,7 @@ import numpy as np
 import matplotlib.pyplot as plt
 import trimesh
 
-from _tutorial import SMALL, pick, save, table
+from _tutorial import pick, save, table
 from fast.data.sequences import SequenceSpec, intrinsics, render_frame, rest_shape
 from reference import depth_to_points, extract_mesh, mesh_error
 from reference.pipeline import PipelineConfig, Reconstruction, downsample, oracle_flow

@@ -45,7 +45,8 @@ Decisions (where FlowNet3D's code is ambiguous or buggy):
   and evaluation scripts do; the mean is returned as ``offset``.
 * **Normals** (FlowNet3D++: "we pre-compute per-point surface normals"; used only by the loss, never
   as an input feature): `fast.estimate_normals`'s PCA over ``normals_k`` nearest neighbours (found
-  with a k-d tree, `full_cloud_normals`) on the *full* frame-2 cloud of the file, in camera coordinates before centring, each normal flipped to
+  with a k-d tree, `full_cloud_normals`) on the *full* frame-2 cloud of the file, in camera coordinates
+  before centring, each normal flipped to
   face the camera at the origin; then gathered at the sampled indices. Estimating on the full cloud
   (8192 points) rather than on the 2048 sampled ones gives the normals of the surface, not of a
   sparser sampling that changes every epoch. They are computed once per file and cached on disk as

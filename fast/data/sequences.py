@@ -126,7 +126,7 @@ class SequenceSpec:
     noise_std: float            # Gaussian depth noise (m) before millimetre rounding
 
     @classmethod
-    def from_seed(cls, shape: str, motion: str, frames: int, seed: int, noise_std: float = 0.0) -> "SequenceSpec":
+    def from_seed(cls, shape: str, motion: str, frames: int, seed: int, noise_std: float = 0.0) -> SequenceSpec:
         if shape not in SHAPES:
             raise ValueError(f"shape must be one of {SHAPES}, got {shape!r}")
         if motion not in MOTIONS:
