@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from ._checks import as_int, as_positive
-from .flownet3d import predict_flow
+from .inference import predict_flow
 from .metrics import scene_flow_metrics
 
 PROTOCOLS = ("flownet3d", "hpl")
@@ -98,7 +98,8 @@ def evaluate_model(model: torch.nn.Module, loader: Iterable[dict], device=None,
             feat1, feat2 = _features(batch, model, device)
             if feat1 is not None:
                 feat1, feat2 = feat1.to(dtype), feat2.to(dtype)
-            pred = predict_flow(model, pc1, pc2, feat1, feat2, reorderings, scale, generator)  # (B, N, 3)
+            pred = predict_flow(model, pc1, pc2, feat1, feat2, reorderings, scale, generator,
+                                npoints=max(pc1.shape[1], pc2.shape[1]))  # (B, N, 3), the clouds as loaded
             keep = mask.any(dim=1)  # (B,): a pair without any valid point has no metrics
             if not bool(keep.all()):
                 skipped += int((~keep).sum())
@@ -173,18 +174,31 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     return ckpt
 
 
-def load_state_strict(model: torch.nn.Module, state: dict, source: str = "checkpoint") -> None:
+def load_state_strict(model: torch.nn.Module, state: dict, source: str = "checkpoint", config: dict | None = None) -> None:
     """`model.load_state_dict(state)` that fails with a `ValueError` listing every missing or unexpected
-    key and every shape mismatch (pretrained weights that silently miss layers are a known trap)."""
+    key and every shape mismatch (pretrained weights that silently miss layers are a known trap), and,
+    for a `FlowNet3D`, every configuration field where the state dict's differs from the model's.
+
+    `config` (a checkpoint's ``model_config``) stands in for the configuration of a state dict written
+    before state dicts carried one."""
+    from .flownet3d import EXTRA_STATE_KEY
+
     own = model.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
+    state = dict(state)
+    if EXTRA_STATE_KEY in own and EXTRA_STATE_KEY not in state and config is not None:
+        state[EXTRA_STATE_KEY] = {"config": dict(config)}
+    arrays = lambda d: {k for k in d if k != EXTRA_STATE_KEY}
+    missing = sorted(arrays(own) - arrays(state))
+    unexpected = sorted(arrays(state) - arrays(own))
     shapes = sorted(f"{k}: {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
-                    for k in set(own) & set(state) if tuple(state[k].shape) != tuple(own[k].shape))
+                    for k in arrays(own) & arrays(state) if tuple(state[k].shape) != tuple(own[k].shape))
     if missing or unexpected or shapes:
         raise ValueError(f"{source} does not match the model: missing keys {missing}, unexpected keys "
                          f"{unexpected}, shape mismatches {shapes}")
-    model.load_state_dict(state, strict=True)
+    try:
+        model.load_state_dict(state, strict=True)
+    except ValueError as e:
+        raise ValueError(f"{source}: {e}") from None
 
 
 def trained_npoints(ckpt: dict) -> int | None:
@@ -199,10 +213,10 @@ def model_from_checkpoint(ckpt: dict, source: str = "checkpoint", device="cpu") 
 
     cfg = ckpt["model_config"]
     try:
-        model = FlowNet3D(FlowNet3DConfig(**cfg))
-    except TypeError as e:
+        model = FlowNet3D(FlowNet3DConfig.from_dict(cfg))
+    except (TypeError, ValueError) as e:
         raise ValueError(f"{source}: model_config {cfg} is not a FlowNet3DConfig: {e}") from e
-    load_state_strict(model, ckpt["model"], source)
+    load_state_strict(model, ckpt["model"], source, config=cfg)
     return model.to(device)
 
 

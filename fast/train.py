@@ -34,10 +34,10 @@ from __future__ import annotations
 
 import argparse
 import csv
-import io
 import ctypes
 import dataclasses
 import fcntl
+import io
 import json
 import math
 import os
@@ -55,6 +55,8 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler, Subset
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
+
+from reference.flownet3d_config import dataclass_from_dict  # the plain-table reader (no computation)
 
 from ._checks import as_int, as_positive
 from ._cli import USER_ERRORS, ArgumentParser
@@ -205,18 +207,8 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> TrainConfig:
-        """Inverse of `to_dict`; unknown keys are an error, missing ones take the defaults."""
-        if not isinstance(d, dict):
-            raise ValueError(f"a training config must be a dict, got {type(d).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown training config keys {unknown}; known keys: {sorted(known)}")
-        d = dict(d)
-        for key in ("sa_npoints", "sa_radii"):
-            if isinstance(d.get(key), list):
-                d[key] = tuple(d[key])
-        return cls(**d)
+        """Inverse of `to_dict`: unknown keys are an error, missing ones take the defaults."""
+        return dataclass_from_dict(cls, d, "training config")
 
     def run_name(self) -> str:
         """The run folder's name: `<data>-<input>-<loss>-n<points>-b<batch>-e<epochs>-s<seed>`."""

@@ -161,18 +161,8 @@ class FlowNet3DConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> FlowNet3DConfig:
-        """Inverse of `to_dict`; unknown keys are an error (a typo must not fall back to a default)."""
-        if not isinstance(d, dict):
-            raise ValueError(f"config must be a dict, got {type(d).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"config has unknown keys {unknown}; known keys: {sorted(known)}")
-
-        def tuples(v):
-            return tuple(tuples(x) for x in v) if isinstance(v, (list, tuple)) else v
-
-        return cls(**{k: tuples(v) for k, v in d.items()})
+        """Inverse of `to_dict` (`dataclass_from_dict`)."""
+        return dataclass_from_dict(cls, d, "config")
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
@@ -226,6 +216,24 @@ def parameter_shapes(config: FlowNet3DConfig) -> dict:
     shapes["head.conv.weight"] = (3, ch)
     shapes["head.conv.bias"] = (3,)
     return shapes
+
+
+def dataclass_from_dict(cls, d: dict, what: str = "config"):
+    """The dataclass `cls` from the plain dict its ``to_dict`` wrote: lists become tuples again,
+    missing keys take the defaults, and an unknown key is a `ValueError` naming it, `what` and the
+    known keys (a typo must not fall back to a default). A table of plain values like this module's
+    own (`fast.train.TrainConfig` reads its run configurations with it)."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{what} must be a dict, got {type(d).__name__}")
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise ValueError(f"{what} has unknown keys {unknown}; known keys: {sorted(known)}")
+
+    def tuples(v):
+        return tuple(tuples(x) for x in v) if isinstance(v, (list, tuple)) else v
+
+    return cls(**{k: tuples(v) for k, v in d.items()})
 
 
 CONFIG_KEY = "__config__"

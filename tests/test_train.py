@@ -160,7 +160,7 @@ def test_bad_options_are_errors_naming_the_option(args, option, tmp_path, capsys
 def test_config_validation_and_round_trip():
     with pytest.raises(ValueError, match="--lr-min"):
         TrainConfig(lr=1e-4, lr_min=1e-3)
-    with pytest.raises(ValueError, match="unknown training config keys \\['lerning_rate'\\]"):
+    with pytest.raises(ValueError, match="training config has unknown keys \\['lerning_rate'\\]"):
         TrainConfig.from_dict({"lerning_rate": 1e-3})
     cfg = TrainConfig(**QUICK, loss="sql2+cos", input="xyz")
     assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
