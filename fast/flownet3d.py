@@ -45,12 +45,12 @@ from torch import nn
 # the plain layer table and its weights-file format (torch-free, no forward computation)
 from reference.flownet3d_config import CONFIG_KEY, FlowNet3DConfig, read_weights_npz
 
-from ._checks import as_batched, as_int, as_positive, same_batch
+from ._checks import as_batched, same_batch
 from .neighbours import ball_query, farthest_point_sample, interpolate_three_nn, knn
 
 __all__ = ["FlowNet3D", "FlowNet3DConfig", "SetAbstraction", "FlowEmbedding", "SetUpConv",
            "FeaturePropagation", "FlowHead", "SharedMLP", "flownet3d_forward", "load_params",
-           "save_npz", "load_npz", "bn_momentum_at", "predict_flow"]
+           "save_npz", "load_npz", "bn_momentum_at", "config_differences", "check_same_config"]
 
 
 def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -535,6 +535,32 @@ class FlowNet3D(nn.Module):
             if isinstance(m, nn.BatchNorm1d):
                 m.momentum = float(momentum)
 
+    # --- the state dict carries the configuration: loading weights never changes the model silently
+    def get_extra_state(self) -> dict:
+        """``state_dict()["_extra_state"]``: ``{"config": self.config.to_dict()}`` (plain JSON types,
+        so ``torch.load(..., weights_only=True)`` reads it)."""
+        return {"config": self.config.to_dict()}
+
+    def set_extra_state(self, state) -> None:
+        """Check that a state dict's configuration is this model's (`config_differences`)."""
+        config = state.get("config") if isinstance(state, dict) else None
+        if config is None:
+            raise ValueError(f"state dict's {EXTRA_STATE_KEY!r} holds no 'config' (got {state!r})")
+        check_same_config(self.config, config, "the state dict")
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """`nn.Module.load_state_dict`, after checking the configuration the weights were saved with:
+        weights of another configuration (say sa npoints 128 64 16 8 and embedding k 16 into the
+        paper's 1024 ... and 64, which have the same shapes) are a `ValueError` naming each field that
+        differs, before anything is copied. A state dict without a configuration (written before it
+        carried one) is a `ValueError` when ``strict``; `fast.load_model` reads such a checkpoint's
+        ``model_config`` instead."""
+        if strict and EXTRA_STATE_KEY not in state_dict:
+            raise ValueError(f"the state dict carries no configuration ({EXTRA_STATE_KEY!r}), so it cannot be "
+                             f"checked against this model's; load a checkpoint with fast.load_model (which "
+                             f"reads its 'model_config'), or pass strict=False to skip the check")
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
+
 
 def bn_momentum_at(samples_seen: int, initial: float = 0.5, rate: float = 0.5,
                    every: int = 200_000, floor: float = 0.01) -> float:
@@ -551,7 +577,7 @@ def load_params(model: FlowNet3D, params: dict) -> FlowNet3D:
     ``bn.num_batches_tracked`` counters may be absent (they do not change the forward pass)."""
     if not isinstance(params, dict):
         raise ValueError(f"params must be a dict of name -> array, got {type(params).__name__}")
-    state = model.state_dict()
+    state = {k: v for k, v in model.state_dict().items() if k != EXTRA_STATE_KEY}   # the config: not an array
     optional = {k for k in state if k.endswith(".num_batches_tracked")}
     missing = sorted(set(state) - set(params) - optional)
     unexpected = sorted(set(params) - set(state))
@@ -592,7 +618,7 @@ def save_npz(model: FlowNet3D, path) -> Path:
     configuration as JSON under ``"__config__"``, to ``path`` (atomically). Read it back with
     `load_npz`, or without torch with ``reference.flownet3d.load_npz``."""
     path = Path(path)
-    arrays = {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}
+    arrays = {k: v.detach().cpu().numpy() for k, v in model.state_dict().items() if k != EXTRA_STATE_KEY}
     arrays[CONFIG_KEY] = np.array(model.config.to_json())
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
     try:
@@ -618,44 +644,28 @@ def load_npz(path, map_location="cpu") -> FlowNet3D:
     return model.to(map_location)
 
 
-def predict_flow(model: torch.nn.Module, pc1, pc2, feat1=None, feat2=None, reorderings: int = 1,
-                 scale=None, generator: torch.Generator | None = None) -> torch.Tensor:
-    """Flow `(B, N, 3)` predicted by `model` for frame 1 `pc1 (B, N, 3)` towards frame 2 `pc2 (B, M, 3)`.
+# --------------------------------------------------------------------------------------------------
+# the configuration a state dict carries (FlowNet3D.get_extra_state / set_extra_state)
+# --------------------------------------------------------------------------------------------------
+EXTRA_STATE_KEY = "_extra_state"   # where nn.Module.state_dict puts get_extra_state()
 
-    `scale` (3 floats, or None for 1, 1, 1) multiplies the coordinates of both clouds per axis before
-    the network; the predicted flow is divided by it, so the result is in the input's units.
-    `reorderings` > 1 averages the predictions over that many independent random permutations of
-    both clouds (drawn from `generator`), each mapped back to the input order before averaging
-    (FlowNet3D's test-time averaging); 1 uses the input order. The model is called as it is (set
-    `model.eval()` for running BatchNorm statistics) under the caller's grad mode.
-    """
-    pc1, _ = as_batched(pc1, "pc1")
-    pc2, _ = as_batched(pc2, "pc2")
-    same_batch(pc1, pc2, "pc1", "pc2")
-    if feat1 is not None or feat2 is not None:
-        if feat1 is None or feat2 is None:
-            raise ValueError("feat1 and feat2 must be given together (or both None)")
-        feat1, _ = as_batched(feat1, "feat1", dim=None)
-        feat2, _ = as_batched(feat2, "feat2", dim=None)
-        if feat1.shape[:2] != pc1.shape[:2] or feat2.shape[:2] != pc2.shape[:2]:
-            raise ValueError(f"feat1 {tuple(feat1.shape)} / feat2 {tuple(feat2.shape)} must have one row "
-                             f"per point of pc1 {tuple(pc1.shape)} / pc2 {tuple(pc2.shape)}")
-    reorderings = as_int(reorderings, "reorderings", low=1)
-    s = torch.ones(3, dtype=pc1.dtype, device=pc1.device)
-    if scale is not None:
-        scale = [as_positive(v, "scale") for v in scale]
-        if len(scale) != 3:
-            raise ValueError(f"scale must have 3 factors (x, y, z), got {len(scale)}")
-        s = torch.tensor(scale, dtype=pc1.dtype, device=pc1.device)  # (3,)
-    pc1, pc2 = pc1 * s, pc2 * s
-    if reorderings == 1:
-        return model(pc1, pc2, feat1, feat2) / s  # (B, N, 3)
-    b, n, m = pc1.shape[0], pc1.shape[1], pc2.shape[1]
-    total = torch.zeros_like(pc1)  # (B, N, 3)
-    for _ in range(reorderings):
-        order1 = torch.argsort(torch.rand(b, n, generator=generator), dim=1).to(pc1.device)  # (B, N)
-        order2 = torch.argsort(torch.rand(b, m, generator=generator), dim=1).to(pc1.device)  # (B, M)
-        feats = (None, None) if feat1 is None else (gather(feat1, order1), gather(feat2, order2))
-        flow = model(gather(pc1, order1), gather(pc2, order2), *feats)  # (B, N, 3), permuted
-        total.scatter_add_(1, order1.unsqueeze(-1).expand(-1, -1, 3), flow)  # back to the input order
-    return total / reorderings / s
+
+def config_differences(a, b) -> list[str]:
+    """``"field: A vs B"`` for every field where configurations ``a`` and ``b`` (each a `FlowNet3DConfig`
+    or its `to_dict`) differ, over the whole `to_dict` (a field added later is compared too; one absent
+    from an older dict takes its default, as `FlowNet3DConfig.from_dict` gives it)."""
+    da, db = (c.to_dict() if isinstance(c, FlowNet3DConfig) else FlowNet3DConfig.from_dict(dict(c)).to_dict()
+              for c in (a, b))
+    return [f"{k}: {da.get(k)!r} vs {db.get(k)!r}" for k in sorted(set(da) | set(db)) if da.get(k) != db.get(k)]
+
+
+def check_same_config(model_config: FlowNet3DConfig, other, source: str = "the state dict") -> None:
+    """A `ValueError` naming each field where ``other`` (``source``'s configuration) differs from the
+    model's; ``other`` may be a `FlowNet3DConfig` or its `to_dict`."""
+    try:
+        diffs = config_differences(other, model_config)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{source}: its configuration is not a FlowNet3DConfig: {exc}") from None
+    if diffs:
+        raise ValueError(f"{source} was saved from another FlowNet3D configuration than this model's; "
+                         f"fields that differ (saved vs model): {'; '.join(diffs)}")

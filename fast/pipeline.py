@@ -8,7 +8,7 @@ live in `PipelineConfig`, a plain table `reference.pipeline` defines and both si
 plain tables are written once where the reference can read them without torch).
 
 Flow sources: `oracle_flow(targets)`, `flownet_flow(model, config, frame)` (a trained `FlowNet3D`,
-through `fast.flownet3d.predict_flow` with the per-axis scale) or None (the KillingFusion /
+through `fast.predict_flow` with the per-axis scale) or None (the KillingFusion /
 SobolevFusion baseline). Every step is timed (`time_*` in the returned figures); on CUDA the clock
 synchronises first, so the times are the GPU's.
 """
@@ -24,8 +24,8 @@ from reference.pipeline import AUTO_EXTENT, PipelineConfig  # the shared table (
 from ._checks import as_int, as_points
 from .baselines import killing_fusion, sobolev_fusion
 from .camera import check_depth, check_intrinsics, depth_to_points, project_to_depth
-from .flownet3d import predict_flow
 from .icp import point_to_plane_icp
+from .inference import predict_flow
 from .neighbours import interpolate_three_nn
 from .refine import band_mask, fuse, refine_energy, refine_field, warp_volume
 from .tsdf import empty_volume, integrate_tsdf, raycast
@@ -108,7 +108,8 @@ def flownet_flow(model: torch.nn.Module, config: PipelineConfig, frame: int = 0)
         q1 = ((live_cam[i1] - c) * flip).to(p)                                      # (npoints, 3), y up
         q2 = ((can_cam[i2] - c) * flip).to(p)
         with torch.no_grad():
-            v = predict_flow(model, q1[None], q2[None], scale=[float(x) for x in s])[0]  # (npoints, 3), / S
+            v = predict_flow(model, q1[None], q2[None], scale=[float(x) for x in s],
+                             npoints=config.npoints)[0]                             # (npoints, 3), / S
         v_world = (v.to(live_cam) * flip) @ R.T                                     # R F S^-1 v_net
         return interpolate_three_nn(live_world[i1], v_world, live_world)            # (N, 3)
     return flow_fn

@@ -49,6 +49,8 @@ def test_two_processes_keep_identical_weights(tmp_path):
     r1 = torch.load(tmp_path / "rank1.pt", weights_only=True)
     assert r0.keys() == r1.keys()
     assert any("running_mean" in k for k in r0) and any(k.endswith("weight") for k in r0)
+    assert r0["_extra_state"] == r1["_extra_state"]  # the configuration
+    r0, r1 = ({k: v for k, v in r.items() if k != "_extra_state"} for r in (r0, r1))
     for k in r0:  # parameters and buffers (BatchNorm running statistics, batch counters)
         assert torch.equal(r0[k], r1[k]), k
     ckpt = torch.load(tmp_path / "runs" / "ddp" / "last.pt", weights_only=True)

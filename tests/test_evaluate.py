@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from fast.evaluate import detect_format, load_state_strict, main
-from fast.flownet3d import FlowNet3D, FlowNet3DConfig, predict_flow
+from fast.flownet3d import FlowNet3D, FlowNet3DConfig
+from fast.inference import predict_flow
 
 N = 300          # points per frame in the files
 NPOINTS = 256    # points the evaluation draws
@@ -145,7 +146,7 @@ def test_reorderings_average_predictions_in_the_input_order():
     assert torch.allclose(predict_flow(Relative(), pc1, pc2, reorderings=4), Relative()(pc1, pc2), atol=1e-6)
     model = FlowNet3D(small_config("xyz")).eval()
     with torch.no_grad():
-        got = predict_flow(model, pc1, pc2, reorderings=3, generator=torch.Generator().manual_seed(5))
+        got = predict_flow(model, pc1, pc2, reorderings=3, generator=torch.Generator().manual_seed(5), npoints=NPOINTS)
         g = torch.Generator().manual_seed(5)
         want = torch.zeros_like(pc1)
         for _ in range(3):  # the same permutations by hand, one sample at a time
@@ -153,7 +154,7 @@ def test_reorderings_average_predictions_in_the_input_order():
             o2 = torch.argsort(torch.rand(2, NPOINTS, generator=g), dim=1)
             for b in range(2):
                 want[b, o1[b]] += model(pc1[b, o1[b]], pc2[b, o2[b]])
-        single = predict_flow(model, pc1, pc2)
+        single = predict_flow(model, pc1, pc2, npoints=NPOINTS)
     assert torch.allclose(got, want / 3, atol=1e-5)
     assert not torch.allclose(got, single, atol=1e-4)  # FPS and ball query do depend on the order
     with pytest.raises(ValueError, match="reorderings"):

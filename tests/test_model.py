@@ -68,7 +68,7 @@ def run(model: FlowNet3D, pc1, pc2, f1=None, f2=None) -> np.ndarray:
 
 
 def numpy_params(model: FlowNet3D) -> dict:
-    return {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}
+    return {k: v.detach().cpu().numpy() for k, v in model.state_dict().items() if k != "_extra_state"}
 
 
 def inputs(features: str, seed: int, batch: int = 1):
@@ -83,6 +83,7 @@ def inputs(features: str, seed: int, batch: int = 1):
 def test_state_dict_names_and_shapes_are_the_reference_table(features, config):
     cfg = FlowNet3DConfig(features=features) if config == "paper" else FlowNet3DConfig.small(features)
     state = FlowNet3D(cfg).state_dict()
+    assert state.pop("_extra_state") == {"config": cfg.to_dict()}   # the configuration travels with the weights
     want = parameter_shapes(cfg)
     assert sorted(state) == sorted(want)
     assert {k: tuple(v.shape) for k, v in state.items()} == want

@@ -101,8 +101,9 @@ def test_resume_reaches_the_weights_of_an_uninterrupted_run(ft3d, tmp_path):
     a, b = _state(full), _state(part)
     assert a["epoch"] == b["epoch"] == 2 and a["step"] == b["step"] == 4
     assert a["model"].keys() == b["model"].keys()
-    for k in a["model"]:  # parameters and BatchNorm buffers, bit for bit
-        assert torch.equal(a["model"][k], b["model"][k]), k
+    for k in a["model"]:  # parameters and BatchNorm buffers, bit for bit (and the configuration)
+        va, vb = a["model"][k], b["model"][k]
+        assert torch.equal(va, vb) if torch.is_tensor(va) else va == vb, k
     for pa, pb in zip(a["optimizer"]["state"].values(), b["optimizer"]["state"].values()):
         assert all(torch.equal(pa[k], pb[k]) for k in ("exp_avg", "exp_avg_sq", "step"))
     assert a["scheduler"]["last_epoch"] == b["scheduler"]["last_epoch"] == 2

@@ -78,7 +78,7 @@ print(f"pc1 {pc1.shape}, pc2 {pc2.shape}, colours {rgb1.shape}; flow magnitudes 
 # %%
 torch.manual_seed(0)
 model = FlowNet3D(config).double().eval()
-params = {k: v.detach().numpy() for k, v in model.state_dict().items()}
+params = {k: v.detach().numpy() for k, v in model.state_dict().items() if torch.is_tensor(v)}  # not the config
 shapes = parameter_shapes(config)
 n_weights = sum(int(np.prod(s)) for k, s in shapes.items() if not k.endswith(("running_mean", "running_var",
                                                                                "num_batches_tracked")))
