@@ -91,7 +91,7 @@ def test_ground_removal_takes_the_road_and_keeps_the_wall(raw_dir, ground):
     d1, v1 = pk.read_disparity(raw / "disp_occ_0/000004_10.png")
     d2, v2 = pk.read_disparity(raw / "disp_occ_1/000004_10.png")
     fl, vf = pk.read_flow(raw / "flow_occ/000004_10.png")
-    out = pk.scene_flow_from_kitti(d1, v1, d2, v2, fl, vf, pk.read_calib(raw / "calib_cam_to_cam/000004.txt"),
+    out = pk.scene_flow_from_kitti(d1, v1, d2, v2, fl, vf, pk.read_kitti_calibration(raw / "calib_cam_to_cam/000004.txt"),
                                    ground=ground)
     height = -frame["p1"][..., 1]                                 # y up; the road is at -1.65
     if ground == "height":   # FlowNet3D's rule: below -1.4 m in both frames; the motion lifts y by 0.054
@@ -137,7 +137,7 @@ def test_16bit_rgb_flow_png_keeps_all_bits(kitti_sample):
 
 
 def test_calibration_of_the_sample(kitti_sample):
-    calib = pk.read_calib(kitti_sample / "calib_cam" / "000002.txt")
+    calib = pk.read_kitti_calibration(kitti_sample / "calib_cam" / "000002.txt")
     assert calib["f"] == pytest.approx(721.5377)
     assert (calib["cx"], calib["cy"]) == pytest.approx((609.5593, 172.854))
     assert calib["baseline"] == pytest.approx((44.85728 + 339.5242) / 721.5377)     # 0.533 m

@@ -96,7 +96,7 @@ def read_flow(path) -> tuple[np.ndarray, np.ndarray]:
     return flow, raw[..., 2] > 0
 
 
-def read_calib(path) -> dict:
+def read_kitti_calibration(path) -> dict:
     """``P_rect_02`` / ``P_rect_03`` of a KITTI calibration file: ``{"f", "cx", "cy", "baseline"}`` (px, px, px, m)."""
     path = Path(path)
     try:
@@ -178,7 +178,7 @@ def scene_flow_from_kitti(disp1, disp1_valid, disp2, disp2_valid, flow, flow_val
     """One KITTI frame's ground truth as FlowNet3D's arrays ``{"pos1", "pos2", "gt"}`` (module docstring).
 
     disp1, disp2: (H, W) disparities in pixels (disp2 indexed by frame-1 pixels) with their valid
-    masks; flow: (H, W, 2) pixels with its mask; calib: `read_calib`'s dict.
+    masks; flow: (H, W, 2) pixels with its mask; calib: `read_kitti_calibration`'s dict.
     """
     max_depth = as_positive(max_depth, "max_depth")
     ground_margin = as_positive(ground_margin, "ground_margin", allow_zero=True)
@@ -240,7 +240,7 @@ def prepare(raw, out, max_depth: float = MAX_DEPTH, ground: str = "height", grou
         d1, v1 = read_disparity(raw / "disp_occ_0" / f"{frame}_10.png")
         d2, v2 = read_disparity(raw / "disp_occ_1" / f"{frame}_10.png")
         fl, vf = read_flow(raw / "flow_occ" / f"{frame}_10.png")
-        calib = read_calib(_calib_path(raw, frame))
+        calib = read_kitti_calibration(_calib_path(raw, frame))
         try:
             arrays = scene_flow_from_kitti(d1, v1, d2, v2, fl, vf, calib, max_depth=max_depth, ground=ground,
                                            ground_y=ground_y, ground_margin=ground_margin)
