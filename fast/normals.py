@@ -87,9 +87,12 @@ def estimate_normals(points, k=16, viewpoint=(0.0, 0.0, 0.0)):
     never NaN; its direction is then any the solver picks within the degenerate eigenspace. When
     `points` requires a gradient, `eigh` is used throughout (differentiable).
 
-    `viewpoint` is `(3,)` (all clouds) or `(B, 3)` (one per cloud). `3 <= k <= N`.
+    `viewpoint` is `(3,)` (all clouds) or `(B, 3)` (one per cloud). `3 <= k <= N`. Half-precision
+    points (float16, bfloat16) are computed in float32 and returned in their dtype.
     """
     points, unbatched = as_batched(points, "points")
+    if points.dtype in (torch.float16, torch.bfloat16):  # as knn does; eigh and acos have no half kernels
+        return estimate_normals(points.float()[0] if unbatched else points.float(), k, viewpoint).to(points.dtype)
     b, n, _ = points.shape
     k = as_int(k, "k", low=3, high=n)
     view = _as_viewpoint(viewpoint).to(device=points.device, dtype=points.dtype)

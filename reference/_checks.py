@@ -11,8 +11,18 @@ import numbers
 import numpy as np
 
 
-def as_float_array(x, name: str, shape: tuple | None = None, allow_empty: bool = False) -> np.ndarray:
-    """`x` as a finite float64 array; `shape` entries that are None are free, -1 means "any >= 0"."""
+def coordinate_bound(dtype) -> float:
+    """The largest coordinate magnitude whose squared distances `dtype` holds: ``sqrt(max) / 4``, so
+    that ``|a - b|^2 <= 3 (2 bound)^2 = 0.75 max`` (float32: 4.6e18, float64: 3.4e153, float16: 64).
+    The bound is that of the dtype the caller passed, though the reference computes in float64, so
+    that it refuses what a port computing in the caller's dtype must refuse (`fast` does)."""
+    return float(np.sqrt(float(np.finfo(dtype).max)) / 4)
+
+
+def as_float_array(x, name: str, shape: tuple | None = None, allow_empty: bool = False,
+                   bounded: bool = False) -> np.ndarray:
+    """`x` as a finite float64 array; `shape` entries that are None are free, -1 means "any >= 0".
+    `bounded`: every value within `coordinate_bound` of `x`'s own dtype, else a `ValueError`."""
     try:
         arr = np.asarray(x)
     except Exception as exc:  # ragged lists and the like
@@ -28,12 +38,20 @@ def as_float_array(x, name: str, shape: tuple | None = None, allow_empty: bool =
     if not np.all(np.isfinite(arr)):
         bad = np.argwhere(~np.isfinite(arr))[0]
         raise ValueError(f"{name} has a non-finite value (NaN or inf) at index {tuple(int(i) for i in bad)}")
+    if bounded and arr.size:
+        bound = coordinate_bound(arr.dtype)
+        mag = np.abs(arr)
+        if mag.max() > bound:
+            at = tuple(int(i) for i in np.argwhere(mag > bound)[0])
+            raise ValueError(f"{name} has a value of magnitude {float(mag[at]):.4g} at index {at}, beyond "
+                             f"{bound:.4g}, the largest whose squared distances {arr.dtype} can hold "
+                             f"(sqrt(max) / 4); rescale the input")
     return arr.astype(np.float64, copy=False)
 
 
 def as_points(x, name: str, dim: int = 3) -> np.ndarray:
-    """A non-empty, finite `(N, dim)` float64 point array."""
-    return as_float_array(x, name, shape=(None, dim))
+    """A non-empty, finite `(N, dim)` float64 point array, within `coordinate_bound` of its dtype."""
+    return as_float_array(x, name, shape=(None, dim), bounded=True)
 
 
 def as_mask(mask, n: int, name: str = "mask") -> np.ndarray:
