@@ -166,7 +166,8 @@ def write_npz(path, arrays: dict, compress: bool = True) -> Path:
 @contextlib.contextmanager
 def reading(path, what: str = "file") -> Iterator[Path]:
     """Decode `path` inside this block: a missing file, or anything the decoder raises for a
-    truncated or foreign one, becomes a `FileError` ("<what> <path> ..."). A `FileError` raised
+    truncated or foreign one, becomes a `FileError` ("<path>: not a readable <what> (...)",
+    "<what> <path> does not exist"). A `FileError` raised
     inside passes unchanged. Keep the block to the decoding itself."""
     path = Path(path)
     try:
@@ -180,7 +181,7 @@ def reading(path, what: str = "file") -> Iterator[Path]:
     except IsADirectoryError:
         raise FileError(path, f"{what} {path} is a folder, not a file") from None
     except Exception as exc:  # noqa: BLE001 - every decoder's own error type is a bad file here
-        raise FileError(path, f"{what} {path} cannot be read ({_reason(exc)}): truncated or not such a file") from exc
+        raise FileError(path, f"{path}: not a readable {what} ({_reason(exc)}; truncated, or another kind of file?)") from exc
 
 
 def read_bytes(path, what: str = "file") -> bytes:
@@ -230,8 +231,13 @@ def output_folder(path, overwrite: bool = False, what: str = "output folder") ->
         raise WriteError(path, _reason(exc), exc.errno) from None
     try:
         yield tmp
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, OSError):  # name the file as it would have been, not its temporary folder
+            failed = exc.path if isinstance(exc, WriteError) else Path(exc.filename) if exc.filename else None
+            if failed is not None and failed.is_relative_to(tmp):
+                raise WriteError(path / failed.relative_to(tmp), exc.reason if isinstance(exc, WriteError)
+                                 else _reason(exc), exc.errno) from exc
         raise
     try:
         check_output_folder(path, overwrite, what)  # nothing appeared there meanwhile

@@ -27,17 +27,20 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import math
 import sys
 import warnings
-from pathlib import Path
 from collections.abc import Iterable
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from ._checks import as_int, as_positive
+from ._checks import as_device, as_int, as_positive
+from ._cli import USER_ERRORS, ArgumentParser
+from ._files import write_atomic
 from .inference import predict_flow
 from .metrics import scene_flow_metrics
 
@@ -259,7 +262,7 @@ def open_dataset(root, fmt: str = "auto", npoints: int = 2048, seed: int = 0, tr
 # command line
 # --------------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="python -m fast.evaluate", description=__doc__.split("\n\n")[0],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("checkpoint", help="a checkpoint written by `python -m fast.train` (last.pt or best.pt)")
@@ -290,21 +293,26 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        return torch.device(name)
-    except RuntimeError as e:
-        raise ValueError(f"--device: {e}") from e
+    """`fast._checks.as_device` (a device this machine has, else a `ValueError` naming --device)."""
+    return as_device(name, "--device")
 
 
 def write_csv(path: Path, rows: list[tuple[str, dict[str, float]]]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["row", *METRICS, "samples"])
-        for label, s in rows:
-            w.writerow([label, *(s[k] for k in METRICS), s["samples"]])
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["row", *METRICS, "samples"])
+    for label, s in rows:
+        w.writerow([label, *(s[k] for k in METRICS), s["samples"]])
+    write_atomic(path, buf.getvalue())
+
+
+def _check_output_file(path: Path | None, option: str) -> None:
+    """An output file option must not name a folder (checked before the evaluation, not after it)."""
+    if path is not None and path.is_dir():
+        raise ValueError(f"{option} {path} is a folder; give a file name")
+    if path is not None and path.parent.exists() and not path.parent.is_dir():
+        raise ValueError(f"{option} {path}: {path.parent} is a file, not a folder")
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -320,29 +328,35 @@ def main(argv: list[str] | None = None) -> dict:
         if args.scale is not None:
             for v in args.scale:
                 as_positive(v, "--scale")
+        _check_output_file(args.csv, "--csv")
+        _check_output_file(args.json, "--json")
         device = resolve_device(args.device)
         ckpt = load_checkpoint(args.checkpoint)
         model = model_from_checkpoint(ckpt, f"checkpoint {args.checkpoint}", device)
         npoints = args.npoints or trained_npoints(ckpt) or 2048
         dataset = open_dataset(args.data, args.format, npoints=npoints, seed=args.seed, train=False)
-    except ValueError as e:
+        dataset.check()  # every file read once now: a bad file, or too few points for --npoints, named up front
+        loader = torch.utils.data.DataLoader(dataset, batch_size=args.batch_size, shuffle=False,
+                                             num_workers=args.workers)
+        protocols = PROTOCOLS if args.protocol == "both" else (args.protocol,)
+        results = evaluate_model(model, loader, device, protocols, args.reorderings, args.scale, args.seed,
+                                 progress=sys.stderr.isatty())
+    except USER_ERRORS as e:
         parser.error(str(e))
-    loader = torch.utils.data.DataLoader(dataset, batch_size=args.batch_size, shuffle=False,
-                                         num_workers=args.workers)
-    protocols = PROTOCOLS if args.protocol == "both" else (args.protocol,)
-    results = evaluate_model(model, loader, device, protocols, args.reorderings, args.scale, args.seed,
-                             progress=sys.stderr.isatty())
     rows = summary_rows(results)
     print(f"{args.checkpoint} on {args.data} ({len(dataset)} pairs, {npoints} points, "
           f"{args.reorderings} ordering(s), scale {args.scale or [1.0, 1.0, 1.0]})")
     print(format_table(rows))
     report = {"options": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
               "results": dict(rows)}
-    if args.csv is not None:
-        write_csv(args.csv, rows)
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=2, allow_nan=True) + "\n")
+    try:
+        if args.csv is not None:
+            write_csv(args.csv, rows)
+        if args.json is not None:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            write_atomic(args.json, json.dumps(report, indent=2, allow_nan=True) + "\n")
+    except (OSError, ValueError) as e:
+        parser.error(str(e))
     return report
 
 

@@ -12,6 +12,10 @@ Runs the scene-flow integrator (`fast.pipeline`, paper Sec. 3.2) over a depth-fr
   ``error.png``, the model coloured by its distance to the ground truth (as the paper's Fig. 4: blue
   low, red >= 1 cm) beside the ground truth.
 
+DIR must be absent or empty (``--overwrite`` replaces a non-empty one, once the new outputs are
+complete); the outputs are written into a fresh folder renamed to DIR at the end, so old and new
+files never mix and a run that fails leaves DIR as it was.
+
 Flow sources: ``none`` (``--baseline killing`` or ``sobolev`` alone, run to its stopping rule),
 ``model`` (``--checkpoint`` written by `python -m fast.train`: FlowNet3D or FlowNet3D++; clouds
 rescaled into the FlyingThings3D range by ``--scale`` or the automatic factor, see
@@ -24,7 +28,9 @@ Example (the paper's set-up on Snoopy; ``--downsample 2`` halves the image for a
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
+import io
 import json
 import sys
 import textwrap
@@ -36,6 +42,9 @@ import torch
 import trimesh
 from tqdm import tqdm
 
+from ._checks import as_device
+from ._cli import USER_ERRORS, ArgumentParser, fail
+from ._files import check_output_folder, output_folder, write_atomic
 from .camera import depth_to_points
 from .data.frames import DepthFrames, open_frames
 from .pipeline import STEPS, PipelineConfig, Reconstruction, downsample, flownet_flow, oracle_flow
@@ -47,7 +56,7 @@ CSV_FIELDS = ("frame", "icp_rmse", "icp_fitness", "icp_iterations", "energy_befo
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m fast.reconstruct", description=__doc__.split("\n\n")[0],
+    p = ArgumentParser(prog="python -m fast.reconstruct", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
     d = PipelineConfig()
     p.add_argument("data", type=Path, help="depth-frame folder")
@@ -58,7 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", type=Path, help="FlowNet3D checkpoint (best.pt / last.pt) for --flow model")
     p.add_argument("--baseline", choices=("killing", "sobolev"), default=d.baseline,
                    help="variational solver for --flow none (default %(default)s)")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--out", type=Path, required=True,
+                   help="output folder: absent or empty (written whole when the run completes, nothing on failure)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace a non-empty --out (only once the new outputs are complete)")
     p.add_argument("--frames", default=None, help="frame ids a:b[:step], both inclusive (default: all)")
     p.add_argument("--volume", type=int, default=d.volume, help="voxels per side (default %(default)s)")
     p.add_argument("--voxel", type=float, default=d.voxel_size, help="voxel size in metres (default %(default)s)")
@@ -127,7 +139,7 @@ def render_png(path: Path, rec: Reconstruction, title: str) -> None:
     ax.imshow(shade(normals.cpu().double().numpy()), cmap="gray", vmin=0, vmax=1)
     ax.set_title(title, fontsize=9)
     ax.axis("off")
-    fig.savefig(path, bbox_inches="tight")
+    write_atomic(path, lambda f: fig.savefig(f, format="png", bbox_inches="tight"))
     plt.close(fig)
 
 
@@ -177,12 +189,17 @@ def error_png(path: Path, rec: Reconstruction, verts: np.ndarray, errors_mm: np.
     sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, ERROR_RANGE_MM))
     fig.colorbar(sm, ax=axes[1], fraction=0.04, label="distance to ground truth (mm)")
     del im
-    fig.savefig(path, bbox_inches="tight")
+    write_atomic(path, lambda f: fig.savefig(f, format="png", bbox_inches="tight"))
     plt.close(fig)
 
 
 def run(args) -> dict:
-    """Reconstruct `args.data` into `args.out`; returns the summary (also written as summary.json)."""
+    """Reconstruct `args.data` into `args.out`; returns the summary (also written as summary.json).
+
+    Every input is checked before the work (the folder, its frames' files, the ground-truth mesh,
+    the device, `args.out`: absent, empty, or `args.overwrite`); the outputs are written into a
+    fresh folder that becomes `args.out` only when complete (`fast._files.output_folder`)."""
+    check_output_folder(args.out, getattr(args, "overwrite", False), "--out")
     if args.flow == "model" and args.checkpoint is None:
         raise ValueError("--flow model needs --checkpoint (a best.pt / last.pt written by python -m fast.train)")
     if args.flow != "model" and args.checkpoint is not None:
@@ -194,8 +211,8 @@ def run(args) -> dict:
         raise ValueError(f"{args.data}: need at least two frames (a canonical and a live one), got ids {frames.ids}")
     if args.flow == "oracle" and not frames.has_flow:
         raise ValueError(f"--flow oracle needs ground-truth flow, but {frames.root} has no flow/ folder")
-    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
-                          "cpu" if args.device == "auto" else args.device)
+    device = as_device(args.device)
+    gt = frames.gt_mesh()  # read now: a bad file is found before the work, not after it
     dtype = getattr(torch, args.dtype)
     model, trained_npoints = load_model(args.checkpoint, device, dtype) if args.flow == "model" else (None, None)
     npoints = args.npoints if args.npoints is not None else trained_npoints or PipelineConfig.npoints  # trained density
@@ -214,34 +231,54 @@ def run(args) -> dict:
 
     d0, K = depth_of(frames.ids[0])
     rec = Reconstruction(K.numpy(), d0.shape[0], d0.shape[1], cfg, dtype=dtype, device=device)
-    rec.first_frame(d0)
-    args.out.mkdir(parents=True, exist_ok=True)
+    with _naming_frame(frames, frames.ids[0]):
+        rec.first_frame(d0)
+    with output_folder(args.out, getattr(args, "overwrite", False), "--out") as out:
+        summary = _reconstruct(args, frames, rec, cfg, model, depth_of, gt, device, out)
+    print(f"{len(summary['frames']) - 1} live frames in {summary['seconds']:.1f} s ({summary['fps']:.3f} frames/s); "
+          f"wrote {args.out}")
+    return summary
+
+
+@contextlib.contextmanager
+def _naming_frame(frames: DepthFrames, i: int):
+    """A `ValueError` raised while processing frame `i` names the frame and its depth file."""
+    try:
+        yield
+    except ValueError as e:
+        raise ValueError(f"frame {i} ({frames.depth_files[i]}): {e}") from None
+
+
+def _reconstruct(args, frames, rec, cfg, model, depth_of, gt, device, out: Path) -> dict:
+    """`run`'s work after the checks: every live frame, then the outputs written into `out`."""
     rows = []
     start = time.perf_counter()
     bar = tqdm(frames.ids[1:], desc=f"{args.flow} {frames.root.name}", unit="frame", disable=args.no_progress)
     for n, i in enumerate(bar, start=1):
-        depth, _ = depth_of(i)
-        depth = depth.to(device, dtype)
-        flow_fn = (None if args.flow == "none" else _zero_flow if args.flow == "zero" else
-                   flownet_flow(model, cfg, frame=n) if args.flow == "model" else
-                   _oracle(frames, i, depth, rec.K, args.downsample))
-        info = rec.process_frame(depth, flow_fn)
+        with _naming_frame(frames, i):
+            depth, _ = depth_of(i)
+            depth = depth.to(device, rec.dtype)
+            flow_fn = (None if args.flow == "none" else _zero_flow if args.flow == "zero" else
+                       flownet_flow(model, cfg, frame=n) if args.flow == "model" else
+                       _oracle(frames, i, depth, rec.K, args.downsample))
+            info = rec.process_frame(depth, flow_fn)
         rows.append({"frame": i, **{k: info[k] for k in CSV_FIELDS if k != "frame"}})
         bar.set_postfix(icp=f"{info['icp_rmse'] * 1000:.2f}mm", E=f"{info['energy_before']:.3g}->{info['energy_after']:.3g}")
     elapsed = time.perf_counter() - start
-    with open(args.out / "frames.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
-        w.writeheader()
-        w.writerows(rows)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=CSV_FIELDS, lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    write_atomic(out / "frames.csv", buf.getvalue())
     verts, faces = extract_mesh(rec.tsdf, rec.weight, rec.origin, cfg.voxel_size)
     verts, faces = verts.cpu().double().numpy(), faces.cpu().numpy()
     if len(faces) == 0:
         raise ValueError("the fused volume has no surface (is the object inside the volume? try --volume / --voxel)")
-    trimesh.Trimesh(verts, faces, process=False).export(args.out / "canonical.ply")
+    write_atomic(out / "canonical.ply", trimesh.Trimesh(verts, faces, process=False).export(file_type="ply"))
     label = ({"killing": "KillingFusion", "sobolev": "SobolevFusion"}[args.baseline] if args.flow == "none" else
              f"KF + {args.checkpoint.parent.name}" if args.flow == "model" else
              "zero flow + refinement" if args.flow == "zero" else "ground-truth flow")
-    render_png(args.out / "render.png", rec, f"{frames.root.name} {frames.ids[0]}-{frames.ids[-1]}: {label}")
+    render_png(out / "render.png", rec, f"{frames.root.name} {frames.ids[0]}-{frames.ids[-1]}: {label}")
     step_total = {s: float(sum(r[f"time_{s}"] for r in rows)) for s in STEPS}
     summary = {"command": getattr(args, "command", None), "data": str(args.data), "flow": args.flow, "label": label,
                "checkpoint": str(args.checkpoint) if args.checkpoint else None, "frames": frames.ids,
@@ -250,17 +287,15 @@ def run(args) -> dict:
                "fps": len(rows) / elapsed, "step_seconds": step_total,
                "icp_rmse_mm": [r["icp_rmse"] * 1000 for r in rows],
                "energy_before": [r["energy_before"] for r in rows], "energy_after": [r["energy_after"] for r in rows]}
-    gt = frames.gt_mesh()
     if gt is not None:
         err = mesh_error(verts, faces, *gt)
         per_vertex = trimesh.proximity.closest_point(trimesh.Trimesh(*gt, process=False), verts)[1] * 1000
         summary["mesh_error_mm"] = {k: v * 1000 for k, v in err.items()}
-        error_png(args.out / "error.png", rec, verts, per_vertex, gt,
+        error_png(out / "error.png", rec, verts, per_vertex, gt,
                   f"{label}: mean {err['mean'] * 1000:.3f} mm, median {err['median'] * 1000:.3f} mm")
         print(f"mean error {err['mean'] * 1000:.3f} mm (median {err['median'] * 1000:.3f} mm, "
               f"RMSE {err['rmse'] * 1000:.3f} mm) over {len(verts)} vertices")
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"{len(rows)} live frames in {elapsed:.1f} s ({summary['fps']:.3f} frames/s); wrote {args.out}")
+    write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 
 
@@ -270,9 +305,8 @@ def main(argv=None) -> int:
     args.command = "python -m fast.reconstruct " + " ".join(str(a) for a in argv)
     try:
         run(args)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except USER_ERRORS as e:
+        return fail("python -m fast.reconstruct", e)
     return 0
 
 

@@ -58,7 +58,7 @@ from tqdm import tqdm
 
 from reference.flownet3d_config import dataclass_from_dict  # the plain-table reader (no computation)
 
-from ._checks import as_int, as_positive
+from ._checks import as_device, as_int, as_positive
 from ._cli import USER_ERRORS, ArgumentParser
 from ._files import FileError, reading, remove_stale_temporaries, save_torch, write_atomic
 from .data.datasets import FlyingThings3D
@@ -278,15 +278,10 @@ def init_distributed(cfg: TrainConfig) -> Dist:
     if cfg.device == "auto":
         device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
     else:
-        try:
-            device = torch.device(cfg.device)
-        except RuntimeError as e:
-            raise ValueError(f"--device: {e}") from None
+        device = as_device(cfg.device)
         if device.type == "cuda" and world > 1 and device.index is None:
             device = torch.device(f"cuda:{local_rank}")
     if device.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError(f"--device {cfg.device}: CUDA is not available")
         torch.cuda.set_device(device)
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")

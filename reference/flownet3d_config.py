@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -250,8 +251,8 @@ def read_weights_npz(path) -> tuple[dict, FlowNet3DConfig]:
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError) as exc:
-        raise ValueError(f"{path}: not a readable .npz file ({exc})") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:  # BadZipFile: a truncated file
+        raise ValueError(f"{path}: not a readable .npz file ({type(exc).__name__}: {exc})") from None
     if CONFIG_KEY not in arrays:
         raise ValueError(f"{path}: no {CONFIG_KEY!r} entry; not a FlowNet3D weights file (fast.flownet3d.save_npz)")
     try:

@@ -68,7 +68,6 @@ from __future__ import annotations
 import hashlib
 import io
 import os
-import tempfile
 import warnings
 import zipfile
 import zlib
@@ -80,6 +79,8 @@ from scipy.spatial import cKDTree
 from torch.utils.data import Dataset
 
 from .._checks import as_int, as_positive
+from .._cli import ArgumentParser
+from .._files import WriteError, write_atomic
 
 FT3D_KEYS = ("points1", "points2", "color1", "color2", "flow", "valid_mask1")
 KITTI_KEYS = ("pos1", "pos2", "gt")
@@ -247,15 +248,7 @@ def cached_normals(points: np.ndarray, key: str, k: int, cache_dir) -> np.ndarra
             pass  # unreadable entry: recompute and overwrite
     normals = full_cloud_normals(points, k)
     cache_dir.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=cache_dir, suffix=".npy.tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.save(f, normals)
-        os.replace(tmp, entry)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_atomic(entry, lambda f: np.save(f, normals))
     return normals
 
 
@@ -425,9 +418,7 @@ class KITTI(_PairDataset):
 
 def main(argv=None) -> int:
     """``python -m fast.data ROOT``: validate every `.npz` under ROOT and precompute the normals cache."""
-    import argparse
-
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="python -m fast.data",
         description="Check a folder of FlowNet3D .npz files (FlyingThings3D or KITTI) and precompute the frame-2 "
                     "normals the point-to-plane loss needs, so training does not pay for them in its first epoch.")
@@ -437,13 +428,19 @@ def main(argv=None) -> int:
                         help=f"normals cache (default {default_cache_dir() / 'normals'})")
     parser.add_argument("--npoints", type=int, default=None, help="also fail files with fewer points a frame")
     args = parser.parse_args(argv)
+    try:  # the options first: a bad one is the user's mistake, not every file's
+        k = as_int(args.normals_k, "--normals-k", low=3)
+        if args.npoints is not None:
+            as_int(args.npoints, "--npoints", low=1)
+        if not args.root.is_dir():
+            raise ValueError(f"root {args.root} is not a folder")
+        if args.cache_dir is not None and args.cache_dir.exists() and not args.cache_dir.is_dir():
+            raise ValueError(f"--cache-dir {args.cache_dir} is a file, not a folder")
+    except ValueError as exc:
+        parser.error(str(exc))
     files = sorted(args.root.rglob("*.npz"))
     if not files:
         parser.error(f"no .npz files under {args.root}")
-    try:
-        k = as_int(args.normals_k, "normals_k", low=3)
-    except ValueError as exc:
-        parser.error(str(exc))
     cache = args.cache_dir or default_cache_dir() / "normals"
     bad, counts = [], {"ft3d": 0, "kitti": 0}
     for f in files:
@@ -451,10 +448,14 @@ def main(argv=None) -> int:
             with warnings.catch_warnings():
                 warnings.simplefilter("always")
                 d = load_pair(f, npoints=args.npoints)
-            cached_normals(d["pc2"], d["sha"], k, cache)
             counts[d["format"]] += 1
         except ValueError as exc:
             bad.append(str(exc))
+            continue
+        try:
+            cached_normals(d["pc2"], d["sha"], k, cache)
+        except WriteError as exc:  # the cache, not the file, is at fault
+            parser.error(str(exc))
     print(f"{len(files) - len(bad)} good files ({counts['ft3d']} FlyingThings3D, {counts['kitti']} KITTI), "
           f"{len(bad)} bad; normals (k={k}) cached in {cache}")
     for message in bad:

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from .._files import reading, write_atomic
 from . import io
 
 INTRINSICS_FILES = ("calib.txt", "*_calib.txt", "intrinsics.txt", "camera-intrinsics.txt")
@@ -72,7 +73,7 @@ def write_mask_png(path, mask) -> None:
     m = np.asarray(mask)
     if m.dtype != bool or m.ndim != 2:
         raise ValueError(f"mask must be an (H, W) bool array, got dtype {m.dtype}, shape {m.shape}")
-    Image.fromarray(m.astype(np.uint8) * 255).save(path)
+    write_atomic(path, lambda f: Image.fromarray(m.astype(np.uint8) * 255).save(f, format="PNG"))
 
 
 def parse_frame_range(spec: str | None) -> tuple[int | None, int | None, int]:
@@ -97,17 +98,22 @@ def parse_frame_range(spec: str | None) -> tuple[int | None, int | None, int]:
 # a sequence
 
 
-def _ids(files, suffixes, strip: str = "") -> dict[int, Path]:
+def _ids(files, suffixes, what: str) -> dict[int, Path]:
+    """`{frame id: file}` of the `files` with one of `suffixes`: the id is the number ending the
+    name. A name that ends in no number, or an id held by two files (``51`` and ``000051``), is a
+    `ValueError` naming them (which file is frame 51 cannot be guessed)."""
     out = {}
     for f in files:
         if f.suffix.lower() not in suffixes:
             continue
-        m = _ID.search(f.stem[len(strip):] if strip else f.stem)
-        if m and (not strip or f.stem.startswith(strip)):
-            i = int(m.group(1))
-            if i in out:
-                raise ValueError(f"frame id {i} appears twice: {out[i].name} and {f.name}")
-            out[i] = f
+        m = _ID.search(f.stem)
+        if m is None:
+            raise ValueError(f"{what} file {f} has no frame number at the end of its name (expected e.g. "
+                             f"000051{f.suffix}); move it out of the folder")
+        i = int(m.group(1))
+        if i in out:
+            raise ValueError(f"frame id {i} appears twice: {out[i]} and {f.name}")
+        out[i] = f
     return out
 
 
@@ -163,7 +169,7 @@ class DepthFrames:
         if self.flow_files is None:
             return None
         path = self._file(self.flow_files, i, "flow")
-        with np.load(path) as z:
+        with reading(path, "flow file"), np.load(path, allow_pickle=False) as z:
             if "flow" not in z:
                 raise ValueError(f"flow file {path} has no array 'flow' (has {sorted(z.files)})")
             f = np.asarray(z["flow"], dtype=np.float64)
@@ -176,7 +182,7 @@ class DepthFrames:
     def color(self, i: int) -> np.ndarray | None:
         if self.color_files is None or i not in self.color_files:
             return None
-        with Image.open(self.color_files[i]) as im:
+        with reading(self.color_files[i], "colour file"), Image.open(self.color_files[i]) as im:
             return np.array(im.convert("RGB"))
 
     def gt_mesh(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -185,10 +191,15 @@ class DepthFrames:
             return None
         import trimesh
 
-        mesh = trimesh.load(self.gt_mesh_file, force="mesh", process=False)
-        if len(mesh.faces) == 0:
-            raise ValueError(f"ground-truth mesh {self.gt_mesh_file} has no faces")
-        return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+        with reading(self.gt_mesh_file, "ground-truth mesh"):
+            mesh = trimesh.load(self.gt_mesh_file, force="mesh", process=False)
+            verts, faces = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+        if len(faces) == 0:
+            raise ValueError(f"ground-truth mesh {self.gt_mesh_file} has no faces (truncated or empty?)")
+        if not np.all(np.isfinite(verts)) or faces.min() < 0 or faces.max() >= len(verts):
+            raise ValueError(f"ground-truth mesh {self.gt_mesh_file} holds non-finite vertices or faces "
+                             f"indexing no vertex (truncated?)")
+        return verts, faces
 
     def _file(self, files, i, what) -> Path:
         if i not in files:
@@ -215,10 +226,11 @@ def open_frames(root, frames: str | tuple | None = None, depth_scale: float = 10
         raise ValueError(f"data folder {root} does not exist")
     if (root / "depth").is_dir():
         layout = "folder"
-        depth = _ids(sorted((root / "depth").iterdir()), (".png",))
-        mask = _ids(sorted((root / "mask").iterdir()), (".png",)) if (root / "mask").is_dir() else None
-        color = _ids(sorted((root / "color").iterdir()), COLOR_SUFFIXES) if (root / "color").is_dir() else None
-        flow = _ids(sorted((root / "flow").iterdir()), (".npz",)) if (root / "flow").is_dir() else None
+        depth = _ids(sorted((root / "depth").iterdir()), (".png",), "depth")
+        mask = _ids(sorted((root / "mask").iterdir()), (".png",), "mask") if (root / "mask").is_dir() else None
+        color = (_ids(sorted((root / "color").iterdir()), COLOR_SUFFIXES, "colour")
+                 if (root / "color").is_dir() else None)
+        flow = _ids(sorted((root / "flow").iterdir()), (".npz",), "flow") if (root / "flow").is_dir() else None
     else:
         kf = sorted(root.glob("*_depth_*.png"))
         if not kf:
@@ -229,9 +241,9 @@ def open_frames(root, frames: str | tuple | None = None, depth_scale: float = 10
             raise ValueError(f"{root} holds the depth frames of several KillingFusion sequences "
                              f"({', '.join(prefixes)}); give a folder with one")
         prefix = prefixes[0]
-        depth = {int(_ID.search(f.stem).group(1)): f for f in kf}
+        depth = _ids(kf, (".png",), "depth")  # the same rules as depth/: a number ends each name, once
         masks = sorted(root.glob(f"{prefix}_omask_*.png")) or sorted(root.glob(f"{prefix}_mask_*.png"))
-        mask = {int(_ID.search(f.stem).group(1)): f for f in masks} if masks else None
+        mask = _ids(masks, (".png",), "mask") if masks else None
         color, flow = None, None
     if not depth:
         raise ValueError(f"{root}: no depth frames found")
@@ -247,7 +259,7 @@ def open_frames(root, frames: str | tuple | None = None, depth_scale: float = 10
                                  f"every depth frame needs one (or remove the {name} folder)")
     calib = find_intrinsics(root)
     K, size = io.read_calibration(calib)  # the size where the file states it (InfiniTAM's depth block)
-    with Image.open(depth[ids[0]]) as im:
+    with reading(depth[ids[0]], "depth file"), Image.open(depth[ids[0]]) as im:
         w, h = im.size
     if size is not None and size != (w, h):
         raise ValueError(f"{depth[ids[0]]} is {w}x{h} but {calib.name} says {size[0]}x{size[1]}")

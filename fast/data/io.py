@@ -6,31 +6,36 @@ PNGs are decoded with pypng, which keeps all 16 bits of every channel.
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import png
 import torch
 
+from .._checks import as_positive
+from .._files import reading, write_atomic
 from ..camera import check_depth, check_intrinsics, check_pose
 
 
-def _read_png(path) -> np.ndarray:
-    width, height, rows, info = png.Reader(filename=str(path)).asDirect()
-    planes = info["planes"]
-    dtype = np.uint16 if info["bitdepth"] > 8 else np.uint8
-    image = np.vstack([np.asarray(row, dtype=dtype) for row in rows]).reshape(height, width, planes)
+def _read_png(path, what: str = "PNG file") -> np.ndarray:
+    """Every pixel of a PNG, all bits kept: `(H, W)` or `(H, W, planes)`; a truncated or foreign
+    file is a `fast._files.FileError` naming it."""
+    with reading(path, what):
+        width, height, rows, info = png.Reader(filename=str(path)).asDirect()
+        planes = info["planes"]
+        dtype = np.uint16 if info["bitdepth"] > 8 else np.uint8
+        image = np.vstack([np.asarray(row, dtype=dtype) for row in rows]).reshape(height, width, planes)
     return image[..., 0] if planes == 1 else image
 
 
 def read_depth(path, depth_scale=1000.0, invalid=(65535,), max_depth=None) -> np.ndarray:
     """A 16-bit depth PNG as `(H, W)` float64 metres: raw / `depth_scale`; 0 and `invalid` raw values
-    (65535 marks missing depth in 7-Scenes) become 0, and so do depths beyond `max_depth` metres."""
-    raw = _read_png(path)
+    (65535 marks missing depth in 7-Scenes) become 0, and so do depths beyond `max_depth` metres.
+    `depth_scale` (raw units per metre) and `max_depth` must be finite and > 0."""
+    depth_scale = as_positive(depth_scale, "depth_scale")
+    if max_depth is not None:
+        max_depth = as_positive(max_depth, "max_depth")
+    raw = _read_png(path, "depth file")
     if raw.ndim != 2 or raw.dtype != np.uint16:
-        raise ValueError(f"path {path} is not a single-channel 16-bit PNG (dtype {raw.dtype}, shape {raw.shape})")
-    if not depth_scale > 0:
-        raise ValueError(f"depth_scale must be > 0 (raw units per metre), got {depth_scale}")
+        raise ValueError(f"depth file {path} is not a single-channel 16-bit PNG (dtype {raw.dtype}, shape {raw.shape})")
     depth = raw.astype(np.float64) / depth_scale
     depth[np.isin(raw, np.asarray(invalid, dtype=np.int64))] = 0.0
     if max_depth is not None:
@@ -39,19 +44,28 @@ def read_depth(path, depth_scale=1000.0, invalid=(65535,), max_depth=None) -> np
 
 
 def write_depth(path, depth, depth_scale=1000.0) -> None:
-    """Write `(H, W)` metres as a 16-bit PNG of round(depth * depth_scale); out of range is an error."""
+    """Write `(H, W)` metres as a 16-bit PNG of round(depth * depth_scale), atomically. A depth the
+    16 bits cannot hold is an error: beyond 65535 / depth_scale, or > 0 but rounding to 0 (below
+    half a raw unit, 0.5 mm at the default scale), which would read back as "no measurement"."""
+    depth_scale = as_positive(depth_scale, "depth_scale")
     depth = check_depth(torch.as_tensor(np.asarray(depth, dtype=np.float64))).numpy()
     raw = np.round(depth * depth_scale)
     if raw.max() > 65535:
         raise ValueError(f"depth up to {depth.max():.4g} m does not fit 16 bits at depth_scale {depth_scale}")
+    lost = (depth > 0) & (raw == 0)
+    if lost.any():
+        r, c = (int(i) for i in np.argwhere(lost)[0])
+        raise ValueError(f"depth {depth[r, c]:.4g} m at pixel ({r}, {c}) is below the 16-bit resolution of "
+                         f"{1 / depth_scale:.4g} m at depth_scale {depth_scale} (it would be stored as 0, "
+                         f"no measurement)")
     height, width = raw.shape
-    with open(path, "wb") as f:
-        png.Writer(width, height, greyscale=True, bitdepth=16).write(f, raw.astype(np.uint16).tolist())
+    write_atomic(path, lambda f: png.Writer(width, height, greyscale=True, bitdepth=16).write(
+        f, raw.astype(np.uint16).tolist()))
 
 
 def read_mask(path) -> np.ndarray:
     """A mask PNG (e.g. 0 / 255) as an `(H, W)` bool array, True where the first channel is nonzero."""
-    image = _read_png(path)
+    image = _read_png(path, "mask file")
     return (image if image.ndim == 2 else image[..., 0]) > 0
 
 
@@ -68,7 +82,8 @@ def read_intrinsics(path) -> np.ndarray:
 def read_calibration(path) -> tuple[np.ndarray, tuple[int, int] | None]:
     """`(K, (width, height) or None)`: `read_intrinsics`'s K and the image size of the same camera
     where the file states one (an InfiniTAM calibration's "width height" line; a matrix has none)."""
-    lines = [line.split() for line in Path(path).read_text().splitlines() if line.strip()]
+    with reading(path, "intrinsics file") as p:
+        lines = [line.split() for line in p.read_text().splitlines() if line.strip()]
     try:
         rows = [[float(x) for x in line] for line in lines]
     except ValueError:
@@ -88,5 +103,6 @@ def read_calibration(path) -> tuple[np.ndarray, tuple[int, int] | None]:
 
 def read_pose(path) -> np.ndarray:
     """A 4x4 camera-to-world pose from a text file (7-Scenes `frame-*.pose.txt`), validated as rigid."""
-    T = np.loadtxt(str(path), dtype=np.float64)
+    with reading(path, "pose file"):
+        T = np.loadtxt(str(path), dtype=np.float64)
     return check_pose(torch.from_numpy(np.atleast_2d(T)), name=f"pose in {path}").numpy()

@@ -44,13 +44,14 @@ Arrays are float64 (N, 3); points keep the image's row-major pixel order.
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from .._checks import as_int, as_positive
+from .._cli import USER_ERRORS, ArgumentParser
+from .._files import output_folder, reading, write_npz
 
 MAX_DEPTH = 35.0
 GROUND_Y = -1.4                # FlowNet3D's ground threshold (y up, metres)
@@ -66,11 +67,9 @@ def read_png16(path) -> np.ndarray:
     import png  # pypng
 
     path = Path(path)
-    try:
+    with reading(path, "PNG"):
         width, height, rows, info = png.Reader(filename=str(path)).read()
         data = np.vstack([np.asarray(row, dtype=np.uint16) for row in rows])
-    except (OSError, png.Error, ValueError) as exc:
-        raise ValueError(f"{path}: not a readable PNG ({type(exc).__name__}: {exc})") from None
     if info["bitdepth"] != 16:
         raise ValueError(f"{path}: expected a 16-bit PNG, got bit depth {info['bitdepth']}")
     planes = info["planes"]
@@ -99,10 +98,8 @@ def read_flow(path) -> tuple[np.ndarray, np.ndarray]:
 def read_kitti_calibration(path) -> dict:
     """``P_rect_02`` / ``P_rect_03`` of a KITTI calibration file: ``{"f", "cx", "cy", "baseline"}`` (px, px, px, m)."""
     path = Path(path)
-    try:
+    with reading(path, "calibration file"):
         text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read the calibration ({exc})") from None
     mats = {}
     for line in text.splitlines():
         key, _, values = line.partition(":")
@@ -224,44 +221,57 @@ def _calib_path(raw: Path, frame: str) -> Path:
 
 
 def prepare(raw, out, max_depth: float = MAX_DEPTH, ground: str = "height", ground_y: float = GROUND_Y,
-            ground_margin: float = 0.3, min_points: int = 1) -> list[Path]:
-    """Convert every ``raw/disp_occ_0/*_10.png`` frame; returns the written ``out/XXXXXX.npz`` paths.
+            ground_margin: float = 0.3, min_points: int = 1, overwrite: bool = False) -> list[Path]:
+    """Convert every ``raw/disp_occ_0/*_10.png`` frame; returns the ``out/XXXXXX.npz`` paths written.
 
-    A frame with fewer than `min_points` points left raises ValueError naming it.
+    A frame with fewer than `min_points` points left raises ValueError naming it. `out` is written
+    whole (`fast._files.output_folder`): absent or empty, or `overwrite`, which replaces it once
+    every frame is converted; a failure leaves it as it was.
     """
     raw, out = Path(raw), Path(out)
     min_points = as_int(min_points, "min_points", low=1)
+    max_depth = as_positive(max_depth, "max_depth")  # the options first: before any folder is looked at
+    ground_margin = as_positive(ground_margin, "ground_margin", allow_zero=True)
+    if not np.isfinite(ground_y):
+        raise ValueError(f"ground_y must be finite, got {ground_y}")
+    if ground not in ("height", "ransac", "none"):
+        raise ValueError(f"ground must be 'height', 'ransac' or 'none', got {ground!r}")
+    if not raw.is_dir():
+        raise ValueError(f"raw {raw} is not a folder")
     frames = sorted(p.name[:-len("_10.png")] for p in (raw / "disp_occ_0").glob("*_10.png"))
     if not frames:
         raise ValueError(f"raw: no disp_occ_0/*_10.png in {raw} (pass KITTI Scene Flow 2015's training/ folder)")
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for frame in frames:
-        d1, v1 = read_disparity(raw / "disp_occ_0" / f"{frame}_10.png")
-        d2, v2 = read_disparity(raw / "disp_occ_1" / f"{frame}_10.png")
-        fl, vf = read_flow(raw / "flow_occ" / f"{frame}_10.png")
-        calib = read_kitti_calibration(_calib_path(raw, frame))
-        try:
-            arrays = scene_flow_from_kitti(d1, v1, d2, v2, fl, vf, calib, max_depth=max_depth, ground=ground,
-                                           ground_y=ground_y, ground_margin=ground_margin)
-        except ValueError as exc:
-            raise ValueError(f"{raw} frame {frame}: {exc}") from None
-        if arrays["pos1"].shape[0] < min_points:
-            raise ValueError(f"{raw} frame {frame}: {arrays['pos1'].shape[0]} points left, fewer than {min_points}")
-        path = out / f"{frame}.npz"
-        np.savez_compressed(path, **arrays)
-        written.append(path)
-    return written
+    with output_folder(out, overwrite, "out") as tmp:
+        for frame in frames:
+            _convert(raw, frame, tmp / f"{frame}.npz", max_depth, ground, ground_y, ground_margin, min_points)
+    return [out / f"{frame}.npz" for frame in frames]
+
+
+def _convert(raw: Path, frame: str, path: Path, max_depth, ground, ground_y, ground_margin, min_points) -> None:
+    """One frame of `prepare`, written to `path`."""
+    d1, v1 = read_disparity(raw / "disp_occ_0" / f"{frame}_10.png")
+    d2, v2 = read_disparity(raw / "disp_occ_1" / f"{frame}_10.png")
+    fl, vf = read_flow(raw / "flow_occ" / f"{frame}_10.png")
+    calib = read_kitti_calibration(_calib_path(raw, frame))
+    try:
+        arrays = scene_flow_from_kitti(d1, v1, d2, v2, fl, vf, calib, max_depth=max_depth, ground=ground,
+                                       ground_y=ground_y, ground_margin=ground_margin)
+    except ValueError as exc:
+        raise ValueError(f"{raw} frame {frame}: {exc}") from None
+    if arrays["pos1"].shape[0] < min_points:
+        raise ValueError(f"{raw} frame {frame}: {arrays['pos1'].shape[0]} points left, fewer than {min_points}")
+    write_npz(path, arrays)
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="python -m fast.data.prepare_kitti",
         description="KITTI Scene Flow 2015 ground truth -> FlowNet3D's KITTI .npz (pos1, pos2, gt); "
                     "preprocessing documented in fast/data/prepare_kitti.py.")
     parser.add_argument("raw", type=Path, help="KITTI Scene Flow 2015 training/ folder (disp_occ_0, disp_occ_1, "
                                                "flow_occ, calib_cam or calib_cam_to_cam)")
-    parser.add_argument("out", type=Path, help="output folder for XXXXXX.npz")
+    parser.add_argument("out", type=Path, help="output folder for XXXXXX.npz: absent or empty, or --overwrite")
+    parser.add_argument("--overwrite", action="store_true", help="replace a non-empty OUT (once every frame is converted)")
     parser.add_argument("--max-depth", type=float, default=MAX_DEPTH, help="drop points this deep or deeper "
                                                                            "(metres, default 35)")
     parser.add_argument("--ground", choices=("height", "ransac", "none"), default="height",
@@ -273,8 +283,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         written = prepare(args.raw, args.out, args.max_depth, args.ground, args.ground_y, args.ground_margin,
-                          args.min_points)
-    except ValueError as exc:
+                          args.min_points, overwrite=args.overwrite)
+    except USER_ERRORS as exc:
         parser.error(str(exc))
     for path in written:
         with np.load(path) as npz:

@@ -49,6 +49,8 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from .._checks import as_int, as_positive
+from .._cli import USER_ERRORS, ArgumentParser, fail
+from .._files import output_folder, write_atomic, write_npz
 
 WIDTH, HEIGHT = 640, 480
 FX = FY = 517.0                 # the KillingFusion Snoopy camera (../shared/data/snoopy/snoopy_calib.txt)
@@ -236,43 +238,51 @@ def render_frame(spec: SequenceSpec, rest: trimesh.Trimesh, t: int, rng: np.rand
 def write_calib(path: Path, K: np.ndarray, width: int, height: int) -> None:
     """InfiniTAM's calibration format (the RGB block, then the depth block, then the extrinsics)."""
     block = f"{width} {height}\n{K[0, 0]:g} {K[1, 1]:g}\n{K[0, 2]:g} {K[1, 2]:g}\n\n"
-    path.write_text(block + block + "1 0 0 0\n0 1 0 0\n0 0 1 0\n\n0 0\n")
+    write_atomic(path, block + block + "1 0 0 0\n0 1 0 0\n0 0 1 0\n\n0 0\n")
 
 
 def generate_sequence(out_dir, shape: str = "arm", motion: str = "bend", frames: int = 8, seed: int = 0,
-                      noise_std: float = 0.0) -> Path:
-    """Write one deforming sequence to `out_dir` (module docstring: the layout); returns the folder."""
+                      noise_std: float = 0.0, overwrite: bool = False) -> Path:
+    """Write one deforming sequence to `out_dir` (module docstring: the layout); returns the folder.
+
+    `out_dir` is written whole (`fast._files.output_folder`): absent or empty, or `overwrite`, which
+    replaces it once the new sequence is complete; frames of an earlier call never stay beside it."""
     from .frames import write_depth_png, write_mask_png  # the format's writer lives beside its reader
 
     spec = SequenceSpec.from_seed(shape, motion, frames, seed, noise_std)
     out = Path(out_dir)
-    for sub in ("depth", "mask", "flow"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
-    rest = rest_shape(shape)
-    rng = np.random.default_rng([seed, 7])
-    for t in range(spec.frames):
-        frame = render_frame(spec, rest, t, rng)
-        write_depth_png(out / "depth" / f"{t:06d}.png", frame["depth"])
-        write_mask_png(out / "mask" / f"{t:06d}.png", frame["mask"])
-        np.savez_compressed(out / "flow" / f"{t:06d}.npz", flow=frame["flow"])
-    write_calib(out / "calib.txt", intrinsics(), WIDTH, HEIGHT)
-    gt = trimesh.Trimesh(spec.vertices(rest.vertices, 0), rest.faces, process=False)
-    gt.export(out / "gt_mesh.ply")
-    (out / "sequence.json").write_text(json.dumps(asdict(spec), indent=2) + "\n")
+    with output_folder(out, overwrite, "out") as tmp:
+        for sub in ("depth", "mask", "flow"):
+            (tmp / sub).mkdir()
+        rest = rest_shape(shape)
+        rng = np.random.default_rng([seed, 7])
+        for t in range(spec.frames):
+            frame = render_frame(spec, rest, t, rng)
+            write_depth_png(tmp / "depth" / f"{t:06d}.png", frame["depth"])
+            write_mask_png(tmp / "mask" / f"{t:06d}.png", frame["mask"])
+            write_npz(tmp / "flow" / f"{t:06d}.npz", {"flow": frame["flow"]})
+        write_calib(tmp / "calib.txt", intrinsics(), WIDTH, HEIGHT)
+        gt = trimesh.Trimesh(spec.vertices(rest.vertices, 0), rest.faces, process=False)
+        write_atomic(tmp / "gt_mesh.ply", gt.export(file_type="ply"))
+        write_atomic(tmp / "sequence.json", json.dumps(asdict(spec), indent=2) + "\n")
     return out
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m fast.data.sequences", description=__doc__.split("\n")[0],
+    p = ArgumentParser(prog="python -m fast.data.sequences", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("out", help="output folder")
+    p.add_argument("out", help="output folder: absent or empty, or --overwrite")
+    p.add_argument("--overwrite", action="store_true", help="replace a non-empty OUT (once the new sequence is complete)")
     p.add_argument("--shape", choices=SHAPES, default="arm")
     p.add_argument("--motion", choices=MOTIONS, default="bend")
     p.add_argument("--frames", type=int, default=8, help="number of frames (default 8)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise", type=float, default=0.0, help="Gaussian depth noise in metres (default 0)")
     a = p.parse_args(argv)
-    out = generate_sequence(a.out, a.shape, a.motion, a.frames, a.seed, a.noise)
+    try:
+        out = generate_sequence(a.out, a.shape, a.motion, a.frames, a.seed, a.noise, overwrite=a.overwrite)
+    except USER_ERRORS as e:
+        return fail(p.prog, e)
     print(f"wrote {a.frames} frames of {a.shape}/{a.motion} (seed {a.seed}) to {out}")
     return 0
 

@@ -37,15 +37,13 @@ at 1024 points a frame, 0.12 s at 8192 (so 64 FlowNet3D-sized pairs in about 8 s
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os
+import secrets
 import shutil
 import sys
-import tempfile
 import time
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -54,6 +52,8 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from .._checks import as_int, as_positive
+from .._cli import USER_ERRORS, ArgumentParser
+from .._files import output_folder, remove_stale_temporaries, write_npz
 
 WIDTH, HEIGHT = 960, 540        # FlyingThings3D's image size
 FOCAL = 1050.0                  # its focal length in pixels
@@ -389,22 +389,9 @@ def make_pair(rng: np.random.Generator, npoints: int = 8192, scene: Scene | None
 
 
 def save_npz(path, arrays: dict) -> None:
-    """`np.savez_compressed` with fixed zip timestamps (byte-identical files for identical arrays), atomic."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-    os.close(fd)
-    try:
-        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-            for key, arr in arrays.items():
-                info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-                info.compress_type = zipfile.ZIP_DEFLATED
-                with zf.open(info, "w") as f:
-                    np.lib.format.write_array(f, np.ascontiguousarray(arr), allow_pickle=False)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """`np.savez_compressed` with fixed zip timestamps (byte-identical files for identical arrays),
+    atomic (`fast._files.write_npz`)."""
+    write_npz(path, arrays)
 
 
 def _pair_rng(seed: int, split: str, index: int) -> np.random.Generator:
@@ -412,12 +399,15 @@ def _pair_rng(seed: int, split: str, index: int) -> np.random.Generator:
 
 
 def generate(out_dir, n_train: int, n_test: int, seed: int = 0, npoints: int = 8192, progress: bool = False,
-             crop: float = 1.0) -> Path:
+             crop: float = 1.0, overwrite: bool = False) -> Path:
     """Write `n_train` pairs to ``out_dir/train/`` and `n_test` to ``out_dir/test/`` (``000000.npz`` ...).
 
     Deterministic: pair `i` of a split is drawn from ``default_rng((seed, split, i))``; the files
     are byte-identical for the same arguments. Points, colours and flow are stored as float32.
-    `crop` < 1 renders only the central window of the image (`crop_window`). Returns `out_dir` as a Path.
+    `crop` < 1 renders only the central window of the image (`crop_window`). `out_dir` is written
+    whole (`fast._files.output_folder`): it must be absent or empty unless `overwrite`, which replaces
+    it once the new pairs are complete, so pairs of an earlier call never stay beside the new ones.
+    Returns `out_dir` as a Path.
     """
     n_train = as_int(n_train, "n_train", low=0)
     n_test = as_int(n_test, "n_test", low=0)
@@ -426,19 +416,20 @@ def generate(out_dir, n_train: int, n_test: int, seed: int = 0, npoints: int = 8
     npoints = as_int(npoints, "npoints", low=1, high=width * height)
     out = Path(out_dir)
     bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=n_train + n_test, desc="synthetic pairs", unit="pair")
-    for split, count in (("train", n_train), ("test", n_test)):
-        (out / split).mkdir(parents=True, exist_ok=True)
-        for i in range(count):
-            pair = make_pair(_pair_rng(seed, split, i), npoints, crop=crop)
-            arrays = {k: (a if a.dtype == bool else a.astype(np.float32)) for k, a in pair.items()}
-            save_npz(out / split / f"{i:06d}.npz", arrays)
-            if bar is not None:
-                bar.update()
-    if bar is not None:
-        bar.close()
+    with output_folder(out, overwrite, "out") as tmp:
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(total=n_train + n_test, desc="synthetic pairs", unit="pair")
+        for split, count in (("train", n_train), ("test", n_test)):
+            (tmp / split).mkdir()
+            for i in range(count):
+                pair = make_pair(_pair_rng(seed, split, i), npoints, crop=crop)
+                arrays = {k: (a if a.dtype == bool else a.astype(np.float32)) for k, a in pair.items()}
+                save_npz(tmp / split / f"{i:06d}.npz", arrays)
+                if bar is not None:
+                    bar.update()
+        if bar is not None:
+            bar.close()
     return out
 
 
@@ -449,7 +440,8 @@ def builtin_dataset(cache_dir=None, n_train: int = 256, n_test: int = 64, seed: 
     It lives in ``<cache_dir>/synthetic-<hash>`` (cache_dir defaults to ``~/.cache/flownet3dpp``,
     ``$XDG_CACHE_HOME`` respected), the hash taken over the arguments and the generator's format
     version, so other sizes or seeds get their own folder. Generation writes to a temporary folder
-    renamed into place when complete, so an interrupted run never leaves a partial data set behind.
+    renamed into place when complete, so an interrupted run never leaves a partial data set behind
+    (the temporary folder of a killed process is deleted by the next call).
     `crop` < 1: the central window of the image only (`crop_window`; part of the hash).
     Returns the folder (holding ``train/``, ``test/`` and ``params.json``).
     """
@@ -467,7 +459,9 @@ def builtin_dataset(cache_dir=None, n_train: int = 256, n_test: int = 64, seed: 
     if (final / "params.json").exists():
         return final
     base.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=base, prefix=f".synthetic-{key}-"))
+    remove_stale_temporaries(base)  # what a killed generation left
+    tmp = base / f".synthetic-{key}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
+    tmp.mkdir()
     try:
         generate(tmp, params["n_train"], params["n_test"], params["seed"], params["npoints"], progress=progress,
                  crop=crop)
@@ -484,10 +478,12 @@ def builtin_dataset(cache_dir=None, n_train: int = 256, n_test: int = 64, seed: 
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="python -m fast.data.synthetic",
         description="Write the procedural scene-flow data set (FlowNet3D's FlyingThings3D .npz format).")
-    parser.add_argument("out", type=Path, help="output folder (gets train/ and test/)")
+    parser.add_argument("out", type=Path, help="output folder (gets train/ and test/): absent or empty, or --overwrite")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace a non-empty OUT (once the new data set is complete)")
     parser.add_argument("--train", type=int, default=256, help="training pairs (default 256)")
     parser.add_argument("--test", type=int, default=64, help="test pairs (default 64)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -498,8 +494,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     start = time.perf_counter()
     try:
-        generate(args.out, args.train, args.test, args.seed, args.npoints, progress=True, crop=args.crop)
-    except ValueError as exc:
+        generate(args.out, args.train, args.test, args.seed, args.npoints, progress=True, crop=args.crop,
+                 overwrite=args.overwrite)
+    except USER_ERRORS as exc:
         parser.error(str(exc))
     n = args.train + args.test
     elapsed = time.perf_counter() - start
