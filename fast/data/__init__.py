@@ -8,6 +8,8 @@ module              what
 `synthetic`         the procedural FlyingThings3D-format set (``python -m fast.data.synthetic OUT``)
 `prepare_kitti`     KITTI Scene Flow 2015 to FlowNet3D's KITTI ``.npz``
                     (``python -m fast.data.prepare_kitti RAW OUT``)
+`prepare_ft3d`      FlyingThings3D's PFM ground truth to FlowNet3D's ``.npz``, FlowNet3D's procedure
+                    (``python -m fast.data.prepare_ft3d RAW OUT``)
 `frames`            depth-frame folders, the input of ``python -m fast.reconstruct``
 `sequences`         generated deforming sequences in that format (``python -m fast.data.sequences OUT``)
 `io`                single files: 16-bit depth PNGs, masks, intrinsics, poses
