@@ -51,6 +51,7 @@ _COLUMNS = {"epe": ("EPE", 1.0, "{:.4f}"), "acc05": ("ACC05 %", 100.0, "{:.2f}")
             "acc10": ("ACC10 %", 100.0, "{:.2f}"), "ade_deg": ("ADE deg", 1.0, "{:.2f}"),
             "outliers": ("outliers %", 100.0, "{:.2f}")}
 CHECKPOINT_KEYS = ("model", "model_config")  # what a checkpoint must hold to be evaluated
+FORMATS = ("ft3d", "kitti", "hpl")  # FlowNet3D's FlyingThings3D / KITTI .npz; HPLFlowNet's pc1.npy/pc2.npy folders
 
 
 # --------------------------------------------------------------------------------------------------
@@ -224,11 +225,16 @@ def model_from_checkpoint(ckpt: dict, source: str = "checkpoint", device="cpu") 
 
 
 def detect_format(root) -> str:
-    """`"ft3d"` or `"kitti"` from the keys of the first `.npz` under `root` (FT3D: `points1`, KITTI: `pos1`)."""
+    """`"hpl"` for HPLFlowNet's layout (folders of `pc1.npy`, `pc2.npy`: `fast.data.hplflownet`), else
+    `"ft3d"` or `"kitti"` from the keys of the first `.npz` under `root` (FT3D: `points1`, KITTI: `pos1`)."""
+    from .data.hplflownet import is_hpl_folder
+
     root = Path(root)
+    if is_hpl_folder(root):
+        return "hpl"
     first = next(iter(sorted(root.rglob("*.npz"))), None)
     if first is None:
-        raise ValueError(f"data folder {root} holds no .npz file")
+        raise ValueError(f"data folder {root} holds no .npz file (FlowNet3D's format) and no pc1.npy (HPLFlowNet's)")
     try:
         with np.load(first) as f:
             keys = set(f.files)
@@ -243,16 +249,20 @@ def detect_format(root) -> str:
 
 
 def open_dataset(root, fmt: str = "auto", npoints: int = 2048, seed: int = 0, train: bool = False):
-    """The `fast.data` Dataset of a FlowNet3D data folder (FT3D: its `train/` or `test/` split)."""
+    """The `fast.data` Dataset of a FlowNet3D data folder (FT3D: its `train/` or `test/` split), or of
+    an HPLFlowNet-layout folder (`fast.data.hplflownet.HPLFlowNet`: FT3D subset's `train/` or `val/`, or KITTI)."""
     from .data import KITTI, FlyingThings3D
+    from .data.hplflownet import HPLFlowNet
 
     root = Path(root)
     if not root.is_dir():
         raise ValueError(f"data folder {root} does not exist")
-    if fmt not in ("auto", "ft3d", "kitti"):
-        raise ValueError(f"format must be 'auto', 'ft3d' or 'kitti', got {fmt!r}")
+    if fmt not in ("auto", *FORMATS):
+        raise ValueError(f"format must be 'auto' or one of {FORMATS}, got {fmt!r}")
     if fmt == "auto":
         fmt = detect_format(root)
+    if fmt == "hpl":
+        return HPLFlowNet(root, npoints=npoints, train=train, seed=seed)
     if fmt == "kitti":
         return KITTI(root, npoints=npoints, seed=seed)
     return FlyingThings3D(root, npoints=npoints, train=train, seed=seed)
@@ -268,9 +278,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("checkpoint", help="a checkpoint written by `python -m fast.train` (last.pt or best.pt)")
     parser.add_argument("--data", required=True,
                         help="folder of FlowNet3D .npz files: FlyingThings3D (points1, points2, color1, color2, "
-                             "flow, valid_mask1; its test/ split is used) or KITTI (pos1, pos2, gt)")
-    parser.add_argument("--format", choices=("auto", "ft3d", "kitti"), default="auto",
-                        help="data format; auto reads the keys of the first file")
+                             "flow, valid_mask1; its test/ split is used) or KITTI (pos1, pos2, gt); or "
+                             "HPLFlowNet's layout, one folder per pair with pc1.npy, pc2.npy (FlyingThings3D "
+                             "subset: its val/ split; KITTI)")
+    parser.add_argument("--format", choices=("auto", *FORMATS), default="auto",
+                        help="data format; auto: hpl where the folder holds pc1.npy files, else the keys of "
+                             "the first .npz")
     parser.add_argument("--protocol", choices=("both", *PROTOCOLS), default="both",
                         help="metric protocol: flownet3d (<= thresholds, FlowNet3D), hpl (< thresholds, "
                              "relative error over |gt| + 1e-4, HPLFlowNet and later), or both")

@@ -62,6 +62,7 @@ from ._checks import as_device, as_int, as_positive
 from ._cli import USER_ERRORS, ArgumentParser
 from ._files import FileError, reading, remove_stale_temporaries, save_torch, write_atomic
 from .data.datasets import FlyingThings3D
+from .data.hplflownet import HPLFlowNet, is_hpl_folder
 from .data.synthetic import builtin_dataset
 from .evaluate import (
     PROTOCOLS, evaluate_model, format_table, load_checkpoint, load_state_strict, summarise, summary_rows,
@@ -93,7 +94,8 @@ class TrainConfig:
 
     # --- data
     data: str | None = _opt(None, "FlyingThings3D-format folder (train/ and test/, or FlowNet3D's TRAIN_*/TEST_* "
-                                  "files); none = the built-in procedural data set")
+                                  "files, or HPLFlowNet's train/ and val/ folders of pc1.npy, pc2.npy); "
+                                  "none = the built-in procedural data set")
     synthetic_train: int = _opt(2000, "built-in data set only: training pairs to generate (cached)")
     synthetic_test: int = _opt(200, "built-in data set only: held-out pairs to generate (cached)")
     synthetic_points: int = _opt(8192, "built-in data set only: points per frame stored in each file "
@@ -413,8 +415,12 @@ def build_datasets(cfg: TrainConfig, ctx: Dist):
     held-out ones cut to --val-samples; every file is read once first (a bad one is a `ValueError`
     naming it); too few pairs for the batch or the processes is an error."""
     root = data_root(cfg, ctx)
-    train_set = FlyingThings3D(root, npoints=cfg.npoints, train=True, seed=cfg.seed)
-    val_set = FlyingThings3D(root, npoints=cfg.npoints, train=False, seed=cfg.seed)
+    if is_hpl_folder(root):  # HPLFlowNet's pc1.npy / pc2.npy folders: train/ and val/
+        train_set = HPLFlowNet(root, npoints=cfg.npoints, train=True, seed=cfg.seed)
+        val_set = HPLFlowNet(root, npoints=cfg.npoints, train=False, seed=cfg.seed)
+    else:
+        train_set = FlyingThings3D(root, npoints=cfg.npoints, train=True, seed=cfg.seed)
+        val_set = FlyingThings3D(root, npoints=cfg.npoints, train=False, seed=cfg.seed)
     for dataset in (train_set, val_set):
         dataset.check()  # a bad file is found now, not when first drawn epochs later
     if cfg.val_samples:

@@ -5,6 +5,8 @@ module              what
 ==================  ===========================================================================
 `datasets`          FlowNet3D's processed FlyingThings3D and KITTI ``.npz`` files as torch Datasets,
                     with the frame-2 normals cache (``python -m fast.data ROOT`` checks a folder)
+`hplflownet`        HPLFlowNet's layout (a folder per pair, ``pc1.npy`` / ``pc2.npy``), FlyingThings3D
+                    subset and KITTI, with its depth cut and ground removal
 `synthetic`         the procedural FlyingThings3D-format set (``python -m fast.data.synthetic OUT``)
 `prepare_kitti`     KITTI Scene Flow 2015 to FlowNet3D's KITTI ``.npz``
                     (``python -m fast.data.prepare_kitti RAW OUT``)
