@@ -1,7 +1,9 @@
-"""`python -m fast.reconstruct DATA --flow {none,model,oracle} --out DIR`: dynamic reconstruction of a depth sequence.
+"""`python -m fast.reconstruct DATA --flow {none,zero,model,oracle} --out DIR`: dynamic reconstruction of a depth sequence.
 
 Runs the scene-flow integrator (`fast.pipeline`, paper Sec. 3.2) over a depth-frame folder
-(`fast.data.frames`: ``depth/NNNNNN.png`` + intrinsics, or KillingFusion's Snoopy layout) and writes to DIR:
+(`fast.data.frames`: ``depth/NNNNNN.png`` + intrinsics, KillingFusion's Snoopy layout, 7-Scenes'
+``frame-NNNNNN.depth.png`` or TUM RGB-D's ``depth.txt``; ``--depth-scale`` for depth not in millimetres)
+and writes to DIR:
 
 * ``canonical.ply``  the canonical (first-frame) surface, marching cubes of the fused volume, metres;
 * ``frames.csv``     one row per live frame: ICP residual (point-to-plane RMSE, m) and inlier fraction,
@@ -17,9 +19,11 @@ complete); the outputs are written into a fresh folder renamed to DIR at the end
 files never mix and a run that fails leaves DIR as it was.
 
 Flow sources: ``none`` (``--baseline killing`` or ``sobolev`` alone, run to its stopping rule),
-``model`` (``--checkpoint`` written by `python -m fast.train`: FlowNet3D or FlowNet3D++; clouds
-rescaled into the FlyingThings3D range by ``--scale`` or the automatic factor, see
-`reference.pipeline`), ``oracle`` (the folder's ground-truth ``flow/``, the upper bound).
+``zero`` (no flow: the Eq. 6-8 refinement alone, the control for ``model``), ``model``
+(``--checkpoint``: a checkpoint written by `python -m fast.train`, a ``.npz`` weights file or a
+shipped name such as ``flownet3dpp-xyz``; FlowNet3D or FlowNet3D++; clouds rescaled into the
+FlyingThings3D range by ``--scale`` or the automatic factor, see `reference.pipeline`), ``oracle``
+(the folder's ground-truth ``flow/``, the upper bound).
 
 Example (the paper's set-up on Snoopy; ``--downsample 2`` halves the image for a quick look)::
 
@@ -64,7 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scene-flow source: none = the variational baseline alone (--baseline); zero = no flow, "
                         "the Eq. 6-8 refinement alone (the control for model); model = a FlowNet3D checkpoint; "
                         "oracle = the data's ground-truth flow")
-    p.add_argument("--checkpoint", type=Path, help="FlowNet3D checkpoint (best.pt / last.pt) for --flow model")
+    p.add_argument("--checkpoint", type=Path, help="for --flow model: a fast.train checkpoint (best.pt / last.pt), "
+                                                   "a .npz weights file or a shipped model name (flownet3dpp-xyz)")
     p.add_argument("--baseline", choices=("killing", "sobolev"), default=d.baseline,
                    help="variational solver for --flow none (default %(default)s)")
     p.add_argument("--out", type=Path, required=True,
@@ -89,6 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"points per cloud for the network (default: the checkpoint's training npoints, else {d.npoints})")
     p.add_argument("--downsample", type=int, default=1, help="use every n-th pixel (default 1)")
     p.add_argument("--max-depth", type=float, default=None, help="ignore depth beyond this many metres")
+    p.add_argument("--depth-scale", type=float, default=None,
+                   help="depth-image units per metre (default: the layout's, 1000 = millimetres; TUM RGB-D 5000)")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto (default)")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of the network's point sampling")
@@ -112,13 +119,13 @@ def _oracle(frames: DepthFrames, i: int, depth: torch.Tensor, K: torch.Tensor, s
     return oracle_flow(depth_to_points(depth, K, eye) + flow[rows, cols])
 
 
-def load_model(path: Path, device, dtype):
-    """(model in eval mode, the npoints a frame it was trained with, or None where the checkpoint does not say)."""
-    from .evaluate import load_checkpoint, model_from_checkpoint, trained_npoints
+def load_model(path, device, dtype):
+    """(model in eval mode, the npoints a frame it was trained with, or None where it does not say):
+    `fast.load_model` of a checkpoint, a ``.npz`` weights file or a shipped name."""
+    from .inference import load_model as load
 
-    ckpt = load_checkpoint(path)
-    model = model_from_checkpoint(ckpt, source=str(path), device=device)
-    return model.to(dtype).eval(), trained_npoints(ckpt)
+    model = load(str(path), device=device, dtype=dtype)
+    return model, model.trained_npoints
 
 
 def shade(normals: np.ndarray, light=(0.3, -0.5, -1.0)) -> np.ndarray:
@@ -206,7 +213,9 @@ def run(args) -> dict:
         raise ValueError(f"--checkpoint is only used with --flow model, not --flow {args.flow}")
     if args.downsample < 1:
         raise ValueError(f"--downsample must be >= 1, got {args.downsample}")
-    frames = open_frames(args.data, args.frames)
+    if args.depth_scale is not None and not args.depth_scale > 0:
+        raise ValueError(f"--depth-scale must be > 0, got {args.depth_scale}")
+    frames = open_frames(args.data, args.frames, depth_scale=args.depth_scale)
     if len(frames) < 2:
         raise ValueError(f"{args.data}: need at least two frames (a canonical and a live one), got ids {frames.ids}")
     if args.flow == "oracle" and not frames.has_flow:
@@ -276,7 +285,8 @@ def _reconstruct(args, frames, rec, cfg, model, depth_of, gt, device, out: Path)
         raise ValueError("the fused volume has no surface (is the object inside the volume? try --volume / --voxel)")
     write_atomic(out / "canonical.ply", trimesh.Trimesh(verts, faces, process=False).export(file_type="ply"))
     label = ({"killing": "KillingFusion", "sobolev": "SobolevFusion"}[args.baseline] if args.flow == "none" else
-             f"KF + {args.checkpoint.parent.name}" if args.flow == "model" else
+             f"KF + {args.checkpoint.parent.name if args.checkpoint.suffix == '.pt' else args.checkpoint.stem}"
+             if args.flow == "model" else
              "zero flow + refinement" if args.flow == "zero" else "ground-truth flow")
     render_png(out / "render.png", rec, f"{frames.root.name} {frames.ids[0]}-{frames.ids[-1]}: {label}")
     step_total = {s: float(sum(r[f"time_{s}"] for r in rows)) for s in STEPS}

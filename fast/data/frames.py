@@ -13,6 +13,14 @@ Two layouts are read, found automatically:
 
 * **KillingFusion** (the Snoopy/Duck release, ``../shared/data/snoopy``): ``<name>_depth_NNNNNN.png``,
   ``<name>_omask_NNNNNN.png`` and ``<name>_calib.txt`` side by side in one folder.
+* **7-Scenes** (Microsoft's release, ``../shared/data/7scenes``): ``frame-NNNNNN.depth.png``, and where
+  present ``frame-NNNNNN.color.png|jpg`` and ``frame-NNNNNN.pose.txt`` (4x4 camera-to-world, `DepthFrames.pose`),
+  with ``camera-intrinsics.txt``, side by side in one folder. Depth 65535 means no measurement.
+* **TUM RGB-D** (a ``rgbd_dataset_freiburg*`` folder): ``depth.txt`` lists ``timestamp depth/<timestamp>.png``
+  (``#`` comments); frame ``i`` is its ``i``-th entry. Depth is 5000 per metre (TUM's scale). The
+  intrinsics are a file as below where the folder has one, else TUM's published calibration of the
+  camera the folder name says (``freiburg1``, ``2`` or ``3``), else TUM's default (525, 525, 319.5,
+  239.5) with a warning.
 
 Frame ids are the numbers in the file names (``NNNNNN``; any number of digits), not positions: gaps
 are allowed (DeepDeform's sample holds frames 300 and 600). The intrinsics file is the first of
@@ -24,11 +32,13 @@ are allowed (DeepDeform's sample holds frames 300 and 600). The intrinsics file 
 
 Every depth image must be 16-bit and have the calibration's size, each mask (if the layout has
 masks) and flow file its depth frame's size; a missing or mismatched frame is a `ValueError` that
-names the file. Depth is converted to metres (``value / 1000``, ``depth_scale`` to change).
+names the file. Depth is converted to metres (``value / depth_scale``: 1000 per metre by default,
+5000 for TUM RGB-D; ``depth_scale`` to change, ``--depth-scale`` on the command line).
 """
 from __future__ import annotations
 
 import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,6 +49,10 @@ from .._files import reading, write_atomic
 from . import io
 
 INTRINSICS_FILES = ("calib.txt", "*_calib.txt", "intrinsics.txt", "camera-intrinsics.txt")
+DEPTH_SCALES = {"tum": 5000.0}          # depth units per metre where a layout's differs from 1000 (mm)
+#: TUM RGB-D's published colour-camera calibrations (fx, fy, cx, cy); its depth is registered to colour
+TUM_INTRINSICS = {"freiburg1": (517.3, 516.5, 318.6, 255.3), "freiburg2": (520.9, 521.0, 325.1, 249.7),
+                  "freiburg3": (535.4, 539.2, 320.1, 247.6), None: (525.0, 525.0, 319.5, 239.5)}
 COLOR_SUFFIXES = (".png", ".jpg", ".jpeg")
 _ID = re.compile(r"(\d+)$")
 
@@ -121,7 +135,7 @@ def _ids(files, suffixes, what: str) -> dict[int, Path]:
 class DepthFrames:
     """A depth-frame folder, opened and checked (module docstring); frames are read on demand."""
     root: Path
-    layout: str                         # "folder" or "killingfusion"
+    layout: str                         # "folder", "killingfusion", "7scenes" or "tum"
     K: np.ndarray                       # (3, 3)
     width: int
     height: int
@@ -133,6 +147,17 @@ class DepthFrames:
     gt_mesh_file: Path | None
     depth_scale: float = 1000.0
     intrinsics_file: Path | None = field(default=None)
+    pose_files: dict[int, Path] | None = field(default=None)
+
+    @property
+    def has_poses(self) -> bool:
+        return self.pose_files is not None
+
+    def pose(self, i: int) -> np.ndarray | None:
+        """Frame `i`'s 4x4 camera-to-world pose where the layout has one (7-Scenes), else None."""
+        if self.pose_files is None or i not in self.pose_files:
+            return None
+        return io.read_pose(self.pose_files[i])
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -149,6 +174,8 @@ class DepthFrames:
         """Frame `i`'s depth, `(H, W)` float64 metres (0 = none)."""
         d = read_depth_png(self._file(self.depth_files, i, "depth"), self.depth_scale)
         self._check_size(d.shape, self.depth_files[i])
+        if self.layout == "7scenes":                     # 65535: 7-Scenes' "no measurement"
+            d[d >= 65535 / self.depth_scale] = 0.0
         return d
 
     def mask(self, i: int) -> np.ndarray | None:
@@ -219,12 +246,54 @@ def find_intrinsics(root: Path) -> Path:
     raise ValueError(f"{root} has no intrinsics file (looked for {', '.join(INTRINSICS_FILES)})")
 
 
-def open_frames(root, frames: str | tuple | None = None, depth_scale: float = 1000.0) -> DepthFrames:
-    """Open and check the depth-frame folder `root`; `frames` selects ids (``"a:b[:step]"``, inclusive)."""
+def _tum_depth_list(root: Path) -> dict[int, Path]:
+    """TUM RGB-D's ``depth.txt``: frame i (its i-th entry) -> the depth PNG it names."""
+    out = {}
+    with reading(root / "depth.txt", "TUM depth list") as p:
+        lines = p.read_text().splitlines()
+    for n, line in enumerate(lines, 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) < 2:
+            raise ValueError(f"{root / 'depth.txt'} line {n}: want 'timestamp filename', got {line!r}")
+        out[len(out)] = root / parts[1]
+    return out
+
+
+def tum_intrinsics(root: Path) -> np.ndarray:
+    """TUM RGB-D's calibration of the camera ``root``'s name says (module docstring), 3x3."""
+    camera = next((c for c in TUM_INTRINSICS if c and c in root.resolve().name), None)
+    if camera is None:
+        warnings.warn(f"{root}: no intrinsics file and no freiburg1/2/3 in the folder name; using TUM's default "
+                      f"calibration {TUM_INTRINSICS[None]}", stacklevel=3)
+    fx, fy, cx, cy = TUM_INTRINSICS[camera]
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def open_frames(root, frames: str | tuple | None = None, depth_scale: float | None = None) -> DepthFrames:
+    """Open and check the depth-frame folder `root`; `frames` selects ids (``"a:b[:step]"``, inclusive);
+    `depth_scale` depth units per metre (None: the layout's, 1000 or TUM's 5000)."""
     root = Path(root)
     if not root.is_dir():
         raise ValueError(f"data folder {root} does not exist")
-    if (root / "depth").is_dir():
+    poses = None
+    if (root / "depth.txt").is_file():
+        layout = "tum"
+        depth = _tum_depth_list(root)
+        mask, color, flow = None, None, None
+    elif sorted(root.glob("frame-*.depth.png")):
+        layout = "7scenes"
+        pattern = re.compile(r"frame-(\d+)\.(depth|color|pose)\.(png|jpg|jpeg|txt)$")
+        found = {"depth": {}, "color": {}, "pose": {}}
+        for f in sorted(root.iterdir()):
+            m = pattern.match(f.name)
+            if m:
+                found[m.group(2)][int(m.group(1))] = f
+        depth, mask, flow = found["depth"], None, None
+        color = found["color"] or None
+        poses = found["pose"] or None
+    elif (root / "depth").is_dir():
         layout = "folder"
         depth = _ids(sorted((root / "depth").iterdir()), (".png",), "depth")
         mask = _ids(sorted((root / "mask").iterdir()), (".png",), "mask") if (root / "mask").is_dir() else None
@@ -234,7 +303,9 @@ def open_frames(root, frames: str | tuple | None = None, depth_scale: float = 10
     else:
         kf = sorted(root.glob("*_depth_*.png"))
         if not kf:
-            raise ValueError(f"{root} has neither a depth/ folder nor KillingFusion '<name>_depth_NNNNNN.png' files")
+            raise ValueError(f"{root} is no depth-frame folder: it has no depth/ folder (DeepDeform's layout), no "
+                             f"KillingFusion '<name>_depth_NNNNNN.png', no 7-Scenes 'frame-NNNNNN.depth.png' "
+                             f"and no TUM RGB-D 'depth.txt'")
         layout = "killingfusion"
         prefixes = sorted({f.name.split("_depth_")[0] for f in kf})
         if len(prefixes) > 1:
@@ -257,8 +328,13 @@ def open_frames(root, frames: str | tuple | None = None, depth_scale: float = 10
             if missing:
                 raise ValueError(f"{root}: the layout has {name} files but frames {missing[:5]} have none; "
                                  f"every depth frame needs one (or remove the {name} folder)")
-    calib = find_intrinsics(root)
-    K, size = io.read_calibration(calib)  # the size where the file states it (InfiniTAM's depth block)
+    if poses is not None and any(i not in poses for i in ids):
+        raise ValueError(f"{root}: frames {[i for i in ids if i not in poses][:5]} have no pose file")
+    if layout == "tum" and not any(sorted(root.glob(p)) for p in INTRINSICS_FILES):
+        calib, K, size = None, tum_intrinsics(root), None
+    else:
+        calib = find_intrinsics(root)
+        K, size = io.read_calibration(calib)  # the size where the file states it (InfiniTAM's depth block)
     with reading(depth[ids[0]], "depth file"), Image.open(depth[ids[0]]) as im:
         w, h = im.size
     if size is not None and size != (w, h):
@@ -266,5 +342,6 @@ def open_frames(root, frames: str | tuple | None = None, depth_scale: float = 10
     gt = root / "gt_mesh.ply"
     return DepthFrames(root=root, layout=layout, K=K, width=w, height=h, ids=ids, depth_files=depth,
                        mask_files=mask, color_files=color, flow_files=flow,
-                       gt_mesh_file=gt if gt.is_file() else None, depth_scale=float(depth_scale),
-                       intrinsics_file=calib)
+                       gt_mesh_file=gt if gt.is_file() else None,
+                       depth_scale=float(DEPTH_SCALES.get(layout, 1000.0) if depth_scale is None else depth_scale),
+                       intrinsics_file=calib, pose_files=poses)
