@@ -97,8 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth-scale", type=float, default=None,
                    help="depth-image units per metre (default: the layout's, 1000 = millimetres; TUM RGB-D 5000)")
     p.add_argument("--device", default="auto", help="cpu, cuda or auto (default)")
-    p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
-    p.add_argument("--seed", type=int, default=d.seed, help="seed of the network's point sampling")
+    p.add_argument("--dtype", choices=("float32", "float64"), default="float32",
+                   help="floating-point precision of the reconstruction (default float32; float64 to compare "
+                        "with the reference)")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of the network's point sampling (default %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -126,6 +128,23 @@ def load_model(path, device, dtype):
 
     model = load(str(path), device=device, dtype=dtype)
     return model, model.trained_npoints
+
+
+def cropped_share(rec: Reconstruction, depth) -> float:
+    """The share of `depth`'s points (the first frame, camera = world) outside the volume; above 1 %
+    a warning on stderr says the object is cropped and which options widen the volume."""
+    pts = depth_to_points(depth.to(rec.device, rec.dtype), rec.K, torch.eye(4, dtype=rec.dtype, device=rec.device))
+    if pts.shape[0] == 0:
+        return 0.0
+    lo = rec.origin
+    hi = lo + (rec.config.volume - 1) * rec.config.voxel_size
+    share = float(((pts < lo) | (pts > hi)).any(dim=1).double().mean())
+    if share > 0.01:
+        side = rec.config.volume * rec.config.voxel_size
+        print(f"warning: {share:.0%} of the first frame's depth points lie outside the volume ({rec.config.volume} "
+              f"voxels of {rec.config.voxel_size * 1000:g} mm = {side:.3g} m a side): the object will be cropped; "
+              f"enlarge --volume or --voxel (or cut the background with --max-depth)", file=sys.stderr)
+    return share
 
 
 def shade(normals: np.ndarray, light=(0.3, -0.5, -1.0)) -> np.ndarray:
@@ -242,6 +261,7 @@ def run(args) -> dict:
     rec = Reconstruction(K.numpy(), d0.shape[0], d0.shape[1], cfg, dtype=dtype, device=device)
     with _naming_frame(frames, frames.ids[0]):
         rec.first_frame(d0)
+    cropped_share(rec, d0)
     with output_folder(args.out, getattr(args, "overwrite", False), "--out") as out:
         summary = _reconstruct(args, frames, rec, cfg, model, depth_of, gt, device, out)
     print(f"{len(summary['frames']) - 1} live frames in {summary['seconds']:.1f} s ({summary['fps']:.3f} frames/s); "
@@ -304,7 +324,9 @@ def _reconstruct(args, frames, rec, cfg, model, depth_of, gt, device, out: Path)
         error_png(out / "error.png", rec, verts, per_vertex, gt,
                   f"{label}: mean {err['mean'] * 1000:.3f} mm, median {err['median'] * 1000:.3f} mm")
         print(f"mean error {err['mean'] * 1000:.3f} mm (median {err['median'] * 1000:.3f} mm, "
-              f"RMSE {err['rmse'] * 1000:.3f} mm) over {len(verts)} vertices")
+              f"RMSE {err['rmse'] * 1000:.3f} mm) over {len(verts)} vertices, reconstruction to ground truth; "
+              f"symmetric {err['symmetric_mean'] * 1000:.3f} mm (the mean of both directions: high where "
+              f"parts of the ground truth were not reconstructed)")
     write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 

@@ -23,8 +23,10 @@ def bar(tmp_path_factory):
 def test_oracle_run_writes_mesh_csv_pictures_and_prints_the_error(bar, tmp_path, capsys):
     out = tmp_path / "oracle"
     assert reconstruct.main([str(bar), "--flow", "oracle", "--out", str(out), *SMALL]) == 0
-    printed = capsys.readouterr().out
-    assert "mean error" in printed and " mm" in printed
+    captured = capsys.readouterr()
+    printed = captured.out
+    assert "mean error" in printed and " mm" in printed and "symmetric" in printed  # both directions named
+    assert "outside the volume" not in captured.err
     for name in ("canonical.ply", "frames.csv", "render.png", "error.png", "summary.json"):
         assert (out / name).is_file(), name
     rows = list(csv.DictReader(open(out / "frames.csv")))
@@ -33,6 +35,14 @@ def test_oracle_run_writes_mesh_csv_pictures_and_prints_the_error(bar, tmp_path,
     summary = json.loads((out / "summary.json").read_text())
     assert summary["mesh_error_mm"]["mean"] < 16.0                    # within a voxel of the truth
     assert summary["command"].startswith("python -m fast.reconstruct")
+
+
+def test_a_volume_that_crops_the_object_is_reported(bar, tmp_path, capsys):
+    small = ["--volume", "10", "--voxel", "0.016", "--downsample", "8", "--no-progress", "--refine-iterations", "1",
+             "--frames", "0:1"]
+    assert reconstruct.main([str(bar), "--flow", "zero", "--out", str(tmp_path / "crop"), *small]) == 0
+    err = capsys.readouterr().err
+    assert "outside the volume" in err and "--volume" in err
 
 
 def test_zero_flow_run_refines_without_moving_the_points(bar, tmp_path):

@@ -273,10 +273,11 @@ def main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("out", help="output folder: absent or empty, or --overwrite")
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty OUT (once the new sequence is complete)")
-    p.add_argument("--shape", choices=SHAPES, default="arm")
-    p.add_argument("--motion", choices=MOTIONS, default="bend")
+    p.add_argument("--shape", choices=SHAPES, default="arm", help="the deforming object (default arm)")
+    p.add_argument("--motion", choices=MOTIONS, default="bend", help="how it deforms over the frames (default bend)")
     p.add_argument("--frames", type=int, default=8, help="number of frames (default 8)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the free parameters: the amplitude, the rigid drift, the depth noise (default 0)")
     p.add_argument("--noise", type=float, default=0.0, help="Gaussian depth noise in metres (default 0)")
     a = p.parse_args(argv)
     try:
