@@ -33,8 +33,6 @@ Weights travel as a NumPy `.npz` of the state dict (`save_npz` / `load_npz`), wh
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import NamedTuple
 
@@ -46,6 +44,7 @@ from torch import nn
 from reference.flownet3d_config import CONFIG_KEY, FlowNet3DConfig, read_weights_npz
 
 from ._checks import as_batched, same_batch
+from ._files import write_atomic
 from .neighbours import ball_query, farthest_point_sample, interpolate_three_nn, knn
 
 __all__ = ["FlowNet3D", "FlowNet3DConfig", "SetAbstraction", "FlowEmbedding", "SetUpConv",
@@ -615,20 +614,12 @@ def flownet3d_forward(params: dict, pc1, pc2, feat1=None, feat2=None,
 
 def save_npz(model: FlowNet3D, path) -> Path:
     """Write ``model``'s state dict as NumPy arrays (names as in ``state_dict()``) plus its
-    configuration as JSON under ``"__config__"``, to ``path`` (atomically). Read it back with
-    `load_npz`, or without torch with ``reference.flownet3d.load_npz``."""
+    configuration as JSON under ``"__config__"``, to ``path`` (atomically: `fast._files.write_atomic`).
+    Read it back with `load_npz`, or without torch with ``reference.flownet3d_config.read_weights_npz``."""
     path = Path(path)
     arrays = {k: v.detach().cpu().numpy() for k, v in model.state_dict().items() if k != EXTRA_STATE_KEY}
     arrays[CONFIG_KEY] = np.array(model.config.to_json())
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return write_atomic(path, lambda f: np.savez(f, **arrays))
 
 
 def load_npz(path, map_location="cpu") -> FlowNet3D:
