@@ -23,13 +23,13 @@ Neighbour search (`fast.neighbours`) selects indices and carries no gradient; th
 coordinates and features do. Two frames of one size go through sa1/sa2's neighbour search as one
 batch (one FPS loop), while in training each keeps its own BatchNorm statistics, as TF's two calls.
 
-Weights travel as a NumPy `.npz` of the state dict (`save_npz` / `load_npz`), which
-`reference.flownet3d.load_npz` reads without torch:
+Weights travel as a NumPy `.npz` of the state dict (`save_weights` / `model_from_weights`), which
+`reference.flownet3d_config.read_weights_npz` reads without torch:
 
     model = FlowNet3D(FlowNet3DConfig(features="xyz"))      # the paper's net, no colour input
     flow = model(pc1, pc2)                                  # (B, N, 3) from (B, N, 3) clouds
-    save_npz(model, "flownet3d_xyz.npz")
-    model = load_npz("flownet3d_xyz.npz")                   # strict: any mismatch is a ValueError
+    save_weights(model, "flownet3d_xyz.npz")
+    model = model_from_weights("flownet3d_xyz.npz")         # strict: any mismatch is a ValueError
 """
 from __future__ import annotations
 
@@ -49,7 +49,7 @@ from .neighbours import ball_query, farthest_point_sample, interpolate_three_nn,
 
 __all__ = ["FlowNet3D", "FlowNet3DConfig", "SetAbstraction", "FlowEmbedding", "SetUpConv",
            "FeaturePropagation", "FlowHead", "SharedMLP", "flownet3d_forward", "load_params",
-           "save_npz", "load_npz", "bn_momentum_at", "config_differences", "check_same_config"]
+           "save_weights", "model_from_weights", "bn_momentum_at", "config_differences", "check_same_config"]
 
 
 def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -612,18 +612,18 @@ def flownet3d_forward(params: dict, pc1, pc2, feat1=None, feat2=None,
         return model(pc1, pc2, feat1, feat2)
 
 
-def save_npz(model: FlowNet3D, path) -> Path:
+def save_weights(model: FlowNet3D, path) -> Path:
     """Write ``model``'s state dict as NumPy arrays (names as in ``state_dict()``) plus its
     configuration as JSON under ``"__config__"``, to ``path`` (atomically: `fast._files.write_atomic`).
-    Read it back with `load_npz`, or without torch with ``reference.flownet3d_config.read_weights_npz``."""
+    Read it back with `model_from_weights`, or without torch with ``reference.flownet3d_config.read_weights_npz``."""
     path = Path(path)
     arrays = {k: v.detach().cpu().numpy() for k, v in model.state_dict().items() if k != EXTRA_STATE_KEY}
     arrays[CONFIG_KEY] = np.array(model.config.to_json())
     return write_atomic(path, lambda f: np.savez(f, **arrays))
 
 
-def load_npz(path, map_location="cpu") -> FlowNet3D:
-    """The `FlowNet3D` saved by `save_npz`, strictly loaded (see `load_params`), in the dtype it was
+def model_from_weights(path, map_location="cpu") -> FlowNet3D:
+    """The `FlowNet3D` saved by `save_weights`, strictly loaded (see `load_params`), in the dtype it was
     saved in, on ``map_location``."""
     params, config = read_weights_npz(path)
     dtypes = {v.dtype for v in params.values() if np.issubdtype(v.dtype, np.floating)}

@@ -35,12 +35,12 @@ import numpy as np
 import torch
 
 from ._checks import as_batched, as_int, as_positive, same_batch
-from .flownet3d import FlowNet3D, gather, load_npz
+from .flownet3d import FlowNet3D, gather, model_from_weights
 
 __all__ = ["load_model", "predict_flow", "shipped_models", "MODELS_DIR", "SHIPPED_MODELS"]
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"
-#: the models the package ships as ``fast/models/<name>.npz`` (`fast.flownet3d.save_npz`'s format)
+#: the models the package ships as ``fast/models/<name>.npz`` (`fast.flownet3d.save_weights`'s format)
 SHIPPED_MODELS = {
     "flownet3d-xyz": "FlowNet3D, xyz input (coordinates only), trained with the L2 loss",
     "flownet3dpp-xyz": "FlowNet3D++, xyz input, trained with L2 + point-to-plane + cosine",
@@ -58,7 +58,7 @@ def load_model(name_or_path, device="cpu", dtype=None, models_dir=None) -> FlowN
 
     ``name_or_path`` is a shipped model's name (``"flownet3d-xyz"``, ``"flownet3dpp-xyz"``: the
     ``.npz`` files in ``fast/models/``, or in ``models_dir``), a ``.npz`` weights file written by
-    `fast.flownet3d.save_npz`, or a checkpoint (``best.pt`` / ``last.pt``) written by
+    `fast.flownet3d.save_weights`, or a checkpoint (``best.pt`` / ``last.pt``) written by
     ``python -m fast.train``. Strict: a missing, unexpected or misshapen weight, or a configuration
     that does not match the weights (a checkpoint whose ``model_config`` differs from the one its state
     dict was saved with), is a `ValueError` naming the difference. A checkpoint's training ``npoints``
@@ -85,7 +85,7 @@ def load_model(name_or_path, device="cpu", dtype=None, models_dir=None) -> FlowN
                              f"{shipped_models(models_dir) or sorted(SHIPPED_MODELS)}, a .npz or a checkpoint)")
     npoints = None
     if path.suffix == ".npz":
-        model = load_npz(path)
+        model = model_from_weights(path)
     else:
         ckpt = load_checkpoint(path)
         model = model_from_checkpoint(ckpt, f"checkpoint {path}")

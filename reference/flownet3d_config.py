@@ -243,7 +243,7 @@ CONFIG_KEY = "__config__"
 def read_weights_npz(path) -> tuple[dict, FlowNet3DConfig]:
     """Read a FlowNet3D weights file: (name -> array, config), with NumPy alone.
 
-    The format (written by ``fast.flownet3d.save_npz``): an uncompressed ``.npz`` holding every
+    The format (written by ``fast.flownet3d.save_weights``): an uncompressed ``.npz`` holding every
     ``state_dict`` entry under its name, and the `FlowNet3DConfig` as a JSON string under
     ``"__config__"``. Nothing is unpickled.
     """
@@ -254,7 +254,7 @@ def read_weights_npz(path) -> tuple[dict, FlowNet3DConfig]:
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:  # BadZipFile: a truncated file
         raise ValueError(f"{path}: not a readable .npz file ({type(exc).__name__}: {exc})") from None
     if CONFIG_KEY not in arrays:
-        raise ValueError(f"{path}: no {CONFIG_KEY!r} entry; not a FlowNet3D weights file (fast.flownet3d.save_npz)")
+        raise ValueError(f"{path}: no {CONFIG_KEY!r} entry; not a FlowNet3D weights file (fast.flownet3d.save_weights)")
     try:
         config = FlowNet3DConfig.from_json(str(arrays.pop(CONFIG_KEY)))
     except ValueError as exc:

@@ -9,9 +9,9 @@ import pytest
 import torch
 
 import fast
-from fast.flownet3d import FlowNet3D, FlowNet3DConfig, save_npz
+from fast.flownet3d import FlowNet3D, FlowNet3DConfig, save_weights
 from fast.inference import default_npoints, load_model, predict_flow
-from reference.flownet3d_config import read_weights_npz as reference_load_npz
+from reference.flownet3d_config import read_weights_npz
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -67,7 +67,7 @@ def test_load_model_reads_a_legacy_checkpoint_through_its_model_config(tmp_path)
 
 def test_load_model_resolves_shipped_names_and_lists_them_when_unknown(tmp_path):
     model = small(seed=3)
-    save_npz(model, tmp_path / "flownet3dpp-xyz.npz")
+    save_weights(model, tmp_path / "flownet3dpp-xyz.npz")
     loaded = load_model("flownet3dpp-xyz", models_dir=tmp_path)
     assert isinstance(loaded, FlowNet3D) and loaded.config == model.config and not loaded.training
     assert torch.equal(loaded.sa1.mlp[0].conv.weight, model.sa1.mlp[0].conv.weight)
@@ -80,7 +80,7 @@ def test_load_model_resolves_shipped_names_and_lists_them_when_unknown(tmp_path)
         load_model(tmp_path / "missing.npz")
     # the same file as a path; and readable without torch
     assert load_model(tmp_path / "flownet3dpp-xyz.npz").config == model.config
-    assert reference_load_npz(tmp_path / "flownet3dpp-xyz.npz")[1] == model.config
+    assert read_weights_npz(tmp_path / "flownet3dpp-xyz.npz")[1] == model.config
 
 
 def test_shipped_models_are_package_data():
@@ -88,7 +88,7 @@ def test_shipped_models_are_package_data():
     setup = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     assert "models/*.npz" in setup["package-data"]["fast"], "fast/models/*.npz must be package data"
     for name in fast.inference.shipped_models():       # whatever is shipped loads, strictly, without torch too
-        assert reference_load_npz(fast.inference.MODELS_DIR / f"{name}.npz")[1].features == "xyz"
+        assert read_weights_npz(fast.inference.MODELS_DIR / f"{name}.npz")[1].features == "xyz"
 
 
 # --- predict_flow ---------------------------------------------------------------------------------
@@ -203,7 +203,7 @@ def readme_block(title: str) -> str:
 
 def test_readme_inference_example_runs(tmp_path, monkeypatch):
     for name in ("flownet3d-xyz", "flownet3dpp-xyz"):               # stand-ins for the shipped weights
-        save_npz(small(), tmp_path / f"{name}.npz")
+        save_weights(small(), tmp_path / f"{name}.npz")
     monkeypatch.setattr(fast.inference, "MODELS_DIR", tmp_path)
     scope: dict = {}
     exec(compile(readme_block("Predict scene flow on your clouds"), "README.md", "exec"), scope)

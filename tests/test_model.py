@@ -20,7 +20,7 @@ import reference.flownet3d as rf
 from fast.flownet3d import (
     FeaturePropagation, FlowEmbedding, FlowHead, FlowNet3D, FlowNet3DConfig, Grouped, SetAbstraction, SetUpConv,
     SharedMLP,
-    bn_momentum_at, flownet3d_forward as fast_forward, load_npz, load_params, save_npz,
+    bn_momentum_at, flownet3d_forward as fast_forward, model_from_weights, load_params, save_weights,
 )
 from reference.flownet3d import check_params, flownet3d_forward, mlp_layers
 from reference.flownet3d_config import parameter_shapes, read_weights_npz
@@ -323,9 +323,9 @@ def test_bn_momentum_schedule_is_flownet3d_s():
 
 def test_npz_round_trip_for_fast_and_reference(tmp_path):
     model = random_model("rgb", seed=18)
-    path = save_npz(model, tmp_path / "flownet3d.npz")
+    path = save_weights(model, tmp_path / "flownet3d.npz")
     pc1, pc2, f1, f2 = (a[0] for a in inputs("rgb", seed=19))
-    loaded = load_npz(path).double().eval()
+    loaded = model_from_weights(path).double().eval()
     assert loaded.config == model.config
     np.testing.assert_array_equal(run(loaded, pc1, pc2, f1, f2), run(model, pc1, pc2, f1, f2))
     params, config = read_weights_npz(path)                                     # NumPy alone
@@ -338,13 +338,13 @@ def test_npz_round_trip_for_fast_and_reference(tmp_path):
 def test_bad_weights_files_name_the_file(tmp_path):
     corrupt = tmp_path / "corrupt.npz"
     corrupt.write_bytes(b"not a zip archive")
-    for load in (load_npz, read_weights_npz):
+    for load in (model_from_weights, read_weights_npz):
         with pytest.raises(ValueError, match="corrupt.npz"):
             load(corrupt)
     plain = tmp_path / "plain.npz"
     np.savez(plain, w=np.zeros(3))
     with pytest.raises(ValueError, match="plain.npz.*__config__"):
-        load_npz(plain)
+        model_from_weights(plain)
 
 
 @pytest.mark.parametrize("side", ["fast", "reference"])

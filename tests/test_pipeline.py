@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 import fast.pipeline as fp
 import reference.pipeline as rp
 from fast.data.frames import open_frames
-from fast.flownet3d import FlowNet3D, FlowNet3DConfig, save_npz
+from fast.flownet3d import FlowNet3D, FlowNet3DConfig, save_weights
 from fast.data.sequences import generate_sequence
 from reference.flownet3d_config import read_weights_npz
 from tests.conftest import shared_data_path
@@ -60,7 +60,7 @@ def test_model_flow_agrees_between_reference_and_fast(tmp_path):
     torch.manual_seed(0)
     small = FlowNet3DConfig(features="xyz", sa_npoints=(256, 128, 32, 8))  # fewer points: quick
     model = FlowNet3D(small).double().eval()
-    params, config = read_weights_npz(save_npz(model, tmp_path / "w.npz"))
+    params, config = read_weights_npz(save_weights(model, tmp_path / "w.npz"))
     with pytest.raises(ValueError, match="xyz"):
         fp.flownet_flow(FlowNet3D(FlowNet3DConfig(features="rgb")), SMALL)
     # jittered clouds: back-projected pixels lie on a grid whose tied distances the two paths' last-bit
