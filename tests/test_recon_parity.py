@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 import fast
 import reference
@@ -234,19 +234,39 @@ def test_icp_grid_search_matches_the_reference(seed):
 
 @settings(max_examples=6)
 @given(seed=st.integers(0, 2**32 - 1), radius=st.floats(0.02, 0.5))
+@example(seed=10001, radius=0.5)                     # the draw of issue 17's failure (then on a 0.01 lattice)
 def test_grid_nearest_is_exact_within_the_radius(seed, radius):
-    """nearest_within == brute force: every match within `radius`, none beyond, ties to the lower index."""
+    """nearest_within == brute force: every match within `radius`, none beyond, ties to the lower index.
+
+    A tie is an equal *squared* distance, the quantity the search compares (docs/SPECIFICATION.md,
+    "Conventions"). The points lie on a lattice of step 1/64, so every squared distance is exact in
+    float64 and a tie is a true one whatever order the sum is taken in; brute force ranks by the
+    squared distance too, never by its square root, which can merge two squared distances one ulp
+    apart into a false tie."""
     from fast.icp import _grids, nearest_within
     rng = np.random.default_rng(seed)
-    pts = np.round(rng.uniform(0, 1, size=(int(rng.integers(5, 300)), 3)), 2)   # coarse lattice: real ties
-    queries = np.round(rng.uniform(-0.2, 1.2, size=(50, 3)), 2)
+    pts = np.round(rng.uniform(0, 1, size=(int(rng.integers(5, 300)), 3)) * 64) / 64   # coarse lattice: real ties
+    queries = np.round(rng.uniform(-0.2, 1.2, size=(50, 3)) * 64) / 64
     d, i = nearest_within(_grids(torch.from_numpy(pts), radius), torch.from_numpy(queries), radius)
-    dist = np.linalg.norm(queries[:, None] - pts[None], axis=2)
-    want = np.argmin(dist, axis=1)                                               # first minimum: lower index
+    dist = np.sqrt(((queries[:, None] - pts[None]) ** 2).sum(axis=2))
+    want = np.argmin(((queries[:, None] - pts[None]) ** 2).sum(axis=2), axis=1)  # first minimum: lower index
     near = dist.min(axis=1) <= radius
     assert np.array_equal(i.numpy()[~near], np.full((~near).sum(), -1))
     np.testing.assert_allclose(d.numpy()[near], dist.min(axis=1)[near], atol=1e-12)
     assert np.array_equal(i.numpy()[near], want[near])
+
+
+def test_grid_nearest_ranks_by_squared_distance_not_its_root():
+    """Issue 17's case: two points whose squared distances to the query differ by one ulp
+    (0x1.141205bc01a38p-4 and ...a37p-4) share one square root. The search ranks by the squared distance,
+    so the second point (the smaller square) wins; a tie rule on the rounded root would say the first."""
+    from fast.icp import _grids, nearest_within
+    pts = np.array([[0.07, 0.95, 0.02], [0.4, 0.9, 0.08]])
+    query = np.array([[0.28, 1.03, -0.11]])
+    d2 = ((pts - query) ** 2).sum(axis=1)
+    assert d2[1] < d2[0] and np.sqrt(d2[0]) == np.sqrt(d2[1])               # the premise
+    d, i = nearest_within(_grids(torch.from_numpy(pts), 0.5), torch.from_numpy(query), 0.5)
+    assert i.tolist() == [1]
 
 
 @pytest.mark.parametrize("kind", ["kdtree_search", "grid_search"])
@@ -267,10 +287,11 @@ def test_icp_searches_with_certified_reuse_are_exact_at_every_step(kind, seed, r
         scale = 0.3 if step == 4 else radius * 10.0 ** -rng.uniform(0, 3)
         queries = queries + rng.normal(scale=scale, size=queries.shape) * (rng.uniform(size=(60, 1)) < 0.7)
         d, i = search(torch.from_numpy(queries), radius)
-        dist = np.linalg.norm(queries[:, None] - pts[None], axis=2)
+        d2 = ((queries[:, None] - pts[None]) ** 2).sum(axis=2)             # ranked as the search ranks
+        dist = np.sqrt(d2)
         near = dist.min(axis=1) <= radius
         assert np.array_equal(i.numpy()[~near], np.full((~near).sum(), -1))
-        assert np.array_equal(i.numpy()[near], np.argmin(dist, axis=1)[near])
+        assert np.array_equal(i.numpy()[near], np.argmin(d2, axis=1)[near])
         np.testing.assert_allclose(d.numpy()[near], dist.min(axis=1)[near], atol=1e-12)
 
 
