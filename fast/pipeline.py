@@ -4,8 +4,8 @@ Same steps, names and decisions as `reference.pipeline` (its docstring is the co
 against the ray-cast model, flow live -> canonical, Eq. 5 warp, synthetic depth at the compensated
 pose, live volume, Eq. 6-8 refinement, fusion), on `fast`'s core. Volumes are `(X, Y, Z)` tensors in
 the reconstruction's dtype and device; clouds `(N, 3)`; poses 4x4 in the same dtype. The numbers
-live in `PipelineConfig`, a plain table `reference.pipeline` defines and both sides read (STYLE.md:
-plain tables are written once where the reference can read them without torch).
+live in `PipelineConfig`, a plain table `reference.pipeline_config` defines and both sides read
+(the README, "Layout": a table is written once where the reference reads it without torch).
 
 Flow sources: `oracle_flow(targets)`, `flownet_flow(model, config, frame)` (a trained `FlowNet3D`,
 through `fast.predict_flow` with the per-axis scale) or None (the KillingFusion /
@@ -19,7 +19,7 @@ import time
 import numpy as np
 import torch
 
-from reference.pipeline import AUTO_EXTENT, PipelineConfig  # the shared table (no computation)
+from reference.pipeline_config import AUTO_EXTENT, PipelineConfig  # the shared table (no computation)
 
 from ._checks import as_int, as_points
 from .baselines import killing_fusion, sobolev_fusion
