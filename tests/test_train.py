@@ -163,12 +163,14 @@ def test_config_validation_and_round_trip():
         TrainConfig(lr=1e-4, lr_min=1e-3)
     with pytest.raises(ValueError, match="training config has unknown keys \\['lerning_rate'\\]"):
         TrainConfig.from_dict({"lerning_rate": 1e-3})
-    cfg = TrainConfig(**QUICK, loss="sql2+cos", input="xyz")
+    cfg = TrainConfig(**{**QUICK, "loss": "sql2+cos"})
     assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
-    assert cfg.run_name() == (f"synthetic{QUICK['synthetic_train']}-xyz-sql2+cos-n{QUICK['npoints']}"
-                              f"-b{QUICK['batch_size']}-e{QUICK['epochs']}-s0")
+    assert cfg.run_name() == (f"synthetic{QUICK['synthetic_train']}-crop{QUICK['synthetic_crop']:g}-xyz-sql2+cos"
+                              f"-n{QUICK['npoints']}-b{QUICK['batch_size']}-e{QUICK['epochs']}-s0")
     assert cfg.model_config().sa_npoints == QUICK["sa_npoints"] and cfg.model_config().in_channels == 0
     assert cfg.model_config().sa_radii == (0.5, 1.0, 2.0, 4.0)
+    assert cfg.model_config().length_unit == QUICK["length_unit"] == 0.1     # the quick run measures in dm
+    assert TrainConfig().model_config().length_unit == 1.0                   # FlowNet3D's recipe: metres
 
 
 def test_schedules_follow_flownet3d():
