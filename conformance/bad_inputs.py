@@ -1,4 +1,4 @@
-"""Bad input: what every function must reject with a `ValueError` naming the argument (SPEC.md).
+"""Bad input: what every function must reject with a `ValueError` naming the argument (docs/SPECIFICATION.md, Conventions).
 
 `bad_inputs()` lists ``(function, label, kwargs, argument)``: a valid call with one argument broken.
 Array arguments are broken in the generic ways of their kind (NaN, inf, integer dtype, wrong shape,

@@ -1,4 +1,4 @@
-"""The golden inputs: a fixed-seed random case or two per function, and SPEC.md's edge cases.
+"""The golden inputs: a fixed-seed random case or two per function, and docs/SPECIFICATION.md's edge cases.
 
 `golden_inputs()` lists ``(function, case, kwargs)``; `conformance.generate` runs the reference on
 each and stores the outputs. Every coordinate fed to a neighbour search is a multiple of

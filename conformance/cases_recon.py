@@ -1,4 +1,4 @@
-"""Golden inputs of the dynamic-reconstruction functions (SPEC.md, "Dynamic reconstruction").
+"""Golden inputs of the dynamic-reconstruction functions (docs/SPECIFICATION.md, "Dynamic reconstruction").
 
 Small analytic scenes: a sphere seen by a pinhole camera (exact depth map), its truncated signed
 distance volume, and a moved copy of it. Edge cases: pixels without depth, voxels outside the

@@ -1,4 +1,4 @@
-"""The functions of the port protocol (SPEC.md and PROTOCOL.md), by group.
+"""The functions of the port protocol (docs/SPECIFICATION.md and PROTOCOL.md), by group.
 
 A port exposes any subset of these names at its top level. `GRADIENTS` are the losses' gradients
 with respect to ``pred`` (``*_grad``): a NumPy port writes them by hand, a differentiable one

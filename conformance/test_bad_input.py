@@ -1,4 +1,4 @@
-"""Bad input raises `ValueError` naming the argument (SPEC.md, Conventions), for every function.
+"""Bad input raises `ValueError` naming the argument (docs/SPECIFICATION.md, Conventions), for every function.
 
 Never a silent NaN, never a `TypeError` or `IndexError` from deep inside: a port that returns, or
 raises anything else, fails with the function, the broken argument and what happened.

@@ -1,7 +1,7 @@
 """Input validation for the torch fast path (the twin of `reference/_checks.py`).
 
 Each public function of `fast` validates its arguments here first, so bad input fails with a
-`ValueError` that names the argument (SPEC.md, Conventions). Tensors may be batched `(B, N, C)` or
+`ValueError` that names the argument (docs/SPECIFICATION.md, Conventions). Tensors may be batched `(B, N, C)` or
 unbatched `(N, C)`; `as_batched` turns both into `(B, N, C)` and says whether to squeeze back.
 """
 from __future__ import annotations

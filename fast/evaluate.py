@@ -2,7 +2,7 @@
 
 Reads a checkpoint written by `python -m fast.train` (strictly: every weight of the model must be in
 it and nothing else), runs it over a folder of FlowNet3D's FlyingThings3D or KITTI `.npz` files and
-prints EPE, ACC(0.05), ACC(0.10), ADE and the outlier rate under both metric protocols of SPEC.md
+prints EPE, ACC(0.05), ACC(0.10), ADE and the outlier rate under both metric protocols of docs/SPECIFICATION.md
 (`flownet3d`: FlowNet3D's evaluation; `hpl`: HPLFlowNet and later papers), beside the zero-flow
 baseline on the same pairs. Each figure is the mean over samples of a per-sample mean, as in
 FlowNet3D's `evaluate.py`.

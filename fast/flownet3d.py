@@ -1,6 +1,6 @@
 r"""FlowNet3D (Liu, Qi & Guibas, CVPR 2019) in PyTorch, layer for layer the TF `model_concat_upsa`.
 
-The network FlowNet3D++ trains (SPEC.md, "FlowNet3D"); its numbers live in `FlowNet3DConfig`
+The network FlowNet3D++ trains (docs/SPECIFICATION.md, "FlowNet3D"); its numbers live in `FlowNet3DConfig`
 (`reference/flownet3d_config.py`, a torch-free table both sides read). Given two clouds it returns
 the flow of every point of the first:
 

@@ -1,6 +1,6 @@
 """Neighbour search for point clouds in PyTorch: FPS, ball query, kNN, three-NN interpolation.
 
-The torch twins of `reference/neighbours.py` (same names, signatures and semantics: SPEC.md,
+The torch twins of `reference/neighbours.py` (same names, signatures and semantics: docs/SPECIFICATION.md,
 "Neighbours"). Batched `(B, N, 3)` or unbatched `(N, 3)`, CPU or CUDA, float32 or float64; indices
 are int64 on the input's device.
 

@@ -27,7 +27,7 @@ FlyingThings3D range by ``--scale`` or the automatic factor, see `reference.pipe
 
 Example (the paper's set-up on Snoopy; ``--downsample 2`` halves the image for a quick look)::
 
-    python -m fast.reconstruct ../shared/data/snoopy --flow none --out runs/snoopy-kf --frames 50:51
+    python -m fast.reconstruct path/to/snoopy --flow none --out runs/snoopy-kf --frames 50:51
 """
 from __future__ import annotations
 

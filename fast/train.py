@@ -438,7 +438,7 @@ def build_datasets(cfg: TrainConfig, ctx: Dist):
 def loss_terms(cfg: TrainConfig, batch: dict, pred: torch.Tensor) -> dict[str, torch.Tensor]:
     r"""The loss and its terms: `{"loss": total, "l2" | "sql2": ..., "pp": ..., "cos": ...}`,
     $\mathcal{L} = \mathcal{L}_2 + \lambda_{pp} \mathcal{L}_{pp} + \lambda_{\cos} \mathcal{L}_{\cos}$
-    (the paper's Eq. 3, its cosine term as the distance `1 - cos`, SPEC.md)."""
+    (the paper's Eq. 3, its cosine term as the distance `1 - cos`, docs/SPECIFICATION.md, Losses)."""
     gt, mask = batch["flow"], batch["mask"]  # (B, N, 3), (B, N)
     base, *extra = cfg.loss.split("+")
     terms = {base: (l2_loss if base == "l2" else squared_l2_loss)(pred, gt, mask)}

@@ -1,7 +1,8 @@
 """FlowNet3D++ reference implementation: readable NumPy/SciPy, float64, one paper equation per function.
 
 The ground truth the fast path (`fast/`) and any port (`pytest conformance/`) are checked against.
-Imports neither torch nor `fast`. Semantics: SPEC.md (and `conformance/PROTOCOL.md`).
+Imports neither torch nor `fast`. Semantics: docs/SPECIFICATION.md (the part a port is held to:
+`conformance/PROTOCOL.md`).
 
 The names below are loaded lazily (PEP 562): `reference.knn` imports `reference.neighbours` on first
 use, so importing one submodule runs only what that submodule needs. In particular the plain tables

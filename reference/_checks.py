@@ -1,7 +1,7 @@
 """Input validation shared by the reference functions.
 
 Every public function of `reference` validates its arguments here first, so bad input fails with a
-`ValueError` that names the argument and says what was wrong (SPEC.md, Conventions), never with a
+`ValueError` that names the argument and says what was wrong (docs/SPECIFICATION.md, Conventions), never with a
 silent NaN or an `IndexError` from deep inside.
 """
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Pinhole camera: validation of intrinsics, poses and depth maps; back-projection and z-buffer projection.
 
-Conventions (SPEC.md, Dynamic reconstruction):
+Conventions (docs/SPECIFICATION.md, Dynamic reconstruction):
 - `K` is the 3x3 pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0; pixel (u, v)
   (column, row) has its centre at integer coordinates, as in OpenCV and Open3D.
 - `cam_to_world` is a 4x4 rigid transform taking camera coordinates to world coordinates

@@ -1,7 +1,7 @@
 r"""FlowNet3D's forward pass in eval mode, NumPy float64, one layer (one equation) per function.
 
 The TF `model_concat_upsa` of FlowNet3D (Liu, Qi & Guibas, CVPR 2019), the network FlowNet3D++
-trains (SPEC.md, "FlowNet3D"); the numbers are `FlowNet3DConfig` (`flownet3d_config.py`). Weights
+trains (docs/SPECIFICATION.md, "FlowNet3D"); the numbers are `FlowNet3DConfig` (`flownet3d_config.py`). Weights
 come as ``params``, the fast model's ``state_dict`` names mapped to arrays
 (``{k: v.numpy() for k, v in model.state_dict().items()}``, or the ``params`` that
 `flownet3d_config.read_weights_npz` reads from `fast.flownet3d.save_weights`'s file). BatchNorm uses

@@ -1,7 +1,7 @@
 """The FlowNet3D layer table: one configuration object both `reference/` and `fast/` read.
 
 Torch-free and free of computation: a frozen dataclass of numbers whose defaults are the exact
-TensorFlow `model_concat_upsa` that FlowNet3D (and FlowNet3D++) train (SPEC.md, "FlowNet3D"):
+TensorFlow `model_concat_upsa` that FlowNet3D (and FlowNet3D++) train (docs/SPECIFICATION.md, "FlowNet3D"):
 
 | level | layer                          | points      | radius / k | nsample | mlp (then mlp2)      |
 | ----- | ------------------------------ | ----------- | ---------- | ------- | -------------------- |
@@ -21,8 +21,8 @@ head has a bias and neither BatchNorm nor activation.
 
 The weights file format (`read_weights_npz`) sits here too, next to the configuration it stores.
 
-`fast/` reads this table (STYLE.md: "plain tables both sides need ... may be written once where the
-reference can read them without importing torch"); nothing here computes a forward pass.
+`fast/` reads this table (docs/SPECIFICATION.md, "Layering": a table both sides need is written once where the
+reference can read it without importing torch); nothing here computes a forward pass.
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 r"""The training losses of FlowNet3D++ and their hand-written gradients with respect to `pred`.
 
-Each loss is a mean over the valid points :math:`V = \{i : \text{mask}_i\}` (SPEC.md, Losses). Its
+Each loss is a mean over the valid points :math:`V = \{i : \text{mask}_i\}` (docs/SPECIFICATION.md, Losses). Its
 gradient `*_grad` sits directly below it, written out by hand (micrograd style) and checked by the
 tests against central finite differences; the fast path's autograd is checked against these.
 

@@ -1,7 +1,7 @@
 r"""Scene-flow metrics of one sample: EPE, ACC(0.05), ACC(0.10), ADE and outliers.
 
 A data set's figure is the mean of these per-sample values (FlowNet3D's evaluation). Two protocols,
-because the literature has two (NOTES.md):
+because the literature has two (docs/SPECIFICATION.md, Metrics):
 
 - ``"flownet3d"`` (FlowNet3D, FlowNet3D++): a point is accurate if its absolute **or** relative error
   is at most the threshold, :math:`e_i \le t \lor e_i / \|v_i^{gt}\| \le t`; the relative error of a

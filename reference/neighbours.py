@@ -1,7 +1,7 @@
 """PointNet++ / FlowNet3D neighbourhoods: farthest point sampling, ball query, kNN, three-NN interpolation.
 
 Readable NumPy/SciPy in float64; `scipy.spatial.cKDTree` finds the neighbours. The edge rules are those
-of FlowNet3D's CUDA kernels (SPEC.md, Neighbours), with ties broken towards the lower index so that
+of FlowNet3D's CUDA kernels (docs/SPECIFICATION.md, Neighbours), with ties broken towards the lower index so that
 every function is deterministic.
 """
 from __future__ import annotations

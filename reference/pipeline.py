@@ -37,7 +37,7 @@ Decisions where the paper is silent:
   Snoopy (about 0.3 m across) this gives about 27, close to the paper's hand-set (25, 25, 30).
 * The model sees ``npoints`` points of each cloud, drawn uniformly without replacement (with
   replacement when a cloud has fewer); the flow of every live point is the three-NN interpolation
-  (inverse squared distance, SPEC.md) of the sampled points' flows.
+  (inverse squared distance, docs/SPECIFICATION.md, Neighbours) of the sampled points' flows.
 * The live weight is warped with the TSDF (trilinearly), so a voxel fed from the edge of the live
   observation counts partially; fusion is Curless and Levoy's weighted average.
 """

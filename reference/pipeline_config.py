@@ -35,7 +35,7 @@ class PipelineConfig:
     scale: tuple | None = None          # (sx, sy, sz) into the FlyingThings3D range; None = automatic
     baseline: str = "killing"           # flow source "none": "killing" or "sobolev"
     baseline_iterations: int = 100      # cap of the baseline's iterations (it stops earlier: largest update < 0.01 voxel)
-    baseline_step: float = 0.1          # the baseline's gradient step (NOTES.md: 0.1, on voxel-unit distances)
+    baseline_step: float = 0.1          # the baseline's gradient step (the papers' 0.1, voxel units)
     seed: int = 0                       # the point sampling for the network
 
     def __post_init__(self):

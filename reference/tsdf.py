@@ -1,6 +1,6 @@
 """Truncated signed distance volumes: KinectFusion integration, ray casting, interpolation, meshing.
 
-Conventions (SPEC.md, Dynamic reconstruction):
+Conventions (docs/SPECIFICATION.md, Dynamic reconstruction):
 - Voxel (i, j, k) has its centre at `origin + (i, j, k) * voxel_size`; arrays are indexed [i, j, k]
   and the voxel axes are the world axes.
 - TSDF values are normalised to [-1, 1] (positive in front of the surface, seen from the camera);

@@ -1,4 +1,4 @@
-"""Bad input raises ValueError naming the argument, on both paths (SPEC.md, Conventions)."""
+"""Bad input raises ValueError naming the argument, on both paths (docs/SPECIFICATION.md, Conventions)."""
 from __future__ import annotations
 
 import numpy as np

@@ -20,7 +20,7 @@
 # and feature propagation interpolates from the **three nearest** points. This tutorial runs each
 # of these on a few points you can check by hand, then on a cloud, using `reference/neighbours.py`.
 #
-# The exact edge rules are FlowNet3D's CUDA kernels' (SPEC.md, *Neighbours*): FPS starts at index 0,
+# The exact edge rules are FlowNet3D's CUDA kernels' (docs/SPECIFICATION.md, *Neighbours*): FPS starts at index 0,
 # the ball is strict (`d < r`), the ball takes the *first* points in index order (not the nearest)
 # and pads with the first one found, ties go to the lower index.
 

@@ -40,7 +40,7 @@ from reference import (
 #
 # The paper's $\mathcal L_2$ is the norm, not its square (FlowNet3D's own loss, $\frac12\|\cdot\|^2$,
 # is `squared_l2_loss`). The paper writes the cosine *similarity*; minimising that would turn every
-# vector around, so the distance $1 - \cos$ is meant (SPEC.md).
+# vector around, so the distance $1 - \cos$ is meant (docs/SPECIFICATION.md, "Losses").
 #
 # Ground truth $v^{gt} = (1, 0, 0)$. The prediction $v_0 = (1.5, 0, 0)$ is too long; $v_1 = (1, 0.5, 0)$
 # points the wrong way. Both are 0.5 from the ground truth, so $\mathcal L_2$ cannot tell them apart.

@@ -1,4 +1,4 @@
-"""A worked example of a port: three SPEC functions in plain NumPy, written from SPEC.md alone.
+"""A worked example of a port: three specified functions in plain NumPy, written from docs/SPECIFICATION.md alone.
 
 ``CONFORMANCE_PORT=conformance.examples.minimal_port pytest conformance/`` passes `knn`, `l2_loss`
 and `l2_loss_grad` and reports every other function as missing (conformance/README.md). A port in

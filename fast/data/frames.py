@@ -11,9 +11,9 @@ Two layouts are read, found automatically:
       DATA/<intrinsics file>   see below                                          (required)
       DATA/gt_mesh.ply         canonical ground-truth surface, metres             (optional)
 
-* **KillingFusion** (the Snoopy/Duck release, ``../shared/data/snoopy``): ``<name>_depth_NNNNNN.png``,
+* **KillingFusion** (the Snoopy/Duck release): ``<name>_depth_NNNNNN.png``,
   ``<name>_omask_NNNNNN.png`` and ``<name>_calib.txt`` side by side in one folder.
-* **7-Scenes** (Microsoft's release, ``../shared/data/7scenes``): ``frame-NNNNNN.depth.png``, and where
+* **7-Scenes** (Microsoft's release): ``frame-NNNNNN.depth.png``, and where
   present ``frame-NNNNNN.color.png|jpg`` and ``frame-NNNNNN.pose.txt`` (4x4 camera-to-world, `DepthFrames.pose`),
   with ``camera-intrinsics.txt``, side by side in one folder. Depth 65535 means no measurement.
 * **TUM RGB-D** (a ``rgbd_dataset_freiburg*`` folder): ``depth.txt`` lists ``timestamp depth/<timestamp>.png``

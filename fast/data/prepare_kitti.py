@@ -11,7 +11,7 @@ folder of the KITTI Scene Flow 2015 download, or a folder laid out like it):
   PNGs are decoded with pypng, which keeps all 16 bits (`read_png16`);
 * ``calib_cam/XXXXXX.txt`` or ``calib_cam_to_cam/XXXXXX.txt``: ``P_rect_02`` (left colour camera:
   focal length `f`, principal point `cx, cy`) and ``P_rect_03``; the stereo baseline is
-  ``b = (P_rect_02[0, 3] - P_rect_03[0, 3]) / f`` (0.53 m for the sample in ``../shared/data``);
+  ``b = (P_rect_02[0, 3] - P_rect_03[0, 3]) / f`` (0.5327 m for frame 000002);
 
 and writes ``OUT/XXXXXX.npz``. The steps (`scene_flow_from_kitti`), all in the rectified left camera:
 

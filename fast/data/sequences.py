@@ -53,7 +53,7 @@ from .._cli import USER_ERRORS, ArgumentParser, fail
 from .._files import output_folder, write_atomic, write_npz
 
 WIDTH, HEIGHT = 640, 480
-FX = FY = 517.0                 # the KillingFusion Snoopy camera (../shared/data/snoopy/snoopy_calib.txt)
+FX = FY = 517.0                 # the KillingFusion Snoopy camera (its release's snoopy_calib.txt)
 CX, CY = 320.0, 240.0
 WALL_DEPTH = 1.3                # metres; the static background the mask removes
 EDGE = 0.006                    # mesh edge length (m) after subdivision: smooth under deformation
