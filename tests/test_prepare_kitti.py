@@ -7,8 +7,9 @@ import pytest
 from PIL import Image
 
 from conftest import shared_data_path
-from fast.data import prepare_kitti as pk
 from fast.data import KITTI
+from fast.data import prepare_kitti as pk
+from fast.data.io import read_png
 
 # A small synthetic KITTI frame: 200 px focal length, 0.5 m baseline, 48 x 120 pixels.
 F, CX, CY, BASE = 200.0, 60.0, 12.0, 0.5
@@ -127,7 +128,7 @@ def kitti_sample():
 
 def test_16bit_rgb_flow_png_keeps_all_bits(kitti_sample):
     path = kitti_sample / "flow_occ" / "000002_10.png"
-    raw = pk.read_png16(path)
+    raw = read_png(path, bitdepth=16)
     assert raw.dtype == np.uint16 and raw.shape == (375, 1242, 3)
     assert raw[..., :2].max() > 255 and np.unique(raw[..., 0]).size > 256
     assert set(np.unique(raw[..., 2]).tolist()) == {0, 1}                        # the valid flag

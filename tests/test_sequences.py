@@ -13,7 +13,7 @@ from PIL import Image
 
 from fast.data import frames as fr
 from fast.data import sequences as sq
-from fast.data.io import read_calibration
+from fast.data.io import read_calibration, read_depth, write_depth
 from tests.conftest import shared_data_path
 
 
@@ -109,10 +109,10 @@ def test_bad_generator_arguments_name_the_argument(tmp_path):
 
 def test_depth_png_round_trip_keeps_millimetres(tmp_path):
     d = np.random.default_rng(0).integers(0, 65535, (5, 7)) / 1000.0
-    fr.write_depth_png(tmp_path / "d.png", d)
-    np.testing.assert_array_equal(fr.read_depth_png(tmp_path / "d.png"), d)
+    write_depth(tmp_path / "d.png", d)
+    np.testing.assert_array_equal(read_depth(tmp_path / "d.png"), d)
     with pytest.raises(ValueError, match="depth"):
-        fr.write_depth_png(tmp_path / "e.png", np.full((2, 2), np.nan))
+        write_depth(tmp_path / "e.png", np.full((2, 2), np.nan))
 
 
 def test_reads_the_killingfusion_snoopy_layout():
@@ -150,7 +150,7 @@ def test_infinitam_calibration_gives_the_depth_camera_size_and_k(tmp_path):
 
 def test_a_killingfusion_folder_with_two_sequences_is_an_error(tmp_path):
     for name in ("duck", "snoopy"):
-        fr.write_depth_png(tmp_path / f"{name}_depth_000001.png", np.ones((4, 4)))
+        write_depth(tmp_path / f"{name}_depth_000001.png", np.ones((4, 4)))
     with pytest.raises(ValueError, match=r"several KillingFusion sequences \(duck, snoopy\)"):
         fr.open_frames(tmp_path)
 

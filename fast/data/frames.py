@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from .._files import reading, write_atomic
+from .._files import reading
 from . import io
 
 INTRINSICS_FILES = ("calib.txt", "*_calib.txt", "intrinsics.txt", "camera-intrinsics.txt")
@@ -59,35 +59,6 @@ _ID = re.compile(r"(\d+)$")
 
 # ----------------------------------------------------------------------------------------------
 # single files
-
-
-def read_depth_png(path, depth_scale: float = 1000.0) -> np.ndarray:
-    """A 16-bit depth PNG as `(H, W)` float64 metres (`fast.data.io.read_depth`: 0 = no measurement)."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"depth file {path} does not exist")
-    return io.read_depth(path, depth_scale=depth_scale)
-
-
-def write_depth_png(path, depth_m) -> None:
-    """Write `(H, W)` metres as a 16-bit PNG in millimetres (`fast.data.io.write_depth`)."""
-    io.write_depth(path, depth_m)
-
-
-def read_mask_png(path) -> np.ndarray:
-    """An object mask PNG as `(H, W)` bool (`fast.data.io.read_mask`: True where the first channel is nonzero)."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"mask file {path} does not exist")
-    return io.read_mask(path)
-
-
-def write_mask_png(path, mask) -> None:
-    """Write an `(H, W)` bool mask as an 8-bit PNG, 255 = object."""
-    m = np.asarray(mask)
-    if m.dtype != bool or m.ndim != 2:
-        raise ValueError(f"mask must be an (H, W) bool array, got dtype {m.dtype}, shape {m.shape}")
-    write_atomic(path, lambda f: Image.fromarray(m.astype(np.uint8) * 255).save(f, format="PNG"))
 
 
 def parse_frame_range(spec: str | None) -> tuple[int | None, int | None, int]:
@@ -172,7 +143,7 @@ class DepthFrames:
 
     def depth(self, i: int) -> np.ndarray:
         """Frame `i`'s depth, `(H, W)` float64 metres (0 = none)."""
-        d = read_depth_png(self._file(self.depth_files, i, "depth"), self.depth_scale)
+        d = io.read_depth(self._file(self.depth_files, i, "depth"), depth_scale=self.depth_scale)
         self._check_size(d.shape, self.depth_files[i])
         if self.layout == "7scenes":                     # 65535: 7-Scenes' "no measurement"
             d[d >= 65535 / self.depth_scale] = 0.0
@@ -181,7 +152,7 @@ class DepthFrames:
     def mask(self, i: int) -> np.ndarray | None:
         if self.mask_files is None:
             return None
-        m = read_mask_png(self._file(self.mask_files, i, "mask"))
+        m = io.read_mask(self._file(self.mask_files, i, "mask"))
         self._check_size(m.shape, self.mask_files[i])
         return m
 

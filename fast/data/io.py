@@ -9,20 +9,24 @@ from __future__ import annotations
 import numpy as np
 import png
 import torch
+from PIL import Image
 
 from .._checks import as_positive
-from .._files import reading, write_atomic
+from .._files import FileError, reading, write_atomic
 from ..camera import check_depth, check_intrinsics, check_pose
 
 
-def _read_png(path, what: str = "PNG file") -> np.ndarray:
-    """Every pixel of a PNG, all bits kept: `(H, W)` or `(H, W, planes)`; a truncated or foreign
-    file is a `fast._files.FileError` naming it."""
+def read_png(path, what: str = "PNG file", bitdepth: int | None = None) -> np.ndarray:
+    """Every pixel of a PNG, all bits kept (pypng; Pillow cuts 16-bit RGB to 8 bits): `(H, W)` or
+    `(H, W, planes)`, uint16 above 8 bits a channel, else uint8. A missing, truncated or foreign file
+    is a `fast._files.FileError` naming it as `what`; so is one of another `bitdepth` when given."""
     with reading(path, what):
         width, height, rows, info = png.Reader(filename=str(path)).asDirect()
         planes = info["planes"]
         dtype = np.uint16 if info["bitdepth"] > 8 else np.uint8
         image = np.vstack([np.asarray(row, dtype=dtype) for row in rows]).reshape(height, width, planes)
+    if bitdepth is not None and info["bitdepth"] != bitdepth:
+        raise FileError(path, f"{path}: expected a {bitdepth}-bit PNG, got bit depth {info['bitdepth']}")
     return image[..., 0] if planes == 1 else image
 
 
@@ -33,7 +37,7 @@ def read_depth(path, depth_scale=1000.0, invalid=(65535,), max_depth=None) -> np
     depth_scale = as_positive(depth_scale, "depth_scale")
     if max_depth is not None:
         max_depth = as_positive(max_depth, "max_depth")
-    raw = _read_png(path, "depth file")
+    raw = read_png(path, "depth file")
     if raw.ndim != 2 or raw.dtype != np.uint16:
         raise ValueError(f"depth file {path} is not a single-channel 16-bit PNG (dtype {raw.dtype}, shape {raw.shape})")
     depth = raw.astype(np.float64) / depth_scale
@@ -65,8 +69,16 @@ def write_depth(path, depth, depth_scale=1000.0) -> None:
 
 def read_mask(path) -> np.ndarray:
     """A mask PNG (e.g. 0 / 255) as an `(H, W)` bool array, True where the first channel is nonzero."""
-    image = _read_png(path, "mask file")
+    image = read_png(path, "mask file")
     return (image if image.ndim == 2 else image[..., 0]) > 0
+
+
+def write_mask(path, mask) -> None:
+    """Write an `(H, W)` bool mask as an 8-bit PNG, 255 = object, atomically."""
+    m = np.asarray(mask)
+    if m.dtype != bool or m.ndim != 2:
+        raise ValueError(f"mask must be an (H, W) bool array, got dtype {m.dtype}, shape {m.shape}")
+    write_atomic(path, lambda f: Image.fromarray(m.astype(np.uint8) * 255).save(f, format="PNG"))
 
 
 def read_intrinsics(path) -> np.ndarray:

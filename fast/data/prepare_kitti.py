@@ -8,7 +8,7 @@ folder of the KITTI Scene Flow 2015 download, or a folder laid out like it):
   pixel (so it is indexed by frame-1 pixels), same encoding;
 * ``flow_occ/XXXXXX_10.png``: optical flow frame 1 -> 2, a 16-bit RGB PNG, ``u, v = (R or G - 2**15) / 64``
   px, B = 1 where valid. Pillow (and imageio through it) silently cuts 16-bit RGB to 8 bits, so the
-  PNGs are decoded with pypng, which keeps all 16 bits (`read_png16`);
+  PNGs are decoded with pypng, which keeps all 16 bits (`fast.data.io.read_png`);
 * ``calib_cam/XXXXXX.txt`` or ``calib_cam_to_cam/XXXXXX.txt``: ``P_rect_02`` (left colour camera:
   focal length `f`, principal point `cx, cy`) and ``P_rect_03``; the stereo baseline is
   ``b = (P_rect_02[0, 3] - P_rect_03[0, 3]) / f`` (0.5327 m for frame 000002);
@@ -52,6 +52,7 @@ import numpy as np
 from .._checks import as_int, as_positive
 from .._cli import USER_ERRORS, ArgumentParser
 from .._files import output_folder, reading, write_npz
+from .io import read_png
 
 MAX_DEPTH = 35.0
 GROUND_Y = -1.4                # FlowNet3D's ground threshold (y up, metres)
@@ -62,24 +63,9 @@ CALIB_DIRS = ("calib_cam", "calib_cam_to_cam")
 # Readers
 
 
-def read_png16(path) -> np.ndarray:
-    """A 16-bit PNG as a uint16 array: (H, W) for greyscale, (H, W, C) for RGB(A), all 16 bits kept."""
-    import png  # pypng
-
-    path = Path(path)
-    with reading(path, "PNG"):
-        width, height, rows, info = png.Reader(filename=str(path)).read()
-        data = np.vstack([np.asarray(row, dtype=np.uint16) for row in rows])
-    if info["bitdepth"] != 16:
-        raise ValueError(f"{path}: expected a 16-bit PNG, got bit depth {info['bitdepth']}")
-    planes = info["planes"]
-    data = data.reshape(height, width, planes)
-    return data[..., 0] if planes == 1 else data
-
-
 def read_disparity(path) -> tuple[np.ndarray, np.ndarray]:
     """KITTI disparity PNG: (disparity (H, W) float64 pixels, valid (H, W) bool), value / 256, 0 = none."""
-    raw = read_png16(path)
+    raw = read_png(path, "PNG", bitdepth=16)
     if raw.ndim != 2:
         raise ValueError(f"{path}: a disparity map must be single-channel, got shape {raw.shape}")
     valid = raw > 0
@@ -88,7 +74,7 @@ def read_disparity(path) -> tuple[np.ndarray, np.ndarray]:
 
 def read_flow(path) -> tuple[np.ndarray, np.ndarray]:
     """KITTI flow PNG: (flow (H, W, 2) float64 pixels (u, v), valid (H, W) bool); ``(value - 2**15) / 64``."""
-    raw = read_png16(path)
+    raw = read_png(path, "PNG", bitdepth=16)
     if raw.ndim != 3 or raw.shape[2] != 3:
         raise ValueError(f"{path}: a flow map must be 16-bit RGB, got shape {raw.shape}")
     flow = (raw[..., :2].astype(np.float64) - 2.0 ** 15) / 64.0

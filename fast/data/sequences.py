@@ -51,6 +51,7 @@ from scipy.spatial.transform import Rotation
 from .._checks import as_int, as_positive
 from .._cli import USER_ERRORS, ArgumentParser, fail
 from .._files import output_folder, write_atomic, write_npz
+from .io import write_depth, write_mask  # the format's writers, beside its readers
 
 WIDTH, HEIGHT = 640, 480
 FX = FY = 517.0                 # the KillingFusion Snoopy camera (its release's snoopy_calib.txt)
@@ -247,7 +248,6 @@ def generate_sequence(out_dir, shape: str = "arm", motion: str = "bend", frames:
 
     `out_dir` is written whole (`fast._files.output_folder`): absent or empty, or `overwrite`, which
     replaces it once the new sequence is complete; frames of an earlier call never stay beside it."""
-    from .frames import write_depth_png, write_mask_png  # the format's writer lives beside its reader
 
     spec = SequenceSpec.from_seed(shape, motion, frames, seed, noise_std)
     out = Path(out_dir)
@@ -258,8 +258,8 @@ def generate_sequence(out_dir, shape: str = "arm", motion: str = "bend", frames:
         rng = np.random.default_rng([seed, 7])
         for t in range(spec.frames):
             frame = render_frame(spec, rest, t, rng)
-            write_depth_png(tmp / "depth" / f"{t:06d}.png", frame["depth"])
-            write_mask_png(tmp / "mask" / f"{t:06d}.png", frame["mask"])
+            write_depth(tmp / "depth" / f"{t:06d}.png", frame["depth"])
+            write_mask(tmp / "mask" / f"{t:06d}.png", frame["mask"])
             write_npz(tmp / "flow" / f"{t:06d}.npz", {"flow": frame["flow"]})
         write_calib(tmp / "calib.txt", intrinsics(), WIDTH, HEIGHT)
         gt = trimesh.Trimesh(spec.vertices(rest.vertices, 0), rest.faces, process=False)
