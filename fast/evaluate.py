@@ -41,7 +41,7 @@ import torch
 from ._checks import as_device, as_int, as_positive
 from ._cli import USER_ERRORS, ArgumentParser
 from ._files import write_atomic
-from .inference import predict_flow
+from .inference import default_npoints, load_model, predict_flow
 from .metrics import scene_flow_metrics
 
 PROTOCOLS = ("flownet3d", "hpl")
@@ -275,7 +275,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = ArgumentParser(
         prog="python -m fast.evaluate", description=__doc__.split("\n\n")[0],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("checkpoint", help="a checkpoint written by `python -m fast.train` (last.pt or best.pt)")
+    parser.add_argument("checkpoint", help="the model: a shipped name (flownet3d-xyz, flownet3dpp-xyz), a .npz "
+                                           "weights file, or a checkpoint written by `python -m fast.train` "
+                                           "(last.pt or best.pt)")
     parser.add_argument("--data", required=True,
                         help="folder of FlowNet3D .npz files: FlyingThings3D (points1, points2, color1, color2, "
                              "flow, valid_mask1; its test/ split is used) or KITTI (pos1, pos2, gt); or "
@@ -344,9 +346,8 @@ def main(argv: list[str] | None = None) -> dict:
         _check_output_file(args.csv, "--csv")
         _check_output_file(args.json, "--json")
         device = resolve_device(args.device)
-        ckpt = load_checkpoint(args.checkpoint)
-        model = model_from_checkpoint(ckpt, f"checkpoint {args.checkpoint}", device)
-        npoints = args.npoints or trained_npoints(ckpt) or 2048
+        model = load_model(args.checkpoint, device)    # a shipped name, a .npz or a checkpoint, strictly
+        npoints = args.npoints or default_npoints(model)
         dataset = open_dataset(args.data, args.format, npoints=npoints, seed=args.seed, train=False)
         dataset.check()  # every file read once now: a bad file, or too few points for --npoints, named up front
         loader = torch.utils.data.DataLoader(dataset, batch_size=args.batch_size, shuffle=False,

@@ -59,6 +59,10 @@ CSV_FIELDS = ("frame", "icp_rmse", "icp_fitness", "icp_iterations", "energy_befo
               "refine_iterations", "band_voxels", "live_points", "flow_mean") + tuple(f"time_{s}" for s in STEPS)
 
 
+#: the model ``--flow model`` takes without ``--checkpoint``: the shipped XYZ-FlowNet3D++
+DEFAULT_MODEL = "flownet3dpp-xyz"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(prog="python -m fast.reconstruct", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
@@ -69,7 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "the Eq. 6-8 refinement alone (the control for model); model = a FlowNet3D checkpoint; "
                         "oracle = the data's ground-truth flow")
     p.add_argument("--checkpoint", type=Path, help="for --flow model: a fast.train checkpoint (best.pt / last.pt), "
-                                                   "a .npz weights file or a shipped model name (flownet3dpp-xyz)")
+                                                   "a .npz weights file or a shipped model name; an 'xyz' model "
+                                                   f"(default: the shipped {DEFAULT_MODEL})")
     p.add_argument("--baseline", choices=("killing", "sobolev"), default=d.baseline,
                    help="variational solver for --flow none (default %(default)s)")
     p.add_argument("--out", type=Path, required=True,
@@ -227,7 +232,7 @@ def run(args) -> dict:
     fresh folder that becomes `args.out` only when complete (`fast._files.output_folder`)."""
     check_output_folder(args.out, getattr(args, "overwrite", False), "--out")
     if args.flow == "model" and args.checkpoint is None:
-        raise ValueError("--flow model needs --checkpoint (a best.pt / last.pt written by python -m fast.train)")
+        args.checkpoint = Path(DEFAULT_MODEL)                 # the shipped FlowNet3D++
     if args.flow != "model" and args.checkpoint is not None:
         raise ValueError(f"--checkpoint is only used with --flow model, not --flow {args.flow}")
     if args.downsample < 1:
@@ -243,6 +248,10 @@ def run(args) -> dict:
     gt = frames.gt_mesh()  # read now: a bad file is found before the work, not after it
     dtype = getattr(torch, args.dtype)
     model, trained_npoints = load_model(args.checkpoint, device, dtype) if args.flow == "model" else (None, None)
+    if model is not None and model.config.features != "xyz":
+        raise ValueError(f"--checkpoint {args.checkpoint}: a '{model.config.features}' model (colour input), but the "
+                         f"pipeline has depth only and needs an 'xyz' model: the shipped {DEFAULT_MODEL}, or one "
+                         f"trained with python -m fast.train --input xyz")
     npoints = args.npoints if args.npoints is not None else trained_npoints or PipelineConfig.npoints  # trained density
     cfg = PipelineConfig(volume=args.volume, voxel_size=args.voxel, trunc_voxels=args.trunc,
                          refine_iterations=args.refine_iterations, baseline=args.baseline,

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from fast import reconstruct
-from fast.flownet3d import FlowNet3D, FlowNet3DConfig
+from fast.flownet3d import FlowNet3D, FlowNet3DConfig, save_weights
 from fast.data.sequences import generate_sequence
 from tests.conftest import shared_data_path
 
@@ -69,8 +69,18 @@ def test_model_run_reads_a_training_checkpoint(bar, tmp_path):
     assert json.loads((out / "summary.json").read_text())["config"]["npoints"] == 384
 
 
+def test_flow_model_takes_the_shipped_flownet3dpp_and_refuses_an_rgb_model(bar, tmp_path, capsys):
+    parser = reconstruct.build_parser()
+    assert "flownet3dpp-xyz" in parser.format_help()
+    rgb = tmp_path / "rgb.npz"
+    save_weights(FlowNet3D(FlowNet3DConfig.small("rgb")), rgb)
+    assert reconstruct.main([str(bar), "--flow", "model", "--checkpoint", str(rgb), "--out", str(tmp_path / "x"),
+                             *SMALL]) == 2
+    err = capsys.readouterr().err
+    assert "rgb.npz" in err and "needs an 'xyz' model" in err and "flownet3dpp-xyz" in err
+
+
 @pytest.mark.parametrize("argv, message", [
-    (["--flow", "model"], "needs --checkpoint"),
     (["--flow", "oracle", "--frames", "2:2"], "at least two frames"),
     (["--flow", "none", "--downsample", "0"], "--downsample"),
 ])
