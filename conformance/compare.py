@@ -289,4 +289,14 @@ COMPARATORS = {
 
 
 def compare(fn: str, case: str, got, want, kwargs: dict, tol: Tol) -> None:
-    COMPARATORS.get(fn, compare_any)(fn, case, got, want, kwargs, tol)
+    """The function's comparator; a failure gets the diagnosis of `conformance.diagnose` appended
+    (``...; a tie: points 4 and 3 are equally far ...``) where the output follows a known convention."""
+    try:
+        COMPARATORS.get(fn, compare_any)(fn, case, got, want, kwargs, tol)
+    except pytest.fail.Exception as exc:
+        from .diagnose import diagnose
+
+        hint = diagnose(fn, got, want, kwargs, tol)
+        if not hint:
+            raise
+        raise pytest.fail.Exception(f"{exc.msg}; {hint}", pytrace=False) from None

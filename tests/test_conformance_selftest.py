@@ -41,6 +41,16 @@ EXPECTED = {
     "l2_nan_on_empty_mask": r"l2_loss\(mask selects nothing\): returned float where bad input must raise ValueError",
 }
 
+#: the convention a broken port follows, as the suite's diagnosis (`conformance.diagnose`) names it in
+#: the failure message, so that a port author sees the difference at once
+DIAGNOSED = {
+    "ball_query_by_distance": r"ball_query\([^\n]*; the port lists the points in the ball nearest first",
+    "ball_query_inclusive": r"ball_query\([^\n]*; point \d+ lies exactly at the radius",
+    "knn_ties_high_index": r"knn\([^\n]*; a tie: points \d+ and \d+ are equally far",
+    "fps_random_start": r"farthest_point_sample\([^\n]*; the first index is \d+: the protocol starts at index 0",
+    "normals_unoriented": r"estimate_normals\([^\n]*the normal faces away from the viewpoint",
+}
+
 
 @dataclass(frozen=True)
 class Run:
@@ -99,6 +109,12 @@ def test_broken_port_fails_naming_the_function(runs, name):
     pattern = EXPECTED.get(name, VALUE_MISMATCH.format(fn=re.escape(fn)))
     assert re.search(pattern, run.stdout), f"{name}: no message matching {pattern!r} in\n{run.stdout[-4000:]}"
     assert re.search(rf"^failing: {fn}$", run.stdout, re.M)
+
+
+@pytest.mark.parametrize("name", sorted(DIAGNOSED))
+def test_broken_port_failure_names_the_convention(runs, name):
+    assert re.search(DIAGNOSED[name], runs[name].stdout), \
+        f"{name}: no diagnosis matching {DIAGNOSED[name]!r} in\n{runs[name].stdout[-4000:]}"
 
 
 def test_missing_functions_are_reported_missing_never_passed(runs):
