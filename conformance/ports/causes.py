@@ -1,0 +1,142 @@
+"""Why each failure of `conformance/results/ports.md` happens: one statement per (adapter, function).
+
+`kind` is one of
+- ``convention``: a genuine convention difference; the text says which side is the paper's;
+- ``library bug``: the library is wrong by its own documentation; the text gives a minimal reproduction;
+- ``missing feature``: the library cannot express an argument of the protocol (the adapter raises
+  `NotImplementedError` saying which);
+- ``reference bug``: this project's reference is wrong by PROTOCOL.md, and the library is right; the
+  fix belongs in ``reference/`` (then ``python -m conformance.generate``), the text gives the
+  reproduction.
+A flaw of the suite itself is fixed in the suite, so it has no entry here. `BAD_INPUT` says, per
+adapter, why the library does not reject bad input as the protocol asks.
+
+`conformance.ports.table` writes "cause not stated" (and exits 1) for a failure without an entry.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Cause:
+    kind: str
+    text: str
+
+
+_TIES = ("the order among equidistant points: {lib} returns them in its tree's order, the protocol breaks "
+         "ties towards the lower index (ranking by squared distance, then index). The protocol's side is the "
+         "paper's code's: FlowNet3D's kernels scan the points in index order and keep the first of equals; "
+         "no case fails where the distances differ.")
+_NEAREST_FIRST = ("{lib} returns the points within the radius nearest first, so with more than `nsample` "
+                  "inside it keeps the nearest ones and it pads with the nearest; the protocol keeps the first "
+                  "`nsample` in increasing index order and pads with the lowest index, as FlowNet3D's "
+                  "`query_ball_point` CUDA kernel does (the paper's side).")
+_AT_RADIUS = ("{lib} counts a point at exactly the radius as inside (distance <= r), the protocol outside "
+              "(squared distance < r^2, strictly, as FlowNet3D's CUDA kernel: the paper's side); the golden "
+              "cases `at_radius` and `only_point_on_sphere` put a point on the sphere.")
+_MASK_BUG = ("`reference.extract_mesh` passes scikit-image a mask that marks each fully observed cube at its "
+             "*lower* corner, but scikit-image looks the mask up at the cube's *upper* corner, so the reference "
+             "meshes the cube at (i, j, k) when the cube at (i+1, j+1, k+1) is observed, and never the last layer "
+             "of cubes. {lib} meshes exactly the cubes whose 8 voxels are observed, as PROTOCOL.md says: on the "
+             "golden `sphere` case scikit-image with the mask at the upper corner gives Open3D's mesh exactly "
+             "(228 vertices, 339 faces; the reference has 201 and 312). Reproduction of scikit-image's reading: "
+             "`F = np.ones((3, 3, 3)); F[0, 0, 0] = -1; m = np.zeros((3, 3, 3), bool); m[0, 0, 0] = True; "
+             "skimage.measure.marching_cubes(F, 0, mask=m)` raises \"No surface found\", while `m[1, 1, 1] = True` "
+             "alone meshes the cube at the origin. The analytic sphere passes because its surface stays off the "
+             "border. The fix is one line in `reference/tsdf.py` (mark `cube[:-1, :-1, :-1]` at `[1:, 1:, 1:]`) "
+             "and regenerating the golden cases, outside `conformance/`.")
+
+CAUSES: dict[tuple[str, str], Cause] = {
+    ("open3d_port", "knn"): Cause("convention", _TIES.format(lib="Open3D's KDTreeFlann")),
+    ("open3d_port", "ball_query"): Cause("convention", _NEAREST_FIRST.format(lib="Open3D's `search_radius_vector_3d`")
+                                         + " Open3D's radius test itself is strict, as the protocol's: its "
+                                           "`at_radius` cases pass."),
+    ("open3d_port", "farthest_point_sample"): Cause(
+        "convention", "Open3D's `farthest_point_down_sample` returns a point cloud of the chosen points in index "
+        "order (it selects them with `select_by_index`), not the indices in the order they were chosen, and a "
+        "point chosen twice (a cloud of duplicates) comes back once, so fewer than `num_samples` points; the "
+        "protocol returns `npoint` distinct indices in sampling order (index 0, then each farthest), as "
+        "PointNet++'s and FlowNet3D's sampling kernel does (the paper's side: the next layer's grouping "
+        "depends on that order). The set of points chosen agrees wherever there are no duplicates."),
+    ("open3d_port", "integrate_tsdf"): Cause(
+        "convention", "Open3D's legacy `UniformTSDFVolume` measures the signed distance along the ray (the depth "
+        "difference times the ray length per unit depth of the voxel's pixel, its depth-to-camera-distance "
+        "multiplier), the protocol along the optical axis, `eta = D(u, v) - z`, as KinectFusion's implementation "
+        "(the paper's side); the suite's diagnosis rebuilds Open3D's values from the reference's update with "
+        "that factor to within 1e-6 on every voxel. Besides, Open3D has no weight cap: the `max_weight` cases "
+        "raise `NotImplementedError` in the adapter (a missing feature). With the half-voxel origin translated "
+        "(Open3D's origin is the volume's corner), no origin difference remains."),
+    ("open3d_port", "extract_mesh"): Cause("reference bug", _MASK_BUG.format(lib="Open3D")),
+    ("scipy_port", "knn"): Cause("convention", _TIES.format(lib="`cKDTree.query`")),
+    ("scipy_port", "ball_query"): Cause(
+        "convention", _AT_RADIUS.format(lib="`cKDTree.query_ball_point`") + " In an empty ball SciPy's nearest "
+        "point (`query(k=1)`) can be another of equally near points than the protocol's lower index (the "
+        "live case)."),
+    ("pykdtree_port", "knn"): Cause("convention", _TIES.format(lib="pykdtree")),
+    ("pykdtree_port", "ball_query"): Cause(
+        "convention", _NEAREST_FIRST.format(lib="pykdtree's `query(k=nsample, distance_upper_bound=radius)`")
+        + " Its bound is strict, as the protocol's radius: the `at_radius` cases pass."),
+    ("sklearn_port", "knn"): Cause("convention", _TIES.format(lib="`sklearn.neighbors.KDTree.query`")),
+    ("sklearn_port", "ball_query"): Cause(
+        "convention", _NEAREST_FIRST.format(lib="`KDTree.query_radius(..., sort_results=True)`") + " "
+        + _AT_RADIUS.format(lib="It also")),
+    ("fpsample_port", "farthest_point_sample"): Cause(
+        "convention", "fpsample breaks ties between equally far points towards a higher index, and once every "
+        "remaining point is at distance 0 from those chosen (duplicate points) it chooses an index again; the "
+        "protocol takes the lower index (the first maximum, as FlowNet3D's kernel: the paper's side) and excludes "
+        "the points already chosen (this project's decision, PROTOCOL.md: the kernel would repeat index 0). "
+        "Clouds without ties agree."),
+    ("pcu_port", "knn"): Cause(
+        "library bug", "with a single query point (a `(1, 3)` array) `k_nearest_neighbors` answers for another "
+        "point and drops the query axis; with two or more queries it is right (every failing case has one "
+        "query). Reproduction (point-cloud-utils 0.34.0): `x = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], "
+        "[0, 0, 1.]]); q = np.array([[0.9, 0, 0]]); pcu.k_nearest_neighbors(q, x, 1)` returns `(0.9, 0)`, "
+        "`pcu.k_nearest_neighbors(np.vstack([q, q]), x, 1)` returns `([0.1, 0.1], [1, 1])`."),
+    ("pcu_port", "estimate_normals"): Cause(
+        "convention", "point-cloud-utils fits each plane about the point itself (the covariance of `x_j - x_i`), "
+        "the protocol about the neighbourhood's mean (`x_j - mean`, the least-squares plane, as PCL and Open3D "
+        "do: Open3D passes every case); the suite's diagnosis reproduces pcu's normals from that rule to 1e-6. "
+        "The protocol's PCA is the paper's side (the normals of the point-to-plane loss, as the reference "
+        "pipeline computes them). Orientation towards the viewpoint agrees."),
+    ("skimage_port", "extract_mesh"): Cause(
+        "reference bug", "the adapter places scikit-image's mask where scikit-image reads it (the cube's upper "
+        "corner), so scikit-image meshes the cubes PROTOCOL.md names and agrees with Open3D; the reference does "
+        "not. " + _MASK_BUG.format(lib="scikit-image, so used,")),
+    ("pymcubes_port", "extract_mesh"): Cause(
+        "convention", "PyMCubes winds its triangles the other way round: their right-hand normals point towards "
+        "negative TSDF (into the surface), the protocol's towards positive TSDF (outwards, scikit-image's default "
+        "`gradient_direction=\"descent\"`); the vertices agree (`analytic_sphere`). The paper fixes no winding; "
+        "outward is the reference pipeline's. PyMCubes also has no mask (a missing feature): it meshes cubes "
+        "with unobserved voxels too, so a partly observed volume (`sphere`) gets a spurious surface between "
+        "the unobserved TSDF 1 and the observed negative values."),
+}
+
+BAD_INPUT: dict[str, str] = {
+    "open3d_port": ("Open3D checks none of the protocol's rules: it computes on NaN, empty clouds and "
+                    "out-of-range arguments, or fails inside C++ with `RuntimeError` or pybind11's `TypeError` "
+                    "(convention: the protocol's `ValueError` naming the argument is this project's). One is a "
+                    "library bug: `o3d.geometry.KDTreeFlann(np.random.rand(3, 12)).search_knn_vector_3d("
+                    "np.zeros(3), 0)` kills the interpreter (SIGSEGV) in Open3D 0.20.0."),
+    "scipy_port": ("`cKDTree` rejects non-finite coordinates with `ValueError(\"data must be finite ...\")`, "
+                   "which names no argument, and computes on the rest (empty clouds, integer dtypes, radius <= 0, "
+                   "k > N padded with inf and index N); convention: the argument-naming `ValueError` is the "
+                   "protocol's."),
+    "pykdtree_port": ("pykdtree validates almost nothing: NaN coordinates, empty clouds, a radius <= 0 are "
+                      "computed on; convention: the protocol's contract, not pykdtree's."),
+    "sklearn_port": ("scikit-learn rejects NaN with `ValueError(\"Input contains NaN.\")`, naming no argument, and "
+                     "k > N with its own message; the protocol's argument-naming rule is this project's "
+                     "convention."),
+    "fpsample_port": ("fpsample computes on NaN, inf and integer inputs and on out-of-range `npoint` without "
+                      "raising `ValueError`; convention: the protocol's contract."),
+    "pcu_port": ("point-cloud-utils computes on NaN and inf and fails on shapes with its own `ValueError`s naming "
+                 "its own parameters; convention: the protocol's argument-naming rule is this project's."),
+    "trimesh_port": ("trimesh rejects NaN with `ValueError(\"'x' must be finite ...\")`, naming its own parameter, "
+                     "and accepts faces indexing missing vertices only to fail with `IndexError`; convention."),
+    "skimage_port": ("scikit-image's `marching_cubes` computes on NaN and out-of-range TSDF values and knows "
+                     "nothing of weights or voxel sizes <= 0; convention: the protocol's contract."),
+    "pymcubes_port": ("PyMCubes computes on any volume (NaN, TSDF beyond [-1, 1]) and takes no weights; "
+                      "convention: the protocol's contract."),
+    "numpy_port": ("`numpy.gradient` computes on NaN, integer and one-voxel-thick volumes without a "
+                   "`ValueError` naming `volume`; convention: the protocol's contract."),
+}
