@@ -113,30 +113,36 @@ CAUSES: dict[tuple[str, str], Cause] = {
 }
 
 BAD_INPUT: dict[str, str] = {
-    "open3d_port": ("Open3D checks none of the protocol's rules: it computes on NaN, empty clouds and "
-                    "out-of-range arguments, or fails inside C++ with `RuntimeError` or pybind11's `TypeError` "
-                    "(convention: the protocol's `ValueError` naming the argument is this project's). One is a "
+    "open3d_port": ("Open3D computes on NaN, inf, integer and out-of-range inputs, or fails inside C++ with "
+                    "`RuntimeError` (\"search_knn_vector_3d() error!\") or pybind11's `TypeError`, never a "
+                    "`ValueError` naming the argument (convention: that contract is this project's). One is a "
                     "library bug: `o3d.geometry.KDTreeFlann(np.random.rand(3, 12)).search_knn_vector_3d("
                     "np.zeros(3), 0)` kills the interpreter (SIGSEGV) in Open3D 0.20.0."),
-    "scipy_port": ("`cKDTree` rejects non-finite coordinates with `ValueError(\"data must be finite ...\")`, "
-                   "which names no argument, and computes on the rest (empty clouds, integer dtypes, radius <= 0, "
-                   "k > N padded with inf and index N); convention: the argument-naming `ValueError` is the "
-                   "protocol's."),
-    "pykdtree_port": ("pykdtree validates almost nothing: NaN coordinates, empty clouds, a radius <= 0 are "
-                      "computed on; convention: the protocol's contract, not pykdtree's."),
-    "sklearn_port": ("scikit-learn rejects NaN with `ValueError(\"Input contains NaN.\")`, naming no argument, and "
-                     "k > N with its own message; the protocol's argument-naming rule is this project's "
-                     "convention."),
-    "fpsample_port": ("fpsample computes on NaN, inf and integer inputs and on out-of-range `npoint` without "
-                      "raising `ValueError`; convention: the protocol's contract."),
-    "pcu_port": ("point-cloud-utils computes on NaN and inf and fails on shapes with its own `ValueError`s naming "
-                 "its own parameters; convention: the protocol's argument-naming rule is this project's."),
-    "trimesh_port": ("trimesh rejects NaN with `ValueError(\"'x' must be finite ...\")`, naming its own parameter, "
-                     "and accepts faces indexing missing vertices only to fail with `IndexError`; convention."),
-    "skimage_port": ("scikit-image's `marching_cubes` computes on NaN and out-of-range TSDF values and knows "
-                     "nothing of weights or voxel sizes <= 0; convention: the protocol's contract."),
-    "pymcubes_port": ("PyMCubes computes on any volume (NaN, TSDF beyond [-1, 1]) and takes no weights; "
-                      "convention: the protocol's contract."),
-    "numpy_port": ("`numpy.gradient` computes on NaN, integer and one-voxel-thick volumes without a "
-                   "`ValueError` naming `volume`; convention: the protocol's contract."),
+    "scipy_port": ("`cKDTree` rejects non-finite coordinates and mismatched dimensions with `ValueError`s in its "
+                   "own words (\"data must be finite\", \"x must consist of vectors of length 3\"), naming its "
+                   "parameters, not the protocol's, and computes on integer and empty clouds; "
+                   "`ndimage.map_coordinates` fails on wrong shapes with `RuntimeError` or `IndexError`; "
+                   "convention: the protocol's `ValueError` naming the argument is this project's."),
+    "pykdtree_port": ("pykdtree computes on NaN, inf and integer coordinates and rejects empty clouds, k = 0, a "
+                      "negative bound and mismatched dimensions with `ValueError`s in its own words (\"data_pts "
+                      "should be non-empty\", \"Number of neighbours must be greater than zero\") that name none "
+                      "of the protocol's arguments; convention."),
+    "sklearn_port": ("scikit-learn rejects NaN, inf, empty and 1-D arrays with `ValueError`s in its own words "
+                     "(\"Input contains NaN.\", \"Found array with 0 sample(s)\"), naming no argument, and computes "
+                     "on integer coordinates, a radius <= 0 and k = 0; convention."),
+    "fpsample_port": ("fpsample computes on NaN, inf, integer and two-column clouds and checks sizes with "
+                      "`assert` (`AssertionError: n_pts should be >= n_samples`), not `ValueError`; convention."),
+    "pcu_port": ("point-cloud-utils computes on NaN and inf (kNN, normals, distances) and on faces indexing "
+                 "missing vertices, and rejects wrong shapes and dtypes with `ValueError`s naming its own "
+                 "parameters (`query_points`, `v`, `f`); convention."),
+    "trimesh_port": ("trimesh rejects NaN, inf and wrong shapes with `ValueError`s in its own words (\"'x' must "
+                     "be finite\", \"points must be (n,3)!\"), fails with `IndexError` on faces indexing missing "
+                     "vertices, and computes on integer coordinates and float faces; convention."),
+    "skimage_port": ("scikit-image's `marching_cubes` computes on NaN, inf, integer and out-of-range TSDF values and "
+                     "rejects wrong shapes in its own words (\"Input volume should be a 3D numpy array.\"); it takes "
+                     "no weights or voxel size to check; convention."),
+    "pymcubes_port": ("PyMCubes computes on any three-dimensional volume (NaN, inf, TSDF beyond [-1, 1], one voxel "
+                      "thick), rejects a 2-D one with `RuntimeError`, and takes no weights; convention."),
+    "numpy_port": ("`numpy.gradient` computes on NaN, inf, integer and 2-D volumes; a one-voxel-thick one raises "
+                   "`ValueError(\"Shape of array too small ...\")`, which does not name `volume`; convention."),
 }

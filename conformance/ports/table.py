@@ -162,7 +162,7 @@ def _code(text: str, limit: int = 700) -> str:
     text = " ".join(text.split())
     if len(text) > limit:
         text = text[: limit - 3] + "..."
-    return "`" + text.replace("`", "'") + "`"
+    return "`" + text.replace("`", "'").replace("|", "\\|") + "`"
 
 
 def render(outcomes: list[Outcome]) -> tuple[str, list[str]]:
