@@ -49,6 +49,11 @@ Translations (Open3D's Python API reference, https://www.open3d.org/docs/release
 - `mesh_error`: ``t.geometry.RaycastingScene.add_triangles`` and ``compute_distance`` (unsigned
   distance from each query point to the closest triangle, float32); the adapter reduces the
   distances with NumPy to the protocol's ``mean``, ``median``, ``rmse`` and ``symmetric_mean``.
+
+Not exposed: `raycast`. The legacy ``UniformTSDFVolume`` casts no rays; the tensor API's
+``t.geometry.VoxelBlockGrid.ray_cast`` works on its own hashed grid of voxel blocks and offers no
+documented way to load a given dense volume, so an adapter would have to lay the volume out in blocks
+itself, more than a translation of conventions.
 """
 from __future__ import annotations
 

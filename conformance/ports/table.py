@@ -204,7 +204,8 @@ def render(outcomes: list[Outcome]) -> tuple[str, list[str]]:
     for fn in fns:
         lines.append(f"| `{fn}` | " + " | ".join(_cell(o.tally(fn)) for o in ran) + " |")
     others = [fn for fn in FUNCTIONS if fn not in fns]
-    lines += ["", "No library here offers " + ", ".join(f"`{fn}`" for fn in others) + "." if others else ""]
+    lines += ["", "No adapter here offers " + ", ".join(f"`{fn}`" for fn in others)
+              + " (see each adapter's docstring for what its library lacks)." if others else ""]
     lines += ["", "## Failures and their causes", ""]
     any_failure = False
     for o in ran:
