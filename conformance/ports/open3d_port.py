@@ -178,8 +178,9 @@ def project_to_depth(points_world, K, cam_to_world, height, width):
     return image.as_tensor().numpy().reshape(int(height), int(width))
 
 
-def point_to_plane_icp(src, dst, dst_normals, init=np.eye(4), iterations=20, max_distance=0.05, tolerance=1e-10,
+def point_to_plane_icp(src, dst, dst_normals, init=None, iterations=20, max_distance=0.05, tolerance=1e-10,
                        return_info=False):
+    init = np.eye(4) if init is None else init
     if return_info:
         raise NotImplementedError("return_info has no Open3D counterpart in this adapter")
     source, target = _cloud(src), _cloud(dst)
