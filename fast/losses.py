@@ -50,7 +50,12 @@ def l2_loss(pred, gt, mask=None):
 
 
 def squared_l2_loss(pred, gt, mask=None):
-    r"""FlowNet3D's original loss: `\frac{1}{|V|} \sum_i ||v_i - v_i^{gt}||_2^2 / 2`."""
+    r"""FlowNet3D's loss term, half the squared norm, as a mean over the valid points:
+    `\frac{1}{|V|} \sum_{i \in V} ||v_i - v_i^{gt}||_2^2 / 2`.
+
+    Not TF FlowNet3D's normalisation: its `get_loss` (`model_concat_upsa.py`) takes
+    `reduce_mean(mask * ||.||^2 / 2)`, dividing by all `B N` points, valid or not; the two differ by the
+    batch's valid fraction `|V| / (B N)` (docs/SPECIFICATION.md, "Deviations from the originals")."""
     pred, gt, mask = _flows(pred, gt, mask)
     diff = pred - gt  # (B, N, 3)
     return _masked_mean((diff * diff).sum(dim=-1) / 2, mask)

@@ -7,15 +7,18 @@ FlyingThings3D, or any folder of that format with `train/` and `test/`) the defa
 training recipe, which FlowNet3D++ keeps:
 
 * Adam, learning rate 1e-3, staircase decay x0.7 every 10 epochs (FlowNet3D: every 200k samples,
-  about 10 epochs of its 20k pairs), floored at 1e-5; batch 16; 2048 points per frame drawn at random
+  about 10 epochs of its 20k pairs), floored at 1e-5 (`--lr-min`: FlowNet3D's `train.py` computes that
+  floor but returns the unclipped rate, its `learing_rate` typo, so its rate fell to 4.7e-6 by epoch
+  150; `--lr-min 0` reproduces that); batch 16; 2048 points per frame drawn at random
   from the file's 8192, afresh every epoch; 151 epochs; no weight decay, no augmentation.
 * BatchNorm momentum following TensorFlow's `bn_decay` schedule, 0.5 -> 0.99 in TF's terms
   (PyTorch momentum 0.5, halved with every learning-rate step, floored at 0.01).
 * Xavier-initialised weights (in `fast.flownet3d`).
 
-The loss is selectable: `l2` (the paper's L2, the mean norm of the error), `sql2` (FlowNet3D's original
-`mean ||error||^2 / 2`), each optionally plus `pp` (point-to-plane, Eq. 2, weight 1.3) and `cos` (cosine
-distance, weight 0.9): `l2+pp+cos` is FlowNet3D++.
+The loss is selectable: `l2` (the paper's L2, the mean norm of the error), `sql2` (FlowNet3D's
+`||error||^2 / 2`, averaged over the valid points where TF averages over all), each optionally plus
+`pp` (point-to-plane, Eq. 2, weight 1.3) and `cos` (cosine distance, weight 0.9): `l2+pp+cos` is
+FlowNet3D++.
 
 Each run writes `runs/<name>/` (the name made of the data, the input, the loss, the sizes and the seed):
 `config.json`, `metrics.csv` (one row per epoch: training loss terms, validation EPE / ACC05 / ACC10 /
@@ -132,7 +135,8 @@ class TrainConfig:
     lr_decay: float = _opt(0.7, "staircase learning-rate factor (FlowNet3D: 0.7)")
     lr_decay_epochs: int = _opt(10, "epochs between learning-rate (and BatchNorm momentum) steps "
                                     "(FlowNet3D: 200k samples, about 10 epochs)")
-    lr_min: float = _opt(1e-5, "floor of the learning rate (FlowNet3D: 1e-5)")
+    lr_min: float = _opt(1e-5, "floor of the learning rate, 0 = none (FlowNet3D's train.py computes a 1e-5 "
+                               "floor but returns the unclipped rate, 4.7e-6 by epoch 150: --lr-min 0 is what it ran)")
     bn_momentum: float = _opt(0.5, "initial BatchNorm momentum, PyTorch's convention = 1 - TF decay "
                                    "(FlowNet3D: TF bn_decay 0.5)")
     bn_momentum_decay: float = _opt(0.5, "BatchNorm momentum factor at each step (FlowNet3D: 0.5)")
@@ -241,7 +245,7 @@ PRESETS = {"flownet3d": {}, "quick": QUICK}
 # schedules
 # --------------------------------------------------------------------------------------------------
 def lr_factor(cfg: TrainConfig, epoch: int) -> float:
-    r"""Learning-rate multiplier at `epoch` (0-based): FlowNet3D's staircase with a floor,
+    r"""Learning-rate multiplier at `epoch` (0-based): FlowNet3D's staircase with the floor it meant to have,
     $\max(\gamma^{\lfloor e / E_d \rfloor}, \mathrm{lr}_{min} / \mathrm{lr})$."""
     return max(cfg.lr_decay ** (epoch // cfg.lr_decay_epochs), cfg.lr_min / cfg.lr)
 

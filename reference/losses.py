@@ -46,13 +46,14 @@ def l2_loss_grad(pred, gt, mask=None) -> np.ndarray:
 
 # ----------------------------------------------------------------------------------------------
 def squared_l2_loss(pred, gt, mask=None) -> float:
-    r"""FlowNet3D's original loss, the named variant: half the mean squared norm.
+    r"""FlowNet3D's loss term, the named variant: half the squared norm, a mean over the valid points.
 
     .. math::
         \mathcal L_{2}^{\mathrm{sq}} = \frac{1}{|V|} \sum_{i \in V} \tfrac12 \|v_i - v_i^{gt}\|_2^2
 
-    (TF FlowNet3D's ``reduce_mean(mask * ...)`` divides by all points, masked or not; here the mean
-    is over valid points, as every loss of this package.)
+    (TF FlowNet3D's ``reduce_mean(mask * ...)`` divides by all ``B N`` points, masked or not; here the
+    mean is over valid points, as every loss of this package: docs/SPECIFICATION.md, "Deviations from
+    the originals".)
     """
     p, g, m = _flow_pair(pred, gt, mask)
     return float(0.5 * np.sum((p[m] - g[m]) ** 2, axis=1).mean())

@@ -194,3 +194,68 @@ def test_cli(raw_dir, tmp_path, capsys):
     with pytest.raises(SystemExit):
         pk.main([str(raw), str(tmp_path / "o"), "--max-depth", "-1"])
     assert "max_depth" in capsys.readouterr().err
+
+
+# --- HPLFlowNet's convention (docs/SPECIFICATION.md, "Deviations from the originals") ----------------
+
+def _hpl_and_ours(raw, tmp_path):
+    """The frame in HPLFlowNet's convention and in ours with nothing cut, so that rows correspond."""
+    [folder] = pk.prepare(raw, tmp_path / "hpl", convention="hplflownet")
+    [npz] = pk.prepare(raw, tmp_path / "ours", ground="none", max_depth=1e9)
+    ours = np.load(npz)
+    return np.load(folder / "pc1.npy"), np.load(folder / "pc2.npy"), ours["pos1"], ours["pos2"], folder
+
+
+def test_hplflownet_convention_is_its_back_projection(raw_dir, tmp_path):
+    """x and y negated (ours negates y only: mirrored in x), baseline 0.54 m with HPLFlowNet's 1e-5 in the
+    disparity, and P_rect_02's offset 0.06 f (the reference camera's frame); every valid pixel, no cut."""
+    raw, frame = raw_dir
+    pc1, pc2, pos1, pos2, _ = _hpl_and_ours(raw, tmp_path)
+    assert pc1.dtype == pc2.dtype == np.float32 and pc1.shape == pc2.shape == pos1.shape
+    assert (pc1[:, 2] >= 35).any() and (pc1[:, 1] < -1.4).any()          # far patch and road kept
+    for hpl, ours in ((pc1, pos1), (pc2, pos2)):
+        d = F * BASE / ours[:, 2]                                         # the disparity behind each point
+        k = (pk.HPL_BASELINE / BASE) * d / (d + 1e-5)
+        want = np.stack([0.06 - k * ours[:, 0], k * ours[:, 1], k * ours[:, 2]], axis=1)
+        np.testing.assert_allclose(hpl, want, rtol=2e-6, atol=2e-6)
+
+
+def test_hplflownet_folder_reads_as_hplflownet_data(raw_dir, tmp_path):
+    """fast.data's HPLFlowNet reader applies HPLFlowNet's loader: z < 35 and ground y < -1.4, both frames."""
+    from fast.data.hplflownet import hpl_variant, load_hpl_pair
+    raw, _ = raw_dir
+    pc1, pc2, _, _, folder = _hpl_and_ours(raw, tmp_path)
+    assert hpl_variant(folder.parent) == "kitti"
+    a, b = load_hpl_pair(folder, "kitti")
+    keep = (pc1[:, 2] < 35) & (pc2[:, 2] < 35) & ~((pc1[:, 1] < -1.4) & (pc2[:, 1] < -1.4))
+    np.testing.assert_array_equal(a, pc1[keep].astype(np.float64))
+    np.testing.assert_array_equal(b, pc2[keep].astype(np.float64))
+
+
+def test_mapping_keeps_the_frames_it_lists(raw_dir, tmp_path):
+    raw, _ = raw_dir
+    listed = tmp_path / "train_mapping.txt"
+    listed.write_text("2011_09_26 2011_09_26_drive_0005_sync 0000000109\n\n\n\n"
+                      "2011_09_26 2011_09_26_drive_0009_sync 0000000386\n")      # line 4 = frame 000004
+    assert [p.name for p in pk.prepare(raw, tmp_path / "a", mapping=listed)] == ["000004.npz"]
+    listed.write_text("2011_09_26 2011_09_26_drive_0005_sync 0000000109\n\n\n\n\n")
+    with pytest.raises(ValueError, match="lists none of the frames"):
+        pk.prepare(raw, tmp_path / "b", mapping=listed, convention="hplflownet")
+    with pytest.raises(ValueError, match="convention must be one of"):
+        pk.prepare(raw, tmp_path / "c", convention="pointpwc")
+
+
+def test_cli_hplflownet(raw_dir, tmp_path, capsys):
+    raw, _ = raw_dir
+    assert pk.main([str(raw), str(tmp_path / "o"), "--convention", "hplflownet"]) == 0
+    assert "000004: " in capsys.readouterr().out
+    assert (tmp_path / "o/000004/pc1.npy").is_file() and (tmp_path / "o/000004/pc2.npy").is_file()
+
+
+def test_hplflownet_convention_on_the_real_sample(kitti_sample, tmp_path):
+    """Frame 000002: HPLFlowNet's nominal baseline puts every point 0.54 / 0.5327 - 1 = 1.35 % deeper than
+    the calibrated one, and its x runs against ours."""
+    pc1, _, pos1, _, _ = _hpl_and_ours(kitti_sample, tmp_path)
+    ratio = pc1[:, 2] / pos1[:, 2]
+    assert np.median(ratio) == pytest.approx(0.54 / ((44.85728 + 339.5242) / 721.5377), rel=1e-4)
+    assert np.corrcoef(pc1[:, 0], pos1[:, 0])[0, 1] < -0.99

@@ -188,3 +188,13 @@ def test_the_verdict_compares_the_model_with_zero_flow():
     worse = verdict([("m", {"epe": 0.333}), ("z", {"epe": 0.319})])
     assert worse.startswith("EPE 0.3330 against 0.3190 for zero flow (1.04 x): not better than predicting no motion.")
     assert "learnability.md" in worse
+
+
+def test_lr_min_zero_is_the_schedule_flownet3d_ran():
+    """TF FlowNet3D's train.py computes a 1e-5 floor into `learing_rate` and returns the unclipped rate:
+    1e-3 * 0.7**15 = 4.7e-6 from epoch 150. `--lr-min 0` is that schedule; the default floors at 1e-5."""
+    ran, meant = TrainConfig(lr_min=0.0), TrainConfig()
+    assert ran.lr * lr_factor(ran, 150) == pytest.approx(1e-3 * 0.7 ** 15) == pytest.approx(4.75e-6, rel=1e-3)
+    assert meant.lr * lr_factor(meant, 150) == pytest.approx(1e-5)
+    assert all(lr_factor(ran, e) == lr_factor(meant, e) for e in range(130))     # they differ from epoch 130
+    assert lr_factor(ran, 130) < lr_factor(meant, 130)

@@ -41,6 +41,26 @@ and writes ``OUT/XXXXXX.npz``. The steps (`scene_flow_from_kitti`), all in the r
    samples the two frames independently, so a network cannot exploit that.
 
 Arrays are float64 (N, 3); points keep the image's row-major pixel order.
+
+Frames. Every frame with ground truth is converted (KITTI Scene Flow 2015's 200 training frames).
+``--mapping FILE`` keeps only the frames with a non-empty line in FILE, the KITTI devkit's
+``mapping/train_mapping.txt`` (HPLFlowNet ships the same list as ``KITTI_mapping.txt``): the 142
+frames HPLFlowNet and its successors evaluate on. FlowNet3D's 150 cannot be reproduced: it never
+published which frames it kept.
+
+Conventions (``--convention``; docs/SPECIFICATION.md, "Deviations from the originals"):
+
+* ``flownet3d`` (default): the steps above, FlowNet3D's ``.npz``. The baseline is each frame's own
+  calibration, camera 2's frame, only y negated.
+* ``hplflownet``: HPLFlowNet's ``KITTI_processed_occ_final`` layout and point sets, as its
+  ``data_preprocess/process_kitti.py`` and ``kitti_utils.py`` compute them: per frame a folder
+  ``OUT/XXXXXX/`` with ``pc1.npy`` and ``pc2.npy`` (float32, rows corresponding), the nominal
+  baseline 0.54 m, depth ``f 0.54 / (d + 1e-5)``, the full ``P_rect_02`` back-projection (so the
+  reference camera's frame: ``x = (u (z + P[2,3]) - (P[0,2] z + P[0,3])) / f``, likewise y), **x and
+  y** negated (a rotation of the camera frame by 180 degrees about z, where ours mirrors x), every
+  pixel with valid disparities and flow, and neither depth cut nor ground removal: HPLFlowNet's loader
+  does those (``z < 35`` in both frames, ground ``y < -1.4`` in both), and so does
+  `fast.data.HPLFlowNet` when it reads the folder. ``--max-depth`` and ``--ground`` do not apply.
 """
 from __future__ import annotations
 
@@ -51,12 +71,14 @@ import numpy as np
 
 from .._checks import as_int, as_positive
 from .._cli import USER_ERRORS, ArgumentParser
-from .._files import output_folder, reading, write_npz
+from .._files import output_folder, reading, write_atomic, write_npz
 from .io import read_png
 
 MAX_DEPTH = 35.0
 GROUND_Y = -1.4                # FlowNet3D's ground threshold (y up, metres)
 CALIB_DIRS = ("calib_cam", "calib_cam_to_cam")
+CONVENTIONS = ("flownet3d", "hplflownet")
+HPL_BASELINE = 0.54            # HPLFlowNet's nominal KITTI stereo baseline (kitti_utils.disp_2_depth), metres
 
 
 # ----------------------------------------------------------------------------------------------
@@ -102,7 +124,8 @@ def read_kitti_calibration(path) -> dict:
     baseline = (p2[0, 3] - p3[0, 3]) / f
     if not (np.isfinite(f) and f > 0 and np.isfinite(baseline) and baseline > 0):
         raise ValueError(f"{path}: focal length {f} and baseline {baseline} must be positive")
-    return {"f": float(f), "cx": float(p2[0, 2]), "cy": float(p2[1, 2]), "baseline": float(baseline)}
+    return {"f": float(f), "cx": float(p2[0, 2]), "cy": float(p2[1, 2]), "baseline": float(baseline),
+            "P_rect_02": p2}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -194,6 +217,45 @@ def scene_flow_from_kitti(disp1, disp1_valid, disp2, disp2_valid, flow, flow_val
     return {"pos1": pos1, "pos2": pos1 + gt, "gt": gt}     # pos2 = pos1 + gt exactly, as FlowNet3D's files
 
 
+def hplflownet_points(disp1, disp1_valid, disp2, disp2_valid, flow, flow_valid, P_rect_02) -> dict:
+    """One frame as HPLFlowNet's ``{"pc1", "pc2"}`` (module docstring, ``hplflownet``), float32 (N, 3).
+
+    The arithmetic is in float32, in HPLFlowNet's order: disparity ``png / 256``, depth
+    ``f * 0.54 / (d + 1e-5)``, then ``x = (u (z + P[2,3]) - (P[0,2] z + P[0,3])) / f`` and
+    ``y = (v (z + P[2,3]) - (P[1,2] z + P[1,3])) / f``, both negated; frame 2 at pixel
+    ``(u + flow_u, v + flow_v)`` with depth from ``disp2``. Kept: the pixels where both disparities
+    and the flow are valid, in row-major order.
+    """
+    P = np.asarray(P_rect_02, dtype=np.float32).reshape(3, 4)
+    f = P[0, 0]
+    h, w = np.shape(disp1)
+    ok = np.asarray(disp1_valid) & np.asarray(disp2_valid) & np.asarray(flow_valid)
+    v, u = np.nonzero(ok)                                            # row-major pixel order
+    fb = np.float32(float(f) * HPL_BASELINE)                         # the scalar f * BASELINE
+
+    def depth(disp):
+        return fb / (np.asarray(disp, np.float32)[v, u] + np.float32(1e-5))
+
+    def xyz(px, py, z):
+        x = (px * (z + P[2, 3]) - (P[0, 2] * z + P[0, 3])) / f
+        y = (py * (z + P[2, 3]) - (P[1, 2] * z + P[1, 3])) / f
+        return np.stack([-x, -y, z], axis=1).astype(np.float32)
+
+    flow = np.asarray(flow, np.float32)
+    pc1 = xyz(u.astype(np.float32), v.astype(np.float32), depth(disp1))
+    pc2 = xyz(u.astype(np.float32) + flow[v, u, 0], v.astype(np.float32) + flow[v, u, 1], depth(disp2))
+    return {"pc1": pc1, "pc2": pc2}
+
+
+def read_mapping(path) -> set[str]:
+    """Frames (``"000000"`` ...) with a non-empty line in a KITTI ``train_mapping.txt`` / HPLFlowNet
+    ``KITTI_mapping.txt`` (line i = training frame i; empty = no raw recording)."""
+    path = Path(path)
+    with reading(path, "KITTI mapping file"):
+        lines = path.read_text().splitlines()
+    return {f"{i:06d}" for i, line in enumerate(lines) if line.strip()}
+
+
 # ----------------------------------------------------------------------------------------------
 # Folders
 
@@ -207,14 +269,19 @@ def _calib_path(raw: Path, frame: str) -> Path:
 
 
 def prepare(raw, out, max_depth: float = MAX_DEPTH, ground: str = "height", ground_y: float = GROUND_Y,
-            ground_margin: float = 0.3, min_points: int = 1, overwrite: bool = False) -> list[Path]:
-    """Convert every ``raw/disp_occ_0/*_10.png`` frame; returns the ``out/XXXXXX.npz`` paths written.
+            ground_margin: float = 0.3, min_points: int = 1, overwrite: bool = False,
+            convention: str = "flownet3d", mapping=None) -> list[Path]:
+    """Convert every ``raw/disp_occ_0/*_10.png`` frame (with `mapping`, those it lists); returns the
+    paths written: ``out/XXXXXX.npz`` (``convention="flownet3d"``) or ``out/XXXXXX/`` folders holding
+    ``pc1.npy`` and ``pc2.npy`` (``"hplflownet"``, module docstring).
 
     A frame with fewer than `min_points` points left raises ValueError naming it. `out` is written
     whole (`fast._files.output_folder`): absent or empty, or `overwrite`, which replaces it once
     every frame is converted; a failure leaves it as it was.
     """
     raw, out = Path(raw), Path(out)
+    if convention not in CONVENTIONS:
+        raise ValueError(f"convention must be one of {CONVENTIONS}, got {convention!r}")
     min_points = as_int(min_points, "min_points", low=1)
     max_depth = as_positive(max_depth, "max_depth")  # the options first: before any folder is looked at
     ground_margin = as_positive(ground_margin, "ground_margin", allow_zero=True)
@@ -227,10 +294,35 @@ def prepare(raw, out, max_depth: float = MAX_DEPTH, ground: str = "height", grou
     frames = sorted(p.name[:-len("_10.png")] for p in (raw / "disp_occ_0").glob("*_10.png"))
     if not frames:
         raise ValueError(f"raw: no disp_occ_0/*_10.png in {raw} (pass KITTI Scene Flow 2015's training/ folder)")
+    if mapping is not None:
+        listed = read_mapping(mapping)
+        frames = [frame for frame in frames if frame in listed]
+        if not frames:
+            raise ValueError(f"mapping: {mapping} lists none of the frames in {raw / 'disp_occ_0'}")
     with output_folder(out, overwrite, "out") as tmp:
         for frame in frames:
-            _convert(raw, frame, tmp / f"{frame}.npz", max_depth, ground, ground_y, ground_margin, min_points)
-    return [out / f"{frame}.npz" for frame in frames]
+            if convention == "hplflownet":
+                _convert_hpl(raw, frame, tmp / frame, min_points)
+            else:
+                _convert(raw, frame, tmp / f"{frame}.npz", max_depth, ground, ground_y, ground_margin, min_points)
+    return [out / (frame if convention == "hplflownet" else f"{frame}.npz") for frame in frames]
+
+
+def _convert_hpl(raw: Path, frame: str, folder: Path, min_points) -> None:
+    """One frame of `prepare` in HPLFlowNet's convention, written to `folder`/pc1.npy, pc2.npy."""
+    d1, v1 = read_disparity(raw / "disp_occ_0" / f"{frame}_10.png")
+    d2, v2 = read_disparity(raw / "disp_occ_1" / f"{frame}_10.png")
+    fl, vf = read_flow(raw / "flow_occ" / f"{frame}_10.png")
+    calib = read_kitti_calibration(_calib_path(raw, frame))
+    if np.shape(d2) != np.shape(d1) or np.shape(fl)[:2] != np.shape(d1):
+        raise ValueError(f"{raw} frame {frame}: disparity and flow maps must have one shape, got "
+                         f"{np.shape(d1)}, {np.shape(d2)}, {np.shape(fl)[:2]}")
+    arrays = hplflownet_points(d1, v1, d2, v2, fl, vf, calib["P_rect_02"])
+    if arrays["pc1"].shape[0] < min_points:
+        raise ValueError(f"{raw} frame {frame}: {arrays['pc1'].shape[0]} points left, fewer than {min_points}")
+    folder.mkdir()
+    for name in ("pc1", "pc2"):
+        write_atomic(folder / f"{name}.npy", lambda f, a=arrays[name]: np.save(f, a, allow_pickle=False))
 
 
 def _convert(raw: Path, frame: str, path: Path, max_depth, ground, ground_y, ground_margin, min_points) -> None:
@@ -266,15 +358,27 @@ def main(argv=None) -> int:
     parser.add_argument("--ground-margin", type=float, default=0.3, help="RANSAC: drop points closer than "
                                                                          "this above the plane (default 0.3 m)")
     parser.add_argument("--min-points", type=int, default=1, help="fail on a frame with fewer points left")
+    parser.add_argument("--convention", choices=CONVENTIONS, default="flownet3d",
+                        help="flownet3d (default): FlowNet3D's .npz, each frame's calibrated baseline, y negated, "
+                             "depth cut and ground removed; hplflownet: HPLFlowNet's XXXXXX/pc1.npy, pc2.npy point "
+                             "sets (baseline 0.54 m, x and y negated, no cut: its loader and fast.data.HPLFlowNet "
+                             "cut at 35 m and drop the ground)")
+    parser.add_argument("--mapping", type=Path, default=None,
+                        help="convert only the frames with a non-empty line in this file (the KITTI devkit's "
+                             "train_mapping.txt = HPLFlowNet's KITTI_mapping.txt: its 142 frames); default all")
     args = parser.parse_args(argv)
     try:
         written = prepare(args.raw, args.out, args.max_depth, args.ground, args.ground_y, args.ground_margin,
-                          args.min_points, overwrite=args.overwrite)
+                          args.min_points, overwrite=args.overwrite, convention=args.convention,
+                          mapping=args.mapping)
     except USER_ERRORS as exc:
         parser.error(str(exc))
     for path in written:
-        with np.load(path) as npz:
-            print(f"{path}: {npz['pos1'].shape[0]} points")
+        if args.convention == "hplflownet":
+            print(f"{path}: {np.load(path / 'pc1.npy').shape[0]} points")
+        else:
+            with np.load(path) as npz:
+                print(f"{path}: {npz['pos1'].shape[0]} points")
     return 0
 
 
