@@ -167,7 +167,7 @@ def test_reader_errors_name_the_missing_or_inconsistent_file(tmp_path, sequences
     src = sequences[("arm", "bend")]
     with pytest.raises(ValueError, match="does not exist"):
         fr.open_frames(tmp_path / "nowhere")
-    with pytest.raises(ValueError, match="neither a depth/ folder"):
+    with pytest.raises(ValueError, match="is no depth-frame folder: it has no depth/ folder"):
         fr.open_frames(tmp_path)
     data = tmp_path / "copy"
     shutil.copytree(src, data)
