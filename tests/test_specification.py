@@ -41,7 +41,7 @@ def test_cited_sections_exist():
     headings = [line.lstrip("#").strip() for line in SPEC.read_text().splitlines() if line.startswith("## ")]
     missing = []
     for f in _tracked_text_files():
-        text = f.read_text(errors="replace").replace("\n", " ")
+        text = re.sub(r"\s+", " ", f.read_text(errors="replace"))
         for name in CITATION.findall(text):
             if not any(name.lower() in h.lower() for h in headings):
                 missing.append(f"{f.relative_to(ROOT)}: {name!r}")
