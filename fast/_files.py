@@ -57,7 +57,8 @@ def _reason(exc: BaseException) -> str:
         text = exc.strerror
     else:
         text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        text = f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+        name = type(exc).__name__
+        text = text if text.startswith(name) else f"{name}: {text}" if text else name
     return text if len(text) <= 200 else text[:197] + "..."
 
 

@@ -40,7 +40,7 @@ import torch
 
 from ._checks import as_device, as_int, as_positive
 from ._cli import USER_ERRORS, ArgumentParser
-from ._files import write_atomic
+from ._files import reading, write_atomic
 from .inference import default_npoints, load_model, predict_flow
 from .metrics import scene_flow_metrics
 
@@ -167,10 +167,8 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"checkpoint {path} does not exist or is not a file")
-    try:
+    with reading(path, "checkpoint"):  # a truncated or foreign file: say which one, on one line
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:  # a truncated or foreign file: say which one
-        raise ValueError(f"checkpoint {path} cannot be read by torch.load: {e}") from e
     if not isinstance(ckpt, dict) or any(k not in ckpt for k in CHECKPOINT_KEYS):
         got = sorted(ckpt) if isinstance(ckpt, dict) else type(ckpt).__name__
         raise ValueError(f"checkpoint {path} must be a dict with keys {CHECKPOINT_KEYS} as written by "

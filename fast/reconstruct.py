@@ -264,11 +264,14 @@ def run(args) -> dict:
         d = frames.masked_depth(i)
         if args.max_depth is not None:
             d = np.where(d <= args.max_depth, d, 0.0)
+        if not (d > 0).any():
+            raise ValueError("no depth measurement (every pixel is 0" + (" inside the mask" if frames.has_masks else "")
+                             + (f" or beyond --max-depth {args.max_depth}" if args.max_depth is not None else "") + ")")
         return downsample(torch.from_numpy(d), K_full, args.downsample)
 
-    d0, K = depth_of(frames.ids[0])
-    rec = Reconstruction(K.numpy(), d0.shape[0], d0.shape[1], cfg, dtype=dtype, device=device)
     with _naming_frame(frames, frames.ids[0]):
+        d0, K = depth_of(frames.ids[0])
+        rec = Reconstruction(K.numpy(), d0.shape[0], d0.shape[1], cfg, dtype=dtype, device=device)
         rec.first_frame(d0)
     cropped_share(rec, d0)
     with output_folder(args.out, getattr(args, "overwrite", False), "--out") as out:
@@ -284,7 +287,8 @@ def _naming_frame(frames: DepthFrames, i: int):
     try:
         yield
     except ValueError as e:
-        raise ValueError(f"frame {i} ({frames.depth_files[i]}): {e}") from None
+        where = "" if str(frames.depth_files[i]) in str(e) else f" ({frames.depth_files[i]})"
+        raise ValueError(f"frame {i}{where}: {e}") from None
 
 
 def _reconstruct(args, frames, rec, cfg, model, depth_of, gt, device, out: Path) -> dict:

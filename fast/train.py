@@ -757,6 +757,14 @@ def resume_run(path: Path, cfg: TrainConfig, model, optimizer, scheduler, ctx: D
     checkpoint of another configuration than `cfg` (beyond `RESUME_OVERRIDES`) or of a dry run is a
     `ValueError`."""
     ckpt = load_checkpoint(path, map_location="cpu")  # RNG states must stay on the CPU
+    if ckpt.get("dry_run"):
+        raise ValueError(f"checkpoint {path} is a --dry-run's: it cannot be resumed")
+    diff = config_differences(ckpt.get("config") or {}, cfg)
+    if diff:
+        raise ValueError(f"checkpoint {path} is of another configuration: {'; '.join(diff)}")
+    if ckpt.get("version") != CHECKPOINT_VERSION or any(k not in ckpt for k in RESUME_KEYS):
+        raise ValueError(f"checkpoint {path} cannot be resumed: it is not a version-{CHECKPOINT_VERSION} training "
+                         f"checkpoint with {', '.join(RESUME_KEYS)}")
     load_state_strict(model, ckpt["model"], f"checkpoint {path}", ckpt.get("model_config"))
     optimizer.load_state_dict(ckpt["optimizer"])
     scheduler.load_state_dict(ckpt["scheduler"])

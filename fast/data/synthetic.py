@@ -420,16 +420,18 @@ def generate(out_dir, n_train: int, n_test: int, seed: int = 0, npoints: int = 8
         if progress:
             from tqdm import tqdm
             bar = tqdm(total=n_train + n_test, desc="synthetic pairs", unit="pair")
-        for split, count in (("train", n_train), ("test", n_test)):
-            (tmp / split).mkdir()
-            for i in range(count):
-                pair = make_pair(_pair_rng(seed, split, i), npoints, crop=crop)
-                arrays = {k: (a if a.dtype == bool else a.astype(np.float32)) for k, a in pair.items()}
-                save_npz(tmp / split / f"{i:06d}.npz", arrays)
-                if bar is not None:
-                    bar.update()
-        if bar is not None:
-            bar.close()
+        try:
+            for split, count in (("train", n_train), ("test", n_test)):
+                (tmp / split).mkdir()
+                for i in range(count):
+                    pair = make_pair(_pair_rng(seed, split, i), npoints, crop=crop)
+                    arrays = {k: (a if a.dtype == bool else a.astype(np.float32)) for k, a in pair.items()}
+                    save_npz(tmp / split / f"{i:06d}.npz", arrays)
+                    if bar is not None:
+                        bar.update()
+        finally:
+            if bar is not None:
+                bar.close()
     return out
 
 
