@@ -22,7 +22,8 @@ FlowNet3D++.
 
 Each run writes `runs/<name>/` (the name made of the data, the input, the loss, the sizes and the seed):
 `config.json`, `metrics.csv` (one row per epoch: training loss terms, validation EPE / ACC05 / ACC10 /
-ADE / outliers, learning rate, time), TensorBoard scalars (`tensorboard --logdir runs`), and the
+ADE / outliers, learning rate, time), `curves.png` (the training loss and the validation EPE beside zero
+flow's, per epoch, redrawn after each), TensorBoard scalars (`tensorboard --logdir runs`), and the
 checkpoints `last.pt` (every epoch) and `best.pt` (lowest validation EPE) with model, optimiser,
 scheduler, step, epoch, configuration and RNG states, each written atomically (a temporary file
 renamed into place; a full disk or a kill mid-save leaves the previous file). A run folder is locked
@@ -70,6 +71,7 @@ from .data.synthetic import builtin_dataset
 from .evaluate import (
     PROTOCOLS, evaluate_model, format_table, load_checkpoint, load_state_strict, summarise, summary_rows,
 )
+from .figures import write_curves
 from .flownet3d import FlowNet3D, FlowNet3DConfig, bn_momentum_at
 from .losses import cosine_loss, l2_loss, point_to_plane_loss, squared_l2_loss
 
@@ -564,7 +566,7 @@ def train(cfg: TrainConfig, resume: str | os.PathLike | None = None, dry_run: bo
             sync_buffers(model, ctx)
             results = validate(model, val_set, cfg, ctx)
         rows = summary_rows(results, model_label=f"FlowNet3D ({cfg.loss})")
-        log.close(f"\n{describe(cfg)}\nheld-out pairs ({len(val_set)}), final weights of {run_dir}:\n"
+        log.close(f"\n{describe(cfg)}\n{held_out_line(rows, len(val_set), dry_run)}, final weights of {run_dir}:\n"
                   f"{format_table(rows)}\n{verdict(rows)}")
         if ctx.world > 1:
             dist.barrier()
@@ -584,7 +586,7 @@ def set_up_process(cfg: TrainConfig, ctx: Dist) -> int:
     return threads
 
 
-RUN_FILES = ("config.json", "metrics.csv", "last.pt", "best.pt", "tensorboard", "DRY_RUN")  # what a run writes
+RUN_FILES = ("config.json", "metrics.csv", "curves.png", "last.pt", "best.pt", "tensorboard", "DRY_RUN")  # what a run writes
 LOCATION_FIELDS = ("runs_dir", "name")  # where a run folder was made: not part of what it computes
 
 
@@ -808,8 +810,8 @@ def train_epoch(net, loader, optimizer, cfg: TrainConfig, ctx: Dist, at: Positio
     dtype = next(net.parameters()).dtype
     names = loss_names(cfg)
     sums, n_batches = dict.fromkeys(names, 0.0), 0
-    bar = tqdm(loader, desc=f"epoch {at.epoch + 1}/{cfg.epochs}", unit="batch", leave=False, disable=not progress,
-               dynamic_ncols=True)
+    desc = "dry run" if one_batch else f"epoch {at.epoch + 1}/{cfg.epochs}"
+    bar = tqdm(loader, desc=desc, unit="batch", leave=False, disable=not progress, dynamic_ncols=True)
     for batch in bar:
         values = train_step(net, _to(batch, ctx.device, dtype), optimizer, cfg)
         at.step += 1
@@ -863,7 +865,7 @@ class RunLog:
 
     def __init__(self, run_dir: Path, cfg: TrainConfig, ctx: Dist, resumed: Position | None = None,
                  dry_run: bool = False):
-        self.run_dir, self.cfg, self.main = run_dir, cfg, ctx.main
+        self.run_dir, self.cfg, self.main, self.dry_run = run_dir, cfg, ctx.main, dry_run
         if not self.main:
             return
         columns = ["epoch", "step", "lr", "bn_momentum", *(f"train_{t}" for t in loss_names(cfg)),
@@ -897,14 +899,29 @@ class RunLog:
         save_torch(ckpt, self.run_dir / "last.pt")
         if improved:
             save_torch(ckpt, self.run_dir / "best.pt")
-        self.say(f"epoch {row['epoch']}/{self.cfg.epochs}: loss {row['train_loss']:.4f}  val EPE {row['val_epe']:.4f} "
-                 f"(zero flow {row['val_epe_zero']:.4f})  ACC05 {100 * row['val_acc05']:.1f} %  "
-                 f"{row['train_samples_per_s']:.1f} samples/s")
+        write_curves(self.run_dir / "curves.png", self.csv.rows, title=self.run_dir.name)
+        self.say(self.epoch_line(row))
+
+    def epoch_line(self, row: dict) -> str:
+        """The printed line of an epoch; a dry run's says what it ran instead of an epoch count."""
+        figures = (f"loss {row['train_loss']:.4f}  val EPE {row['val_epe']:.4f} (zero flow {row['val_epe_zero']:.4f})  "
+                   f"ACC05 {100 * row['val_acc05']:.1f} %")
+        if self.dry_run:
+            return f"dry run: one batch through data, forward, loss, backward, step, validation, checkpoint, logs: {figures}"
+        return f"epoch {row['epoch']}/{self.cfg.epochs}: {figures}  {row['train_samples_per_s']:.1f} samples/s"
 
     def close(self, text: str) -> None:
         if self.main:
             self.writer.close()
             self.say(text)
+
+
+def held_out_line(rows: list[tuple[str, dict[str, float]]], held_out: int, dry_run: bool = False) -> str:
+    """What the final table counts: the held-out pairs it was computed on, of how many there are."""
+    n = rows[0][1]["samples"]
+    if n == held_out:
+        return f"held-out pairs ({n})"
+    return f"held-out pairs ({n} of {held_out}{', one batch: a dry run' if dry_run else ''})"
 
 
 def verdict(rows: list[tuple[str, dict[str, float]]]) -> str:

@@ -84,9 +84,12 @@ def test_dry_run_writes_the_run_folder(ft3d, tmp_path, capsys):
         assert key in ckpt
     assert ckpt["step"] == 1 and ckpt["epoch"] == 1 and (run / "best.pt").exists()
     assert {"python", "numpy", "torch"} <= set(ckpt["rng"][0])
+    assert (run / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # loss and EPE per epoch
     assert not list(run.glob(".*tmp*"))  # atomic writes leave no temporary file behind
     out = capsys.readouterr().out
     assert "zero flow [flownet3d]" in out and "zero flow [hpl]" in out and "EPE" in out and "ACC05" in out
+    assert "dry run: one batch through" in out and "epoch 1/" not in out  # not an epoch of the recipe's count
+    assert "held-out pairs (3)" in out  # one batch of 4 holds all 3 held-out pairs: the table counts them
 
 
 def _state(run):
