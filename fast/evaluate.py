@@ -32,7 +32,8 @@ import json
 import math
 import sys
 import warnings
-from collections.abc import Iterable
+import contextlib
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +41,7 @@ import torch
 
 from ._checks import as_device, as_int, as_positive
 from ._cli import USER_ERRORS, ArgumentParser
-from ._files import reading, write_atomic
+from ._files import check_output_folder, output_folder, reading, write_atomic, write_npz
 from .inference import default_npoints, load_model, predict_flow
 from .metrics import scene_flow_metrics
 
@@ -67,7 +68,8 @@ def _features(batch: dict, model: torch.nn.Module, device) -> tuple[torch.Tensor
 @torch.no_grad()
 def evaluate_model(model: torch.nn.Module, loader: Iterable[dict], device=None,
                    protocols: Iterable[str] = PROTOCOLS, reorderings: int = 1, scale=None, seed: int = 0,
-                   max_batches: int | None = None, progress: bool = False) -> dict[str, dict[str, dict]]:
+                   max_batches: int | None = None, progress: bool = False,
+                   on_batch: Callable[[dict, torch.Tensor], object] | None = None) -> dict[str, dict[str, dict]]:
     """Per-sample metrics of `model` and of the zero-flow baseline over the batches of `loader`.
 
     Returns `{"model": {protocol: {metric: (S,) array}}, "zero": {...}}` for the S samples seen, the
@@ -75,7 +77,8 @@ def evaluate_model(model: torch.nn.Module, loader: Iterable[dict], device=None,
     n_moving). The model is put in eval mode (BatchNorm running statistics) and restored afterwards.
     `max_batches` stops early (used by `--dry-run`). Pairs whose mask selects no point are left out
     with a warning (their metrics are undefined). Re-orderings are drawn from a generator seeded
-    with `seed`, so an evaluation is repeatable.
+    with `seed`, so an evaluation is repeatable. `on_batch(batch, pred)` is called with each batch as
+    loaded and its predicted flow (B, N, 3), for figures and saved flow (`--figures`, `--save-flow`).
     """
     protocols = tuple(protocols)
     for p in protocols:
@@ -104,6 +107,8 @@ def evaluate_model(model: torch.nn.Module, loader: Iterable[dict], device=None,
                 feat1, feat2 = feat1.to(dtype), feat2.to(dtype)
             pred = predict_flow(model, pc1, pc2, feat1, feat2, reorderings, scale, generator,
                                 npoints=max(pc1.shape[1], pc2.shape[1]))  # (B, N, 3), the clouds as loaded
+            if on_batch is not None:
+                on_batch(batch, pred)
             keep = mask.any(dim=1)  # (B,): a pair without any valid point has no metrics
             if not bool(keep.all()):
                 skipped += int((~keep).sum())
@@ -302,6 +307,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--csv", type=Path, default=None,
                         help="also write the table (one row per model/protocol) as CSV")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures and the options as JSON")
+    parser.add_argument("--figures", type=Path, default=None, metavar="DIR",
+                        help="write a PNG for each of the first --figures-pairs pairs: frame 1, frame 2, frame 1 + "
+                             "predicted flow, frame 1 + ground truth (top and front views), frame 1 by end-point error")
+    parser.add_argument("--figures-pairs", type=int, default=4, metavar="N", help="pairs drawn by --figures")
+    parser.add_argument("--save-flow", type=Path, default=None, metavar="DIR",
+                        help="write pc1, pc2, flow_pred, flow_gt and mask of every pair as DIR/pair-NNNNN.npz "
+                             "(the clouds as the model saw them: sampled, centred)")
+    parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --figures or --save-flow folder")
     return parser
 
 
@@ -328,6 +341,42 @@ def _check_output_file(path: Path | None, option: str) -> None:
         raise ValueError(f"{option} {path}: {path.parent} is a file, not a folder")
 
 
+def has_colours(dataset) -> bool:
+    """Whether the pairs of `dataset` carry colours (FlowNet3D's FlyingThings3D files; KITTI and
+    HPLFlowNet's layout have none, their features are zeros)."""
+    from .data import FlyingThings3D
+
+    return isinstance(getattr(dataset, "dataset", dataset), FlyingThings3D)
+
+
+class PairOutputs:
+    """`on_batch` of `evaluate_model` for `--figures` (the first `figure_pairs` pairs, one PNG each) and
+    `--save-flow` (every pair, one `.npz` each), into folders given by `output_folder`."""
+
+    def __init__(self, dataset, figures: Path | None, figure_pairs: int, flows: Path | None):
+        self.dataset, self.figures, self.figure_pairs, self.flows = dataset, figures, figure_pairs, flows
+        self.drawn = 0
+
+    def _name(self, index: int) -> str:
+        files = getattr(self.dataset, "files", None)
+        return str(files[index]) if files is not None and index < len(files) else f"pair {index}"
+
+    def __call__(self, batch: dict, pred: torch.Tensor) -> None:
+        from .figures import write_pair_figure
+
+        arrays = {k: batch[k].detach().cpu().numpy() for k in ("pc1", "pc2", "flow", "mask")}
+        pred = pred.detach().cpu().double().numpy()
+        for b, index in enumerate(np.asarray(batch["index"]).reshape(-1).tolist()):
+            pc1, pc2, gt, mask = (arrays[k][b] for k in ("pc1", "pc2", "flow", "mask"))
+            if self.flows is not None:
+                write_npz(self.flows / f"pair-{index:05d}.npz", {"pc1": pc1, "pc2": pc2, "flow_pred": pred[b].astype(
+                    np.float32), "flow_gt": gt, "mask": mask})
+            if self.figures is not None and self.drawn < self.figure_pairs:
+                write_pair_figure(self.figures / f"pair-{index:05d}.png", pc1, pc2, pred[b], gt, mask,
+                                  title=f"pair {index}: {self._name(index)}")
+                self.drawn += 1
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Command-line entry point; returns `{"options": ..., "results": {row label: summary}}`."""
     parser = build_parser()
@@ -343,6 +392,10 @@ def main(argv: list[str] | None = None) -> dict:
                 as_positive(v, "--scale")
         _check_output_file(args.csv, "--csv")
         _check_output_file(args.json, "--json")
+        as_int(args.figures_pairs, "--figures-pairs", low=1)
+        for folder, option in ((args.figures, "--figures"), (args.save_flow, "--save-flow")):
+            if folder is not None:
+                check_output_folder(folder, args.overwrite, option)
         device = resolve_device(args.device)
         model = load_model(args.checkpoint, device)    # a shipped name, a .npz or a checkpoint, strictly
         npoints = args.npoints or default_npoints(model)
@@ -350,9 +403,17 @@ def main(argv: list[str] | None = None) -> dict:
         dataset.check()  # every file read once now: a bad file, or too few points for --npoints, named up front
         loader = torch.utils.data.DataLoader(dataset, batch_size=args.batch_size, shuffle=False,
                                              num_workers=args.workers)
+        if model.config.in_channels > 0 and not has_colours(dataset):
+            warnings.warn(f"{args.checkpoint} is an rgb model but {args.data} has no colours: it sees zeros as "
+                          f"colours, which it never saw in training (its figures say little)", stacklevel=1)
         protocols = PROTOCOLS if args.protocol == "both" else (args.protocol,)
-        results = evaluate_model(model, loader, device, protocols, args.reorderings, args.scale, args.seed,
-                                 progress=sys.stderr.isatty())
+        with contextlib.ExitStack() as outputs:
+            figures, flows = (None if folder is None else outputs.enter_context(output_folder(folder, args.overwrite, option))
+                              for folder, option in ((args.figures, "--figures"), (args.save_flow, "--save-flow")))
+            results = evaluate_model(model, loader, device, protocols, args.reorderings, args.scale, args.seed,
+                                     progress=sys.stderr.isatty(),
+                                     on_batch=PairOutputs(dataset, figures, args.figures_pairs, flows)
+                                     if figures is not None or flows is not None else None)
     except USER_ERRORS as e:
         parser.error(str(e))
     rows = summary_rows(results)

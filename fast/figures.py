@@ -112,9 +112,9 @@ def write_pair_figure(path, pc1, pc2, flow_pred, flow_gt, mask=None, title: str 
                                         (panels[3], gt, "ground truth", "tab:purple")):
             moved = pc1 + flow
             ax.scatter(pc2[:, h], pc2[:, v], color="0.75", label="frame 2", **dot)
-            ax.scatter(moved[:, h], moved[:, v], color=colour, label=f"frame 1 + {label} flow", **dot)
             seg = np.stack([pc1[arrows][:, [h, v]], moved[arrows][:, [h, v]]], axis=1)  # (A, 2, 2)
-            ax.add_collection(LineCollection(seg, colors="black", linewidths=0.5, alpha=0.6))
+            ax.add_collection(LineCollection(seg, colors="0.3", linewidths=0.5, alpha=0.5, zorder=1))
+            ax.scatter(moved[:, h], moved[:, v], color=colour, label=f"frame 1 + {label} flow", zorder=2, **dot)
             ax.set_title(f"frame 1 + {label} flow")
             ax.legend(loc="upper right", fontsize=7, markerscale=4, framealpha=0.8)
         ax = panels[4]

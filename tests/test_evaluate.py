@@ -84,11 +84,33 @@ def test_ft3d_table_json_csv_both_protocols(folders, checkpoint, tmp_path, capsy
 
 def test_kitti_folder_all_points_valid(folders, checkpoint, capsys):
     assert detect_format(folders / "kitti") == "kitti" and detect_format(folders / "ft3d") == "ft3d"
-    report = main([str(checkpoint), "--data", str(folders / "kitti"), "--protocol", "hpl", "--scale", "1", "2", "0.5"])
+    with pytest.warns(UserWarning, match="rgb model but .* has no colours"):  # KITTI has none
+        report = main([str(checkpoint), "--data", str(folders / "kitti"), "--protocol", "hpl", "--scale", "1", "2",
+                       "0.5"])
     assert set(report["results"]) == {"FlowNet3D [hpl]", "zero flow [hpl]"}
     # KITTI: every point counts; the subset is random, so compare with the full-cloud figure loosely
     assert report["results"]["zero flow [hpl]"]["epe"] == pytest.approx(
         zero_flow_epe_kitti(folders / "kitti"), rel=0.05)
+
+
+def test_figures_and_saved_flow(folders, checkpoint, tmp_path):
+    figures, flows = tmp_path / "figures", tmp_path / "flow"
+    main([str(checkpoint), "--data", str(folders / "ft3d"), "--batch-size", "2", "--figures", str(figures),
+          "--figures-pairs", "2", "--save-flow", str(flows)])
+    pngs = sorted(p.name for p in figures.iterdir())
+    assert pngs == ["pair-00000.png", "pair-00001.png"]  # the first two pairs, across batches of 2
+    assert all((figures / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+    saved = sorted(flows.iterdir())
+    assert [p.name for p in saved] == ["pair-00000.npz", "pair-00001.npz", "pair-00002.npz"]  # every pair
+    with np.load(saved[0]) as f:
+        assert {"pc1", "pc2", "flow_pred", "flow_gt", "mask"} <= set(f.files)
+        assert f["pc1"].shape == f["flow_pred"].shape == f["flow_gt"].shape == (NPOINTS, 3)
+        assert np.isfinite(f["flow_pred"]).all() and f["mask"].dtype == bool
+    # the same again: refused before any work unless --overwrite
+    with pytest.raises(SystemExit):
+        main([str(checkpoint), "--data", str(folders / "ft3d"), "--save-flow", str(flows)])
+    main([str(checkpoint), "--data", str(folders / "ft3d"), "--save-flow", str(flows), "--overwrite"])
+    assert len(list(flows.iterdir())) == 3
 
 
 def zero_flow_epe_kitti(folder):
