@@ -297,8 +297,10 @@ def test_nan_rows_are_exactly_the_dropped_ones(tmp_path_factory, seed, n_bad, n)
 
 def test_cli_checks_a_folder_and_fills_the_cache(ft3d_dir, tmp_path, capsys):
     cache = tmp_path / "cache"
-    assert fast.data.datasets.main([str(ft3d_dir), "--cache-dir", str(cache), "--normals-k", "10"]) == 0
-    assert "3 good files (3 FlyingThings3D, 0 KITTI), 0 bad" in capsys.readouterr().out
+    assert fast.data.datasets.main([str(ft3d_dir), "--cache-dir", str(cache), "--normals-k", "10"], progress=True) == 0
+    out, err = capsys.readouterr()
+    assert "3 good files (3 FlyingThings3D, 0 KITTI), 0 bad" in out
+    assert "check files, cache normals" in err and "3/3" in err  # the progress bar, on stderr
     assert len(list(cache.glob("*-k10.npy"))) == 3
     bad, _ = corrupt(ft3d_dir, "missing_key", np.random.default_rng(8))
     assert fast.data.datasets.main([str(ft3d_dir), "--cache-dir", str(cache)]) == 1

@@ -416,8 +416,9 @@ class KITTI(_PairDataset):
 
 
 
-def main(argv=None) -> int:
-    """``python -m fast.data ROOT``: validate every `.npz` under ROOT and precompute the normals cache."""
+def main(argv=None, progress: bool | None = None) -> int:
+    """``python -m fast.data ROOT``: validate every `.npz` under ROOT and precompute the normals cache,
+    with a tqdm bar on stderr (`progress`: None = when stderr is a terminal, as tqdm decides)."""
     parser = ArgumentParser(
         prog="python -m fast.data",
         description="Check a folder of FlowNet3D .npz files (FlyingThings3D or KITTI) and precompute the frame-2 "
@@ -427,7 +428,9 @@ def main(argv=None) -> int:
     parser.add_argument("--cache-dir", type=Path, default=None,
                         help=f"normals cache (default {default_cache_dir() / 'normals'})")
     parser.add_argument("--npoints", type=int, default=None, help="also fail files with fewer points a frame")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
+    progress = False if args.no_progress else progress
     try:  # the options first: a bad one is the user's mistake, not every file's
         k = as_int(args.normals_k, "--normals-k", low=3)
         if args.npoints is not None:
@@ -443,7 +446,10 @@ def main(argv=None) -> int:
         parser.error(f"no .npz files under {args.root}")
     cache = args.cache_dir or default_cache_dir() / "normals"
     bad, counts = [], {"ft3d": 0, "kitti": 0}
-    for f in files:
+    from tqdm import tqdm  # FlowNet3D's ~22k files take about an hour: say how far it got
+
+    for f in tqdm(files, desc="check files, cache normals", unit="file", disable=None if progress is None else not progress,
+                  dynamic_ncols=True):
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("always")
