@@ -7,8 +7,8 @@ evaluates them with `python -m fast.evaluate` on pairs neither saw (256 pairs of
 generator with another seed, 7) and on the KITTI sample (converted by `fast.data.prepare_kitti`)
 beside zero flow, and writes the card: data and seed, command, steps, wall time, machine, metrics.
 
-    python -m fast.train --synthetic-train 2000 --epochs 20 --lr-decay-epochs 7 --loss l2 \\
-        --threads 1 --name flownet3d-xyz                           # and --loss l2+pp+cos, flownet3dpp-xyz
+    python -m fast.train --synthetic-train 2000 --epochs 15 --lr-decay-epochs 7 --loss l2 \\
+        --threads 1 --name flownet3d-xyz        # and --epochs 16 --loss l2+pp+cos --name flownet3dpp-xyz
     python benchmarks/model_card.py --runs runs                    # export, evaluate, write the card
 """
 from __future__ import annotations
@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 MODELS = {"flownet3d-xyz": "l2", "flownet3dpp-xyz": "l2+pp+cos"}
-TRAIN_COMMAND = ("python -m fast.train --synthetic-train 2000 --epochs 20 --lr-decay-epochs 7 --loss {loss} "
+TRAIN_COMMAND = ("python -m fast.train --synthetic-train 2000 --epochs {epochs} --lr-decay-epochs 7 --loss {loss} "
                  "--threads 1 --name {name}")
 KITTI_RAW = ROOT.parent / "shared" / "data" / "kitti_sf2015"
 UNSEEN_SEED, UNSEEN_PAIRS = 7, 256
@@ -38,14 +38,10 @@ RULE = "| --- | ---: | ---: | ---: | ---: | ---: |"
 
 def export(run_dir: Path, out: Path) -> dict:
     """``run_dir/last.pt``'s model as float32 ``.npz``; returns the run's config and training record."""
-    import torch
+    from fast.flownet3d import save_weights
+    from fast.inference import load_model
 
-    from fast.flownet3d import FlowNet3D, FlowNet3DConfig, save_weights
-
-    ckpt = torch.load(run_dir / "last.pt", map_location="cpu", weights_only=True)
-    model = FlowNet3D(FlowNet3DConfig.from_dict(ckpt["model_config"]))
-    model.load_state_dict(ckpt["model"])
-    save_weights(model.float(), out)
+    save_weights(load_model(run_dir / "last.pt").float(), out)    # strictly, through the checkpoint's model_config
     with open(run_dir / "metrics.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     return dict(config=json.loads((run_dir / "config.json").read_text()), rows=rows)
@@ -120,13 +116,17 @@ def main(argv=None) -> None:
               f"epochs, batch {cfg['batch_size']}, training seed {cfg['seed']}.", "",
               f"Machine: {machine()}; one thread a run, the two runs side by side (and beside other work: "
               "the wall times are loose).", "",
+              "Each run was started with `--epochs 20` and stopped after the epoch given below for lack of time; "
+              "the learning-rate and BatchNorm schedules and the data order depend on the epoch index only, so "
+              "the weights are those of the command as written, with that `--epochs`.", "",
               "| name | command | epochs | optimiser steps | wall time | held-out EPE at the end (zero flow) |",
               "| --- | --- | ---: | ---: | ---: | --- |"]
     for name, loss in MODELS.items():
         rows = runs[name]["rows"]
         wall = sum(float(r["epoch_time_s"]) for r in rows)
         last = rows[-1]
-        lines.append(f"| `{name}` | `{TRAIN_COMMAND.format(loss=loss, name=name)}` | {len(rows)} | {last['step']} | "
+        command = TRAIN_COMMAND.format(epochs=len(rows), loss=loss, name=name)
+        lines.append(f"| `{name}` | `{command}` | {len(rows)} | {last['step']} | "
                      f"{wall / 60:.0f} min | {float(last['val_epe']):.4f} ({float(last['val_epe_zero']):.4f}) |")
     lines += ["", f"## Unseen synthetic pairs ({UNSEEN_PAIRS} pairs of the generator with seed {UNSEEN_SEED}, same crop)", "",
               "FlowNet3D protocol (`python -m fast.evaluate NAME --data DIR --protocol flownet3d`), "
