@@ -6,6 +6,8 @@ the script, negative results. Regenerating the file replaces the measured part a
 """
 from __future__ import annotations
 
+import os
+import platform
 from pathlib import Path
 
 HAND_WRITTEN = "## Findings"  # from this heading on, a results file is written by hand and kept
@@ -18,3 +20,15 @@ def write_keeping_findings(path: Path, lines: list[str]) -> None:
     old = path.read_text() if path.exists() else ""
     kept = old[old.index(HAND_WRITTEN):] if HAND_WRITTEN in old else ""
     path.write_text("\n".join(lines) + ("\n" + kept if kept else ""))
+
+
+def machine() -> str:
+    """The CPU model, logical CPUs, Python and torch versions, for a results file's machine line."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    import torch
+    return f"{cpu}, {os.cpu_count()} logical CPUs, Python {platform.python_version()}, torch {torch.__version__}"

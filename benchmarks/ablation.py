@@ -26,7 +26,6 @@ import argparse
 import csv
 import json
 import os
-import platform
 import shlex
 import subprocess
 import sys
@@ -38,6 +37,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from benchmarks._results import machine  # noqa: E402
 from fast.train import QUICK, TrainConfig  # noqa: E402
 KITTI_RAW = ROOT.parent / "shared" / "data" / "kitti_sf2015"
 LOSSES = ("l2", "l2+pp", "l2+cos", "l2+pp+cos")
@@ -128,16 +128,6 @@ def mean_std(values) -> str:
 def pct(values) -> str:
     v = 100 * np.asarray(values, dtype=float)
     return f"{v.mean():.2f} ± {v.std(ddof=1) if len(v) > 1 else 0.0:.2f}"
-
-
-def machine() -> str:
-    cpu = "unknown CPU"
-    try:
-        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    import torch
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, torch {torch.__version__}"
 
 
 def plot(ratios: dict, path: Path) -> None:

@@ -16,8 +16,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
-import platform
 import shlex
 import subprocess
 import sys
@@ -26,6 +24,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from benchmarks._results import machine  # noqa: E402
 
 MODELS = {"flownet3d-xyz": "l2", "flownet3dpp-xyz": "l2+pp+cos"}
 TRAIN_COMMAND = ("python -m fast.train --synthetic-train 2000 --epochs {epochs} --lr-decay-epochs 7 --loss {loss} "
@@ -56,16 +55,6 @@ def evaluate(model: str, data: Path, fmt: str, tmp: Path) -> dict:
     model_row = next(v for k, v in rows.items() if "zero" not in k.lower())
     zero_row = next(v for k, v in rows.items() if "zero" in k.lower())
     return dict(model=model_row, zero=zero_row)
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    import torch
-    return f"{cpu}, {os.cpu_count()} logical CPUs, Python {platform.python_version()}, torch {torch.__version__}"
 
 
 def row(name: str, m: dict) -> str:
