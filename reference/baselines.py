@@ -10,8 +10,9 @@ therefore run on :math:`\psi = \text{trunc\_voxels} \cdot \phi` (distances in vo
 band) with voxel-unit warps, so that step 0.1 means what it does in the papers. (On the normalised
 TSDF the same terms need the target :math:`1 / \text{trunc\_voxels}`; `level_set_energy` takes it.)
 
-Stopping. An update is about step x (misalignment in voxels), so SPEC.md's "largest update < 0.1
-voxel" would stop after one iteration on any sub-voxel misalignment; the default `min_update` is
+Stopping. An update is about step x (misalignment in voxels), so a rule of "largest update < 0.1
+voxel" (docs/SPECIFICATION.md, KillingFusion and SobolevFusion) would stop
+after one iteration on any sub-voxel misalignment; the default `min_update` is
 0.01 voxel (0.03 mm at the paper's 3 mm voxels, the order of KillingFusion's 0.1 mm), and
 `iterations` caps the run (`return_info` tells which ended it).
 
@@ -161,7 +162,8 @@ def _descend(u, gradient, iterations, step, min_update, return_info):
 
 def killing_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omega_k=0.5, gamma=0.1,
                    omega_s=0.2, trunc_voxels=4, min_update=0.01, return_info=False):
-    r"""KillingFusion: gradient descent on :math:`E_{data} + E_{Killing} + E_{level}` (NOTES.md parameters).
+    r"""KillingFusion: gradient descent on :math:`E_{data} + E_{Killing} + E_{level}` (the papers' parameters:
+    docs/SPECIFICATION.md, KillingFusion and SobolevFusion).
 
     .. math:: \mathbf u \leftarrow \mathbf u - \alpha \big(\nabla E_{data} + \nabla E_{Killing} + \nabla E_{level}\big)
 

@@ -13,7 +13,7 @@ SPEC = ROOT / "docs" / "SPECIFICATION.md"
 OUTSIDE = re.compile(r"\b(SPEC|NOTES|STYLE)\.md\b")
 # reference/baselines.py is being rewritten by the solvers' owner (issue 17 item 2, units and SobolevFusion);
 # its two citations of the outside notes go with that change. Remove the entry then.
-PENDING = {"reference/baselines.py"}
+PENDING: set = set()
 CITATION = re.compile(r"docs/SPECIFICATION\.md,\s+[\"*]?([A-Z][A-Za-z0-9 ]*[A-Za-z0-9])[\"*]?[).,:;\s]")
 
 
