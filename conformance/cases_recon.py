@@ -152,6 +152,8 @@ def field_cases():
     w_l = np.where(r.uniform(size=shape) < 0.5, 1.0, 0.0)
     w_l[0, 0, 0] = w_g[0, 0, 0] = 0.0                                      # unobserved in both
     small = (6, 6, 6)
+    banded = (10, 9, 11)
+    band_v0 = r.uniform(-1, 1, size=banded + (3,))
     return [
         ("refine_field", "sphere_shift", dict(phi_live=live, phi_global=canon, v0=np.zeros(shape + (3,)))),
         ("refine_field", "from_a_field_few_steps", dict(phi_live=live, phi_global=canon, v0=0.3 * field,
@@ -176,6 +178,12 @@ def field_cases():
         ("sobolev_fusion", "small_kernel", dict(phi_live=sphere_tsdf(small, (2.6, 2.4, 2.5), 1.8),
                                                 phi_global=sphere_tsdf(small, (2.3, 2.5, 2.6), 1.8),
                                                 iterations=4, lam=0.2, kernel_size=3, min_update=0.0)),
+        # a band (truncation 2 voxels) that leaves out the volume's corners, where the field is held at v0
+        *[(fn, name, dict(phi_live=sphere_tsdf(banded, (4.7, 4.4, 5.2), 2.6, 2.0),
+                          phi_global=sphere_tsdf(banded, (4.3, 4.6, 5.0), 2.6, 2.0), trunc_voxels=2.0,
+                          v0=0.1 * band_v0, iterations=6, min_update=0.0, **extra))
+          for fn in ("killing_fusion", "sobolev_fusion")
+          for name, extra in (("band_union", {}), ("whole_volume", {"band_union_only": False}))],
     ]
 
 

@@ -2,10 +2,20 @@
 
 Fields `u` are `(X, Y, Z, 3)` in voxel units; the solvers run on the TSDFs scaled to voxel distances
 (`trunc_voxels * phi`) so the level-set target is 1. Each energy has its exact gradient.
+
+Band (reference/baselines.py, "Band"; the default `band_union_only=True`): the solvers update the
+voxels of B = {|phi_live| < 1 or |phi_global| < 1} and hold `u` at `v0` elsewhere. Here they also
+*work* only there, so an iteration costs O(|B|), not O(volume) (`_BandSolver`): the data and
+level-set gradients are evaluated at the band voxels alone, from the live TSDF's voxels around each
+sample (no gradient volume is built); the Killing gradient is a fixed linear map of `u` on B and the
+one-voxel shell its stencil reads (held at `v0`), gathered row by row; SobolevFusion's smoothing of
+the band-restricted gradient, read on B, is a fixed sparse matrix on B. `band_union_only=False` runs
+the whole-volume solver (every voxel, dense stencils and FFTs).
 """
 from __future__ import annotations
 
 import functools
+import warnings
 
 import torch
 import torch.nn.functional as F
@@ -116,6 +126,31 @@ def _start(phi_live, phi_global, v0, trunc_voxels, iterations, step, min_update)
             as_positive(step, "step"), as_positive(min_update, "min_update", allow_zero=True))
 
 
+def _check_flag(flag, name: str) -> bool:
+    if not isinstance(flag, bool):
+        raise ValueError(f"{name} must be True or False, got {flag!r}")
+    return flag
+
+
+def solver_band(phi_live, phi_global) -> torch.Tensor:
+    """The voxels the solvers update: |phi_live| < 1 or |phi_global| < 1, `(X, Y, Z)` bool."""
+    phi_live, phi_global = check_pair(phi_live, phi_global)
+    return _union_band(phi_live, phi_global)
+
+
+_SLAB = 1 << 18  # voxels per pass of the band test
+
+
+def _union_band(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """min(|a|, |b|) < 1, slab by slab (no volume-sized temporaries)."""
+    X, Y, Z = a.shape
+    mask = torch.empty((X, Y, Z), dtype=torch.bool, device=a.device)
+    slab = max(1, _SLAB // (Y * Z))
+    for i in range(0, X, slab):
+        torch.lt(torch.minimum(a[i:i + slab].abs(), b[i:i + slab].abs()), 1.0, out=mask[i:i + slab])
+    return mask
+
+
 #: voxels per chunk of the fused data + level-set gradient (its temporaries, ~40 values per voxel, stay
 #: in the L2 cache; larger chunks only add memory traffic, smaller ones Python overhead)
 _CHUNK = 1 << 14
@@ -187,27 +222,34 @@ class _Sampler:
         base = L[0] * self.strides[0]
         base.add_(L[1], alpha=self.strides[1]).add_(L[2])                    # (M,) the cells' first corners
         C = self.volume.index_select(0, (base + self.offsets).view(-1)).view(4, 2, 2, 2, M)  # [ch, a, b, c]
-        fx, fy, fz = f[0], f[1], f[2]
-        dz = C[:, :, :, 1] - C[:, :, :, 0]                                    # (4, 2, 2, M) along z
-        cz = torch.addcmul(C[:, :, :, 0], fz, dz)                             # lerped along z
-        dy = cz[:, :, 1] - cz[:, :, 0]                                        # (4, 2, M)
-        cyz = torch.addcmul(cz[:, :, 0], fy, dy)
-        dzy = torch.addcmul(dz[:, :, 0], fy, dz[:, :, 1] - dz[:, :, 0])       # d/dz, lerped along y
-        D = torch.empty((3, 4, M), dtype=u.dtype, device=u.device)            # d/dx, d/dy, d/dz of each channel
-        torch.sub(cyz[:, 1], cyz[:, 0], out=D[0])
-        value = torch.addcmul(cyz[:, 0], fx, D[0])                            # (4, M): psi_l, g
-        torch.addcmul(dy[:, 0], fx, dy[:, 1] - dy[:, 0], out=D[1])
-        torch.addcmul(dzy[:, 0], fx, dzy[:, 1] - dzy[:, 0], out=D[2])
-        g = value[1:]
-        norm = (g * g).sum(dim=0).sqrt_()                                     # (M,)
-        scale = torch.where(norm > 1e-12, (norm - 1.0).mul_(self.omega_s).div_(norm.clamp(min=1e-12)), 0.0)
-        w = torch.empty((4, M), dtype=u.dtype, device=u.device)
-        torch.sub(value[0], target.reshape(M), out=w[0])                     # residual r
-        torch.mul(g, scale, out=w[1:])
-        D *= w
-        grad = D.sum(dim=1).masked_fill_(outside, 0.0)                        # (3, M)
-        out.copy_(grad.view(3, R, Z))
+        out.copy_(_combine(C, f, outside, target.reshape(M), self.omega_s).view(3, R, Z))
         return out
+
+
+def _combine(C: torch.Tensor, f: torch.Tensor, outside: torch.Tensor, target: torch.Tensor, omega_s: float):
+    """The data + level-set gradient `(3, M)` of M points from the 8 cell corners `C` `(4, 2, 2, 2, M)` of the
+    channels [psi_l, G_0, G_1, G_2], the upper-corner weights `f` `(3, M)`, the clamped axes `outside`
+    `(3, M)` and psi_g at the voxels `target` `(M,)` (`_Sampler`'s formula)."""
+    M = f.shape[1]
+    fx, fy, fz = f[0], f[1], f[2]
+    dz = C[:, :, :, 1] - C[:, :, :, 0]                                    # (4, 2, 2, M) along z
+    cz = torch.addcmul(C[:, :, :, 0], fz, dz)                             # lerped along z
+    dy = cz[:, :, 1] - cz[:, :, 0]                                        # (4, 2, M)
+    cyz = torch.addcmul(cz[:, :, 0], fy, dy)
+    dzy = torch.addcmul(dz[:, :, 0], fy, dz[:, :, 1] - dz[:, :, 0])       # d/dz, lerped along y
+    D = torch.empty((3, 4, M), dtype=f.dtype, device=f.device)            # d/dx, d/dy, d/dz of each channel
+    torch.sub(cyz[:, 1], cyz[:, 0], out=D[0])
+    value = torch.addcmul(cyz[:, 0], fx, D[0])                            # (4, M): psi_l, g
+    torch.addcmul(dy[:, 0], fx, dy[:, 1] - dy[:, 0], out=D[1])
+    torch.addcmul(dzy[:, 0], fx, dzy[:, 1] - dzy[:, 0], out=D[2])
+    g = value[1:]
+    norm = (g * g).sum(dim=0).sqrt_()                                     # (M,)
+    scale = torch.where(norm > 1e-12, (norm - 1.0).mul_(omega_s).div_(norm.clamp(min=1e-12)), 0.0)
+    w = torch.empty((4, M), dtype=f.dtype, device=f.device)
+    torch.sub(value[0], target, out=w[0])                                 # residual r
+    torch.mul(g, scale, out=w[1:])
+    D *= w
+    return D.sum(dim=1).masked_fill_(outside, 0.0)                        # (3, M)
 
 
 def _add_killing_grad(u, out, omega_k, gamma, buf):
@@ -253,12 +295,332 @@ def _descend(u, gradient, iterations, step, min_update, return_info):
     return (u, {"iterations": it, "max_update": largest}) if return_info else u
 
 
+# --- the band solvers ---------------------------------------------------------------------------------
+
+class _BandSolver:
+    r"""The band B of one solve and the gradients on B alone, on component-major band fields `(3, M)`.
+
+    B's voxels are kept by flat index (sorted, M of them) with their coordinates. The field lives on a
+    compact array `(3, C)`: B's voxels first, then the shell S of voxels outside B that the Killing
+    stencils of B read (held at `v0`; C = M + |S|).
+
+    * Data + level-set gradient (`data_level_set`): for each band voxel the same 8 corners of the 4
+      channels [psi_l, G_0, G_1, G_2] as `_Sampler` gathers from its stacked volume, here built from
+      the 32 voxels of psi_l around the sample's cell (its 2 x 2 x 2 corners and the 4 x 4 faces one
+      layer outside along each axis): G_a at a corner is (psi[c + e_a] - psi[c - e_a]) / 2, one-sided
+      at the border, the central differences of `_sdf_gradient` to the bit; then `_combine`, the
+      same formula. psi_l = s phi_live is formed on the gathered values (the same products). The
+      corners are kept per band voxel and gathered again only when its sample moves to another cell
+      (a step moves it a fraction of a voxel).
+    * Killing gradient (`killing`): 2 omega_k sum_b D_b^T (D_b u_a + gamma D_a u_b) at a band voxel is a
+      fixed combination of at most 15 values of u (its own, its 6 face neighbours and the 6 of the
+      form x + e_a - e_b), the forward differences and their border rules written out per term
+      (`_killing_rows`); stored as a padded row table (index, coefficient) into the compact field.
+    * SobolevFusion's smoothing read on B (`smooth`): [S * g]_B for g zero outside B is a fixed
+      M x M sparse matrix, S's weight for each offset k summed into the column of the voxel
+      clamp(x + k) (the border extension, nearest) when that voxel is in B.
+    """
+
+    def __init__(self, phi_live, phi_global, mask, scale: float, omega_s: float):
+        X, Y, Z = phi_live.shape
+        self.shape = (X, Y, Z)
+        self.device, self.dtype = phi_live.device, phi_live.dtype
+        self.flat = torch.nonzero(mask.reshape(-1)).squeeze(1)                 # (M,) sorted
+        self.M = M = self.flat.numel()
+        f = self.flat
+        self.coords = torch.stack([f // (Y * Z), (f // Z) % Y, f % Z])          # (3, M) int64
+        self.xf = self.coords.to(self.dtype)
+        self.phi = phi_live.reshape(-1)
+        self.scale = scale
+        self.omega_s = float(omega_s)
+        self.target = scale * phi_global.reshape(-1).index_select(0, f)        # psi_g on B, (M,)
+        self.index = torch.int32 if X * Y * Z < 2 ** 31 else torch.int64
+        self.strides = (Y * Z, Z, 1)
+        self.high = torch.tensor([[X - 1], [Y - 1], [Z - 1]], dtype=self.dtype, device=self.device)
+        self.high_cell = self.high - 1
+        self.last_cell = torch.tensor([[X - 2], [Y - 2], [Z - 2]], device=self.device).to(self.index)
+        st = self.strides
+        corner = [a * st[0] + b * st[1] + c for a in (0, 1) for b in (0, 1) for c in (0, 1)]
+        faces = []
+        for layer in (-1, 2):                                                 # the layers outside the cell
+            for a in range(3):
+                o1, o2 = [ax for ax in range(3) if ax != a]
+                faces += [layer * st[a] + q1 * st[o1] + q2 * st[o2] for q1 in (0, 1) for q2 in (0, 1)]
+        self.offsets = torch.tensor(corner + faces, device=self.device).to(self.index).view(32, 1)
+        self.face_steps = torch.tensor(st, device=self.device).to(self.index).view(3, 1, 1)
+        # the corners of each band voxel's current cell, gathered again only when its sample changes cell
+        self._cells = torch.full((M,), -1, dtype=self.index, device=self.device)
+        self._C = torch.empty((4, 2, 2, 2, M), dtype=self.dtype, device=self.device)
+
+    # -- data + level set ----------------------------------------------------------------------------
+    def data_level_set(self, ub: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """The data + level-set gradient at the band field `ub` `(3, M)` into `out` `(3, M)`."""
+        for c0 in range(0, self.M, _CHUNK):
+            c1 = min(c0 + _CHUNK, self.M)
+            out[:, c0:c1] = self._chunk(ub[:, c0:c1], c0, c1)
+        return out
+
+    def _chunk(self, u, c0, c1):
+        x = u + self.xf[:, c0:c1]                                             # (3, m) sample positions
+        clamped = torch.minimum(x.clamp(min=0.0), self.high)
+        lower = torch.minimum(torch.floor(clamped), self.high_cell)
+        outside = x != clamped
+        f = clamped.sub_(lower)                                               # (3, m)
+        L = lower.to(self.index)
+        base = L[0] * self.strides[0]
+        base.add_(L[1], alpha=self.strides[1]).add_(L[2])                    # (m,) the cells' first corners
+        cache = self._cells[c0:c1]
+        moved = torch.nonzero(base != cache).squeeze(1)                       # cells not gathered yet
+        if moved.numel():
+            self._C[..., c0 + moved] = self._corners(base[moved], L[:, moved])
+            cache[moved] = base[moved]
+        return _combine(self._C[..., c0:c1], f, outside, self.target[c0:c1], self.omega_s)
+
+    def _corners(self, base, L):
+        """The 8 corners `(4, 2, 2, 2, m)` of [psi_l, G_0, G_1, G_2] of the cells with first corner `base`
+        `(m,)` and lower indices `L` `(3, m)`."""
+        m = base.numel()
+        at_low, at_high = L == 0, L == self.last_cell                         # (3, m)
+        idx = base + self.offsets                                             # (32, m)
+        idx[8:20] += (self.face_steps * at_low[:, None]).expand(3, 4, m).reshape(12, m)   # layer -1 -> 0 at the low
+        idx[20:32] -= (self.face_steps * at_high[:, None]).expand(3, 4, m).reshape(12, m)  # border, 2 -> 1 at the high
+        v = self.phi.index_select(0, idx.view(-1)).view(32, m).mul_(self.scale)   # psi_l
+        core = v[:8].view(2, 2, 2, m)
+        low, high = v[8:20].view(3, 2, 2, m), v[20:32].view(3, 2, 2, m)
+        den_low = 2.0 - at_low.to(self.dtype)                                 # 1 where one-sided
+        den_high = 2.0 - at_high.to(self.dtype)
+        channels = [core]
+        for a in range(3):
+            c = core.movedim(a, 0)                                            # (2, 2, 2, m): [layer along a, others]
+            g0 = (c[1] - low[a]) / den_low[a]                                 # G_a at layer L
+            g1 = (high[a] - c[0]) / den_high[a]                               # at layer L + 1
+            channels.append(torch.stack([g0, g1]).movedim(0, a))
+        return torch.stack(channels)                                          # (4, 2, 2, 2, m)
+
+    # -- Killing -------------------------------------------------------------------------------------
+    def killing_rows(self, omega_k: float, gamma: float):
+        """The shell S (flat indices), the Killing gradient's rows `(cols, coefs)` `(3M, R)` into the compact
+        field `(3, C)` flattened component-major, and C."""
+        M = self.M
+        coef, offsets = _killing_rows(self.coords, self.shape, omega_k, gamma)   # {(a, comp, offset): (M,)}
+        X, Y, Z = self.shape
+        n = torch.tensor([[X], [Y], [Z]], device=self.device)
+        here = self.flat
+        used = {}
+        for (a, comp, o), c in coef.items():
+            used[o] = used.get(o, torch.zeros(M, dtype=torch.bool, device=self.device)) | (c != 0)
+        voxel, in_band, pos = {}, {}, {}
+        for o, need in used.items():
+            q = self.coords + torch.tensor(o, device=self.device).view(3, 1)
+            inside = ((q >= 0) & (q < n)).all(dim=0) & need
+            qf = torch.where(inside, (q[0] * Y + q[1]) * Z + q[2], here)
+            p = torch.searchsorted(self.flat, qf).clamp(max=max(M - 1, 0))
+            voxel[o], pos[o] = qf, p
+            in_band[o] = self.flat[p] == qf if M else torch.zeros_like(inside)
+        outside = [voxel[o][~in_band[o]] for o in used]
+        shell = torch.unique(torch.cat(outside)) if outside else here[:0]
+        C = M + shell.numel()
+        compact = {o: torch.where(in_band[o], pos[o], M + torch.searchsorted(shell, voxel[o])) for o in used}
+        slots = {}
+        for (a, comp, o) in coef:
+            slots.setdefault(a, []).append((comp, o))
+        width = max((len(v) for v in slots.values()), default=0)
+        cols = torch.zeros((3, width, M), dtype=torch.int64, device=self.device)
+        vals = torch.zeros((3, width, M), dtype=self.dtype, device=self.device)
+        for a, keys in slots.items():
+            for j, (comp, o) in enumerate(keys):
+                cols[a, j] = comp * C + compact[o]
+                vals[a, j] = coef[(a, comp, o)].to(self.dtype)
+        return (shell, cols.permute(0, 2, 1).reshape(3 * M, width).contiguous(),
+                vals.permute(0, 2, 1).reshape(3 * M, width).contiguous(), C)
+
+    # -- Sobolev -------------------------------------------------------------------------------------
+    def smoothing_matrix(self, S: torch.Tensor) -> torch.Tensor:
+        """[S * g]_B for g zero outside B as an `(M, M)` CSR matrix (float of the volumes).
+
+        Row x holds S's weight for each offset k at the column of the band voxel clamp(x + k). Near the
+        border several offsets clamp to one voxel; their weights are summed beforehand by folding S
+        along each axis onto the offsets that stay inside (`_folded`), so every row's columns are
+        distinct and already sorted (band positions follow flat indices, and x + k's flat index grows
+        with k's), and the matrix is assembled without sorting."""
+        M, size = self.M, S.shape[0]
+        X, Y, Z = self.shape
+        coords, flat = self.coords.cpu(), self.flat.cpu()
+        r = size // 2
+        lut = torch.full((X * Y * Z,), -1, dtype=torch.int64)                # voxel -> band position
+        lut[flat] = torch.arange(M)
+        n = torch.tensor(self.shape).view(3, 1)
+        lo = torch.clamp(-coords, min=-r)                                     # (3, M) offsets that stay inside
+        hi = torch.clamp(n - 1 - coords, max=r)
+        key = (lo + r) * (2 * r + 1) + (hi + r)                               # per axis: which offsets survive
+        key = (key[0] * (2 * r + 1) ** 2 + key[1]) * (2 * r + 1) ** 2 + key[2]
+        counts = torch.zeros(M, dtype=torch.int64)
+        parts = []
+        for k in torch.unique(key).tolist():
+            rows = torch.nonzero(key == k).squeeze(1)                         # voxels of one border class
+            l, h = lo[:, rows[0]].tolist(), hi[:, rows[0]].tolist()
+            weights, dflat = _folded(S.to(torch.float64), r, l, h, (Y * Z, Z, 1))
+            chunk = max(1, (1 << 20) // dflat.numel())
+            for m0 in range(0, rows.numel(), chunk):
+                rr = rows[m0:m0 + chunk]
+                pos = lut[flat[rr, None] + dflat]                             # (m, K') band position or -1
+                keep = pos >= 0
+                counts[rr] = keep.sum(dim=1)
+                parts.append((rr, pos, keep, weights))
+        crow = torch.zeros(M + 1, dtype=torch.int64)
+        crow[1:] = torch.cumsum(counts, 0)
+        col = torch.empty(int(crow[-1]), dtype=torch.int64)
+        val = torch.empty(int(crow[-1]), dtype=torch.float64)
+        for rr, pos, keep, weights in parts:
+            slot = crow[rr, None] + torch.cumsum(keep, dim=1) - 1             # each kept entry's place in its row
+            col[slot[keep]] = pos[keep]
+            val[slot[keep]] = weights.expand_as(pos)[keep]
+        with warnings.catch_warnings():                                       # torch: "sparse CSR is in beta"
+            warnings.simplefilter("ignore")
+            return torch.sparse_csr_tensor(crow, col, val.to(self.dtype), (M, M)).to(self.device)
+
+
+def _folded(S: torch.Tensor, r: int, lo, hi, strides):
+    """S's weights folded onto the offsets [lo_a, hi_a] per axis (those beyond summed into the end ones:
+    the border extension), flattened in increasing offset order, and those offsets' flat steps."""
+    W = S
+    for a in range(3):
+        i0, i1 = lo[a] + r, hi[a] + r                                         # kept index range along a
+        W = W.movedim(a, 0)
+        kept = W[i0:i1 + 1].clone()
+        kept[0] += W[:i0].sum(dim=0)
+        kept[-1] += W[i1 + 1:].sum(dim=0)
+        W = kept.movedim(0, a)
+    axes = [torch.arange(lo[a], hi[a] + 1) * strides[a] for a in range(3)]
+    dflat = (axes[0][:, None, None] + axes[1][None, :, None] + axes[2][None, None, :]).reshape(1, -1)
+    return W.reshape(1, -1), dflat
+
+
+def _killing_rows(coords: torch.Tensor, shape, omega_k: float, gamma: float):
+    """The Killing gradient at M voxels (`coords` `(3, M)`) as coefficients of u:
+
+    grad_a(i) = 2 omega_k sum_b [T_ab(i - e_b) [i_b >= 1] - T_ab(i) [i_b <= n_b - 2]],
+    T_ab(p) = (u_a(p + e_b) - u_a(p)) [p_b <= n_b - 2] + gamma (u_b(p + e_a) - u_b(p)) [p_a <= n_a - 2]
+
+    (`_forward_diff_adjoint` of `_forward_diff`, term by term). Returns `{(a, component, offset): (M,)
+    float64}`, the coefficient of u_component(i + offset) in grad_a(i) (0 where a border rule drops
+    the term), and the offsets used."""
+    n = list(shape)
+    c = 2.0 * omega_k
+    coef = {}
+
+    def add(a, comp, offset, sel, value):
+        key = (a, comp, tuple(offset))
+        coef[key] = coef.get(key, 0.0) + sel.to(torch.float64) * value
+
+    for a in range(3):
+        for b in range(3):
+            for sign, shift in ((1.0, -1), (-1.0, 0)):                       # T_ab(i - e_b) and -T_ab(i)
+                o = [0, 0, 0]
+                o[b] += shift                                                 # p = i + o
+                pb = coords[b] + shift
+                valid = coords[b] >= 1 if shift == -1 else coords[b] <= n[b] - 2
+                ob, oa = list(o), list(o)
+                ob[b] += 1
+                oa[a] += 1
+                forward_b = valid & (pb <= n[b] - 2)
+                add(a, a, ob, forward_b, sign * c)                            # u_a(p + e_b)
+                add(a, a, o, forward_b, -sign * c)                            # - u_a(p)
+                forward_a = valid & (coords[a] + o[a] <= n[a] - 2)
+                add(a, b, oa, forward_a, sign * gamma * c)                    # gamma u_b(p + e_a)
+                add(a, b, o, forward_a, -sign * gamma * c)                    # - gamma u_b(p)
+    return coef, sorted({k[2] for k in coef})
+
+
+def _start_band(phi_live, phi_global, v0, trunc_voxels, iterations, step, min_update):
+    """The solvers' argument checks for the band path (no volume-sized copies)."""
+    phi_live, phi_global = check_pair(phi_live, phi_global)
+    v0 = None if v0 is None else check_field(v0, phi_live, "v0")
+    return (phi_live, phi_global, v0, as_positive(trunc_voxels, "trunc_voxels"), as_int(iterations, "iterations", low=0),
+            as_positive(step, "step"), as_positive(min_update, "min_update", allow_zero=True))
+
+
+def _band_field(solver: _BandSolver, v0, shell=None) -> torch.Tensor:
+    """The compact field `(3, C)`: `v0` (zeros if None) at B's voxels, then at the shell's."""
+    flat = solver.flat if shell is None else torch.cat([solver.flat, shell])
+    if v0 is None:
+        return torch.zeros((3, flat.numel()), dtype=solver.dtype, device=solver.device)
+    return v0.reshape(-1, 3).index_select(0, flat).T.contiguous()
+
+
+def _descend_band(u, gradient, M, iterations, step, min_update):
+    """`_descend` on the band: u[:, :M] (B's voxels of the compact field) moves, the rest is held;
+    the largest update runs over B (0 when B is empty)."""
+    it, largest = 0, float("inf")
+    ub = u[:, :M]
+    update = torch.empty((3, M), dtype=u.dtype, device=u.device)
+    for it in range(1, iterations + 1):
+        if M:
+            gradient(u, update)
+        update *= step
+        ub -= update
+        largest = float(update.square().sum(dim=0).max().sqrt()) if M else 0.0
+        if largest < min_update:
+            break
+    return ub, {"iterations": it, "max_update": largest}
+
+
+def _killing_band(phi_live, phi_global, mask, v0, iterations, step, omega_k, gamma, omega_s, scale, min_update):
+    """KillingFusion on the band `mask`: `(flat (M,), u on B (M, 3), info)`."""
+    solver = _BandSolver(phi_live, phi_global, mask, scale, omega_s)
+    shell, cols, coefs, C = solver.killing_rows(omega_k, gamma)
+    u = _band_field(solver, v0, shell)                                        # (3, C)
+    M = solver.M
+    flat_u = u.view(-1)
+
+    def gradient(u, out):
+        solver.data_level_set(u[:, :M], out)
+        out += (flat_u.index_select(0, cols.view(-1)).view(cols.shape) * coefs).sum(dim=1).view(3, M)  # Killing
+        return out
+
+    ub, info = _descend_band(u, gradient, M, iterations, step, min_update)
+    return solver.flat, ub.T, info
+
+
+def _sobolev_band(phi_live, phi_global, mask, v0, iterations, step, omega_s, lam, kernel_size, scale, min_update):
+    """SobolevFusion on the band `mask`: `(flat (M,), u on B (M, 3), info)`."""
+    solver = _BandSolver(phi_live, phi_global, mask, scale, omega_s)
+    P = solver.smoothing_matrix(sobolev_kernel(lam, kernel_size))
+    u = _band_field(solver, v0)                                               # (3, M)
+    g = torch.empty_like(u)
+
+    def gradient(u, out):
+        solver.data_level_set(u, g)
+        out.copy_((P @ g.T.contiguous()).T)                                   # [S * g]_B
+        return out
+
+    ub, info = _descend_band(u, gradient, solver.M, iterations, step, min_update)
+    return solver.flat, ub.T, info
+
+
+def _dense(flat, values, v0, like) -> torch.Tensor:
+    """A field `(X, Y, Z, 3)`: `v0` (zeros if None) with `values` `(M, 3)` at the voxels `flat`."""
+    out = (torch.zeros(like.shape + (3,), dtype=like.dtype, device=like.device) if v0 is None
+           else v0.to(like.dtype).clone(memory_format=torch.contiguous_format))
+    out.view(-1, 3).index_copy_(0, flat, values)
+    return out
+
+
 def killing_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omega_k=0.5, gamma=0.1,
-                   omega_s=0.2, trunc_voxels=4, min_update=0.01, return_info=False):
+                   omega_s=0.2, trunc_voxels=4, min_update=0.01, return_info=False, band_union_only=True):
     """Gradient descent on data + Killing + level-set energies; stops at max update < min_update voxels.
 
-    Per iteration: the data and level-set gradients from one fused gather (`_Sampler`), the Killing
-    gradient by in-place slicing stencils (`_add_killing_grad`), all on component-major fields."""
+    `band_union_only` (default): on the band B = {|phi_live| < 1 or |phi_global| < 1} alone, `u` held
+    at `v0` elsewhere, the largest update taken over B (`_BandSolver`, O(|B|) per iteration).
+    Otherwise every voxel: the data and level-set gradients from one fused gather (`_Sampler`), the
+    Killing gradient by in-place slicing stencils (`_add_killing_grad`), on component-major fields."""
+    if _check_flag(band_union_only, "band_union_only"):
+        phi_live, phi_global, v0, scale, iterations, step, min_update = _start_band(
+            phi_live, phi_global, v0, trunc_voxels, iterations, step, min_update)
+        flat, ub, info = _killing_band(phi_live, phi_global, _union_band(phi_live, phi_global), v0, iterations,
+                                       step, omega_k, gamma, omega_s, scale, min_update)
+        u = _dense(flat, ub, v0, phi_live)
+        return (u, info) if return_info else u
     psi_l, psi_g, u, iterations, step, min_update = _start(phi_live, phi_global, v0, trunc_voxels,
                                                            iterations, step, min_update)
     sample = _Sampler(psi_l, psi_g, omega_s)
@@ -332,11 +694,22 @@ class _Smoother:
 
 
 def sobolev_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omega_s=0.2, lam=0.1,
-                   kernel_size=7, trunc_voxels=4, min_update=0.01, return_info=False):
+                   kernel_size=7, trunc_voxels=4, min_update=0.01, return_info=False, band_union_only=True):
     """Sobolev gradient flow: u <- u - step * S * (grad E_data + grad E_level), S the 7^3 kernel.
 
-    Per iteration: the gradients from the fused gather (`_Sampler`), smoothed by the kernel with the
-    border extended (nearest), as FFTs (`_Smoother`)."""
+    `band_union_only` (default): the gradient set to 0 outside the band B, smoothed, and applied on B
+    alone (`u` held at `v0` elsewhere), with the smoothing read on B a sparse matrix (`_BandSolver`).
+    Otherwise every voxel: the gradients from the fused gather (`_Sampler`), smoothed by the kernel
+    with the border extended (nearest), as FFTs (`_Smoother`)."""
+    if _check_flag(band_union_only, "band_union_only"):
+        phi_live, phi_global, v0, scale, iterations, step, min_update = _start_band(
+            phi_live, phi_global, v0, trunc_voxels, iterations, step, min_update)
+        lam = as_positive(lam, "lam")
+        kernel_size = as_int(kernel_size, "kernel_size", low=1)
+        flat, ub, info = _sobolev_band(phi_live, phi_global, _union_band(phi_live, phi_global), v0, iterations,
+                                       step, omega_s, lam, kernel_size, scale, min_update)
+        u = _dense(flat, ub, v0, phi_live)
+        return (u, info) if return_info else u
     psi_l, psi_g, u, iterations, step, min_update = _start(phi_live, phi_global, v0, trunc_voxels,
                                                            iterations, step, min_update)
     sample = _Sampler(psi_l, psi_g, omega_s)

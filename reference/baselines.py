@@ -18,6 +18,26 @@ voxel" would stop after one iteration on any sub-voxel misalignment; the default
 Discretisation. The warped volumes are trilinear interpolants; the Jacobian of `u` uses forward
 differences with a zero difference past the last voxel (Neumann border), whose adjoint is written out
 in `_forward_diff_adjoint`.
+
+Band (LevelSetFusion-Python's `band_union_only`, the default). The energies are sums over every
+voxel, but where both volumes are truncated (:math:`|\phi| = 1`: far from any surface, or unobserved)
+they carry no information about the motion. So the solvers update only the voxels of the union of
+the two truncation bands,
+
+.. math:: B = \{\mathbf x : |\phi_l(\mathbf x)| < 1 \ \vee\ |\phi_c(\mathbf x)| < 1\},
+
+fixed when the solve starts (`solver_band`), and **hold the field at its initial value** `v0` (zeros by
+default) **everywhere else**. Each step is the gradient of the whole-volume energy with respect to
+the voxels of B (block coordinate descent on the same energy): for KillingFusion its value at
+:math:`\mathbf x \in B` reads :math:`\mathbf u` on :math:`\mathbf x`'s stencil, B and a one-voxel shell around it,
+where :math:`\mathbf u` is held; for SobolevFusion the gradient is set to 0 outside B before the
+smoothing, and the smoothed gradient is applied on B only (:math:`\mathbf u \leftarrow \mathbf u - \alpha\,
+[S * (\nabla E)_B]_B`, which is still a descent direction). The stopping rule's largest update runs
+over B (the only voxels that move). With `band_union_only=False` every voxel is updated, the
+solvers of the papers as first written here. Where they must agree, the two agree: on B when the
+update is pointwise (no Killing term, `omega_k = 0`), everywhere when B is the whole volume, and after
+k iterations on the voxels of B whose k-voxel neighbourhood (3k for SobolevFusion's 7^3 kernel) lies
+in B (tests/test_band.py).
 """
 from __future__ import annotations
 
@@ -137,44 +157,65 @@ def _level_set_inputs(phi_live, u):
 
 # --- solvers ----------------------------------------------------------------------------------------
 
-def _start(phi_live, phi_global, v0, trunc_voxels, iterations, step, min_update):
+def solver_band(phi_live, phi_global) -> np.ndarray:
+    r"""The voxels the solvers update: the union of the two truncation bands (module docstring, "Band").
+
+    .. math:: B = \{\mathbf x : |\phi_l(\mathbf x)| < 1 \ \vee\ |\phi_c(\mathbf x)| < 1\}
+    """
+    phi_live, phi_global = check_pair(phi_live, phi_global)
+    return (np.abs(phi_live) < 1) | (np.abs(phi_global) < 1)
+
+
+def _start(phi_live, phi_global, v0, trunc_voxels, iterations, step, min_update, band_union_only):
     phi_live, phi_global = check_pair(phi_live, phi_global)
     u = np.zeros(phi_live.shape + (3,)) if v0 is None else check_field(v0, phi_live.shape, "v0").copy()
     s = as_positive(trunc_voxels, "trunc_voxels")
-    return (s * phi_live, s * phi_global, u, as_int(iterations, "iterations", low=0),
+    if not isinstance(band_union_only, bool):
+        raise ValueError(f"band_union_only must be True or False, got {band_union_only!r}")
+    band = solver_band(phi_live, phi_global) if band_union_only else np.ones(phi_live.shape, dtype=bool)
+    return (s * phi_live, s * phi_global, u, band, as_int(iterations, "iterations", low=0),
             as_positive(step, "step"), as_positive(min_update, "min_update", allow_zero=True))
 
 
-def _descend(u, gradient, iterations, step, min_update, return_info):
-    """u <- u - step * gradient(u) until the largest per-voxel update is under `min_update` voxels."""
+def _descend(u, gradient, band, iterations, step, min_update, return_info):
+    r"""u <- u - step * gradient(u) on the voxels of `band` (u held elsewhere) until the largest
+    update over `band` is under `min_update` voxels.
+
+    .. math:: \mathbf u(\mathbf x) \leftarrow \mathbf u(\mathbf x) - \alpha\, \mathbf g(\mathbf x)\ [\mathbf x \in B],
+              \qquad \text{stop when } \max_{\mathbf x \in B} \alpha |\mathbf g(\mathbf x)| < \text{min\_update}
+
+    (an empty band: nothing moves, largest update 0).
+    """
     it, largest = 0, float("inf")
     for it in range(1, iterations + 1):
-        update = step * gradient(u)
+        update = step * gradient(u) * band[..., None]
         u = u - update
-        largest = float(np.linalg.norm(update, axis=-1).max())
+        largest = float(np.linalg.norm(update[band], axis=-1).max(initial=0.0))
         if largest < min_update:
             break
     return (u, {"iterations": it, "max_update": largest}) if return_info else u
 
 
 def killing_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omega_k=0.5, gamma=0.1,
-                   omega_s=0.2, trunc_voxels=4, min_update=0.01, return_info=False):
+                   omega_s=0.2, trunc_voxels=4, min_update=0.01, return_info=False, band_union_only=True):
     r"""KillingFusion: gradient descent on :math:`E_{data} + E_{Killing} + E_{level}` (NOTES.md parameters).
 
-    .. math:: \mathbf u \leftarrow \mathbf u - \alpha \big(\nabla E_{data} + \nabla E_{Killing} + \nabla E_{level}\big)
+    .. math:: \mathbf u(\mathbf x) \leftarrow \mathbf u(\mathbf x) - \alpha \big(\nabla E_{data} + \nabla E_{Killing}
+              + \nabla E_{level}\big)(\mathbf x), \quad \mathbf x \in B
 
-    on the TSDFs scaled to voxel distances (module docstring), starting from `v0` (zeros by default);
-    stops when the largest update is under `min_update` voxels or after `iterations`. Returns `u`
-    (with `return_info`, also `{"iterations", "max_update"}`).
+    on the TSDFs scaled to voxel distances (module docstring), starting from `v0` (zeros by default),
+    over the band B of `solver_band` with `u` held at `v0` elsewhere (every voxel with
+    `band_union_only=False`); stops when the largest update over B is under `min_update` voxels or
+    after `iterations`. Returns `u` (with `return_info`, also `{"iterations", "max_update"}`).
     """
-    psi_l, psi_g, u, iterations, step, min_update = _start(phi_live, phi_global, v0, trunc_voxels,
-                                                           iterations, step, min_update)
+    psi_l, psi_g, u, band, iterations, step, min_update = _start(phi_live, phi_global, v0, trunc_voxels,
+                                                                 iterations, step, min_update, band_union_only)
 
     def gradient(u):
         return (data_energy_grad(psi_l, psi_g, u) + killing_energy_grad(u, omega_k, gamma)
                 + level_set_energy_grad(psi_l, u, omega_s, 1.0))
 
-    return _descend(u, gradient, iterations, step, min_update, return_info)
+    return _descend(u, gradient, band, iterations, step, min_update, return_info)
 
 
 def sobolev_kernel(lam=0.1, size=7) -> np.ndarray:
@@ -202,20 +243,23 @@ def sobolev_kernel(lam=0.1, size=7) -> np.ndarray:
 
 
 def sobolev_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omega_s=0.2, lam=0.1,
-                   kernel_size=7, trunc_voxels=4, min_update=0.01, return_info=False):
+                   kernel_size=7, trunc_voxels=4, min_update=0.01, return_info=False, band_union_only=True):
     r"""SobolevFusion: the Sobolev gradient flow of :math:`E_{data} + E_{level}` (weight 0.2, lambda 0.1).
 
-    .. math:: \mathbf u \leftarrow \mathbf u - \alpha\, S * \big(\nabla E_{data} + \nabla E_{level}\big),
-              \quad S = (I - \lambda\Delta)^{-1} \text{ as a } 7^3 \text{ kernel (`sobolev_kernel`)}
+    .. math:: \mathbf u(\mathbf x) \leftarrow \mathbf u(\mathbf x) - \alpha\, \Big(S * \big[\nabla E_{data}
+              + \nabla E_{level}\big]_B\Big)(\mathbf x), \quad \mathbf x \in B,
+              \qquad S = (I - \lambda\Delta)^{-1} \text{ as a } 7^3 \text{ kernel (`sobolev_kernel`)}
 
-    The convolution extends the border (nearest). Units, start and stopping as `killing_fusion`.
+    with :math:`[\mathbf g]_B` the gradient set to 0 outside the band B of `solver_band` (`u` held at
+    `v0` there; B is every voxel with `band_union_only=False`). The convolution extends the border
+    (nearest). Units, start and stopping as `killing_fusion`.
     """
-    psi_l, psi_g, u, iterations, step, min_update = _start(phi_live, phi_global, v0, trunc_voxels,
-                                                           iterations, step, min_update)
+    psi_l, psi_g, u, band, iterations, step, min_update = _start(phi_live, phi_global, v0, trunc_voxels,
+                                                                 iterations, step, min_update, band_union_only)
     S = sobolev_kernel(lam, kernel_size)
 
     def gradient(u):
-        g = data_energy_grad(psi_l, psi_g, u) + level_set_energy_grad(psi_l, u, omega_s, 1.0)
+        g = (data_energy_grad(psi_l, psi_g, u) + level_set_energy_grad(psi_l, u, omega_s, 1.0)) * band[..., None]
         return np.stack([scipy.ndimage.convolve(g[..., a], S, mode="nearest") for a in range(3)], axis=-1)
 
-    return _descend(u, gradient, iterations, step, min_update, return_info)
+    return _descend(u, gradient, band, iterations, step, min_update, return_info)
