@@ -304,12 +304,8 @@ def integrate_tsdf(tsdf, weight, depth, K, cam_to_world, origin, voxel_size, tru
     projecting, the rest are projected voxel by voxel in cache-sized chunks; `cull=False` projects
     every voxel (the check of the culling: same result, bit for bit)."""
     tsdf, weight = check_tsdf(tsdf, weight)
-    depth = check_depth(depth).to(tsdf.device, tsdf.dtype)
-    K = check_intrinsics(K).detach().to("cpu", torch.float64)
-    T = check_pose(cam_to_world).detach().to("cpu", torch.float64)
-    origin, voxel_size = check_grid(origin, voxel_size, torch.zeros((), dtype=torch.float64))
-    mu = as_positive(trunc_voxels, "trunc_voxels") * voxel_size
-    max_weight = check_max_weight(max_weight)
+    depth, K, T, origin, voxel_size, mu, max_weight = _integration_inputs(tsdf, depth, K, cam_to_world, origin,
+                                                                          voxel_size, trunc_voxels, max_weight)
     for flag, name in ((inplace, "inplace"), (cull, "cull")):
         if not isinstance(flag, bool):
             raise ValueError(f"{name} must be True or False, got {flag!r}")
@@ -317,6 +313,25 @@ def integrate_tsdf(tsdf, weight, depth, K, cam_to_world, origin, voxel_size, tru
         raise ValueError("inplace=True needs tsdf and weight to be different tensors")
     if not inplace:
         tsdf, weight = tsdf.clone(), weight.clone()
+    _integrate(tsdf, weight, depth, K, T, origin, voxel_size, mu, max_weight, cull)
+    return tsdf, weight
+
+
+def _integration_inputs(like, depth, K, cam_to_world, origin, voxel_size, trunc_voxels, max_weight):
+    """`integrate_tsdf`'s checked inputs for `_integrate`: depth in the volume's dtype, K, T and origin
+    in float64 on the CPU, mu = trunc_voxels * voxel_size."""
+    depth = check_depth(depth).to(like.device, like.dtype)
+    K = check_intrinsics(K).detach().to("cpu", torch.float64)
+    T = check_pose(cam_to_world).detach().to("cpu", torch.float64)
+    origin, voxel_size = check_grid(origin, voxel_size, torch.zeros((), dtype=torch.float64))
+    mu = as_positive(trunc_voxels, "trunc_voxels") * voxel_size
+    return depth, K, T, origin, voxel_size, mu, check_max_weight(max_weight)
+
+
+def _integrate(tsdf, weight, depth, K, T, origin, voxel_size: float, mu: float, max_weight: float, cull: bool = True):
+    """`integrate_tsdf` in place on checked inputs (K, T, origin float64 on the CPU; mu in metres);
+    returns the boxes worked on, `[(kind, ((i0, i1), (j0, j1), (k0, k1)))]`: every voxel the update
+    changed lies in one of them (FREE boxes: d = 1; FULL and BEHIND: projected voxel by voxel)."""
     shape = tuple(tsdf.shape)
     proj = _Projection(depth, K, T, origin, voxel_size, shape, tsdf.dtype, tsdf.device)
     mu = float(torch.tensor(mu, dtype=tsdf.dtype))                            # mu as the volume's dtype rounds it
@@ -332,27 +347,125 @@ def integrate_tsdf(tsdf, weight, depth, K, cam_to_world, origin, voxel_size, tru
                     _free_update(F, Wt, max_weight)
                 else:
                     _full_update(F, Wt, proj, ((i0, i1), (j0, j1), (k0, k1)), mu, max_weight, kind == BEHIND)
-    return tsdf, weight
+    return boxes
+
+
+# --- blocks: the pipeline's bookkeeping of where a volume holds anything -----------------------------
+
+class Blocks:
+    """The BLOCK^3 blocks of an `(X, Y, Z)` volume and the voxels of sets of them (flat indices).
+
+    A set of blocks is an `(nx, ny, nz)` bool mask on the CPU. `voxels(mask)` lists each chosen block's
+    BLOCK^3 voxels, block by block (`(B, BLOCK^3)`, flat indices; in a block cut by the volume's far
+    faces the missing voxels repeat the block's last one along that axis, so every entry is a voxel of
+    the block and elementwise work on them is well defined)."""
+
+    def __init__(self, shape, device=None):
+        self.shape = tuple(int(n) for n in shape)
+        self.grid = _block_grid(self.shape)
+        self.device = device
+        r = torch.arange(BLOCK)
+        self.local = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), dim=-1).reshape(-1, 3)  # (B^3, 3)
+
+    def empty(self) -> torch.Tensor:
+        return torch.zeros(self.grid, dtype=torch.bool)
+
+    def of_boxes(self, boxes, kinds=None) -> torch.Tensor:
+        """The blocks meeting any of `boxes` `[(kind, ((i0, i1), (j0, j1), (k0, k1)))]` (of `kinds` if given)."""
+        mask = self.empty()
+        for kind, ((i0, i1), (j0, j1), (k0, k1)) in boxes:
+            if kinds is None or kind in kinds:
+                mask[i0 // BLOCK:-(-i1 // BLOCK), j0 // BLOCK:-(-j1 // BLOCK), k0 // BLOCK:-(-k1 // BLOCK)] = True
+        return mask
+
+    def voxels(self, mask: torch.Tensor) -> torch.Tensor:
+        """Flat indices `(B, BLOCK^3)` of the voxels of the chosen blocks (see the class docstring)."""
+        X, Y, Z = self.shape
+        b = torch.nonzero(mask)                                               # (B, 3)
+        v = b[:, None] * BLOCK + self.local[None]                             # (B, B^3, 3)
+        v = torch.minimum(v, torch.tensor([X - 1, Y - 1, Z - 1]))
+        return ((v[..., 0] * Y + v[..., 1]) * Z + v[..., 2]).to(self.device)
+
+    def reset(self, tsdf: torch.Tensor, weight: torch.Tensor, boxes) -> None:
+        """Each box back to unobserved (TSDF 1, weight 0)."""
+        for _, ((i0, i1), (j0, j1), (k0, k1)) in boxes:
+            tsdf[i0:i1, j0:j1, k0:k1] = 1.0
+            weight[i0:i1, j0:j1, k0:k1] = 0.0
+
+
+def active_blocks(tsdf: torch.Tensor, weight: torch.Tensor, max_weight: float) -> torch.Tensor:
+    """`(nx, ny, nz)` bool: the blocks holding a voxel that is not "unobserved at TSDF 1" (weight 0,
+    TSDF 1) nor "free space" (TSDF 1, 0 < weight <= max_weight); slab by slab.
+
+    Outside these blocks nothing the pipeline looks for can lie: no observed voxel with TSDF <= 0 (ray
+    casting), no voxel of a truncation band, and every voxel is left unchanged by fusion with a live
+    volume that did not observe it (`fast.refine._fuse_region`)."""
+    X, Y, Z = tsdf.shape
+    out = torch.zeros(_block_grid(tsdf.shape), dtype=torch.bool)
+    for i, i0 in enumerate(range(0, X, BLOCK)):
+        F, W = tsdf[i0:i0 + BLOCK], weight[i0:i0 + BLOCK]
+        layer = _active_voxels(F, W, max_weight).any(dim=0)                 # (Y, Z)
+        out[i] = torch.nn.functional.max_pool2d(layer[None, None].to(torch.float32), BLOCK,
+                                                ceil_mode=True)[0, 0].cpu() > 0
+    return out
+
+
+def _active_voxels(F: torch.Tensor, W: torch.Tensor, max_weight: float) -> torch.Tensor:
+    """Not (TSDF 1 and (weight 0 or 0 < weight <= max_weight)): see `active_blocks`."""
+    return (F != 1) | (W > max_weight) | (W < 0)
 
 
 # --- interpolation and gradients -------------------------------------------------------------------
 
-def _trilinear(volume: torch.Tensor, coords: torch.Tensor, derivative: bool = False) -> torch.Tensor:
-    """Trilinear value `(N, C)` (or its coordinate derivative `(N, C, 3)`) of a `(X, Y, Z, C)` volume."""
-    X, Y, Z, C = volume.shape
+def _cell(coords: torch.Tensor, shape):
+    """The cell of each point: flat index of its first corner `(N,)`, lower corner `(N, 3)` int64 and the
+    fractions `(N, 3)` (coordinates clamped to [0, n - 1], the last cell's corner at n - 2)."""
+    X, Y, Z = shape
     size = torch.tensor([X, Y, Z], dtype=coords.dtype, device=coords.device)
     clamped = torch.minimum(torch.clamp(coords, min=0.0), size - 1)           # (N, 3)
     lower = torch.minimum(torch.floor(clamped), size - 2)
     f = clamped - lower                                                       # (N, 3) in [0, 1]
     lower = lower.long()
+    return (lower[:, 0] * Y + lower[:, 1]) * Z + lower[:, 2], lower, f
+
+
+_BITS = [(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)]          # corner order of every gather
+
+
+def _corner_steps(shape):
+    """Flat offsets of the 8 corners of a cell from its first corner, in `_BITS` order."""
+    _, Y, Z = shape
+    return [(a * Y + b) * Z + c for a, b, c in _BITS]
+
+
+def _corner_weights(f: torch.Tensor) -> torch.Tensor:
+    """Per-axis weights `(N, 8, 3)` of the 8 corners (1 - f or f)."""
+    bits = torch.tensor(_BITS, dtype=f.dtype, device=f.device)               # (8, 3)
+    return bits[None] * f[:, None] + (1 - bits[None]) * (1 - f[:, None])
+
+
+def _interpolate(corners: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+    """Trilinear value `(N, C)` from the corner values `(N, 8, C)` and fractions `(N, 3)`.
+
+    The corner weights are (w_x w_y) w_z with w = 1 - f or f, the products of `_corner_weights`
+    reduced in order (the same values, tests/test_recon_properties.py), formed per axis pair."""
+    ft = f.T.contiguous()                                                     # (3, N): points along the last axis
+    W = torch.stack([1 - ft, ft], dim=1)                                      # (3, 2, N)
+    w = ((W[0][:, None, None] * W[1][None, :, None]) * W[2][None, None, :]).reshape(8, -1)
+    return torch.einsum("nk,nkc->nc", w.T, corners)
+
+
+def _trilinear(volume: torch.Tensor, coords: torch.Tensor, derivative: bool = False) -> torch.Tensor:
+    """Trilinear value `(N, C)` (or its coordinate derivative `(N, C, 3)`) of a `(X, Y, Z, C)` volume."""
+    X, Y, Z, C = volume.shape
+    base, _, f = _cell(coords, (X, Y, Z))
     flat = volume.reshape(-1, C)
-    base = (lower[:, 0] * Y + lower[:, 1]) * Z + lower[:, 2]                  # (N,)
-    corners = torch.stack([flat[base + (a * Y + b) * Z + c] for a in (0, 1) for b in (0, 1) for c in (0, 1)], 1)  # (N, 8, C)
-    bits = torch.tensor([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)],
-                        dtype=coords.dtype, device=coords.device)             # (8, 3)
-    w = bits[None] * f[:, None] + (1 - bits[None]) * (1 - f[:, None])         # (N, 8, 3) per-axis weights
+    corners = torch.stack([flat[base + step] for step in _corner_steps((X, Y, Z))], 1)  # (N, 8, C)
     if not derivative:
-        return torch.einsum("nk,nkc->nc", w.prod(dim=2), corners)
+        return _interpolate(corners, f)
+    size = torch.tensor([X, Y, Z], dtype=coords.dtype, device=coords.device)
+    bits = torch.tensor(_BITS, dtype=coords.dtype, device=coords.device)     # (8, 3)
+    w = _corner_weights(f)                                                    # (N, 8, 3) per-axis weights
     inside = ((coords >= 0) & (coords <= size - 1)).to(coords.dtype)          # (N, 3): 0 where clamped
     sign = 2 * bits - 1                                                       # (8, 3)
     out = []
@@ -361,6 +474,24 @@ def _trilinear(volume: torch.Tensor, coords: torch.Tensor, derivative: bool = Fa
         wa = sign[None, :, axis] * w[:, :, others[0]] * w[:, :, others[1]]    # (N, 8)
         out.append(torch.einsum("nk,nkc->nc", wa, corners) * inside[:, axis:axis + 1])
     return torch.stack(out, dim=-1)                                           # (N, C, 3)
+
+
+def _gradient_at(phi: torch.Tensor, voxels: torch.Tensor) -> torch.Tensor:
+    """`_sdf_gradient(phi)` at the voxels `(..., 3)` int64 alone, `(..., 3)`: the same central
+    differences (one-sided at the border), so the same values to the bit."""
+    X, Y, Z = phi.shape
+    flat = phi.reshape(-1)
+    n = torch.tensor([X, Y, Z], device=voxels.device)
+    steps = torch.tensor([Y * Z, Z, 1], device=voxels.device)
+    index = (voxels * steps).sum(dim=-1)
+    out = []
+    for a in range(3):
+        c = voxels[..., a]
+        hi = index + (c < n[a] - 1) * steps[a]                                 # c + 1, or c at the last voxel
+        lo = index - (c > 0) * steps[a]                                       # c - 1, or c at the first
+        diff = flat[hi] - flat[lo]
+        out.append(torch.where((c > 0) & (c < n[a] - 1), 0.5 * diff, diff))
+    return torch.stack(out, dim=-1)
 
 
 def _trilinear_with_gradient(phi: torch.Tensor, coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -378,13 +509,25 @@ def _trilinear_with_gradient(phi: torch.Tensor, coords: torch.Tensor) -> tuple[t
     The corner values are the gradient volume's to the bit; the weighted sums run in another order,
     so the results agree to rounding (tests/test_recon_parity.py compares refine_field with the
     reference)."""
-    X, Y, Z = phi.shape
-    dev, dt = coords.device, coords.dtype
-    size = torch.tensor([[X], [Y], [Z]], dtype=dt, device=dev)
+    f, L = _cell_lines(phi.shape, coords)
+    return _from_lines(f, *_lines(phi, L))
+
+
+def _cell_lines(shape, coords: torch.Tensor):
+    """Fractions `(3, N)` and lower corners `L` `(3, N)` int64 of points `coords` `(3, N)` (as `_trilinear`)."""
+    X, Y, Z = shape
+    size = torch.tensor([[X], [Y], [Z]], dtype=coords.dtype, device=coords.device)
     clamped = torch.minimum(torch.clamp(coords, min=0.0), size - 1)           # (3, N), as _trilinear
     lower = torch.minimum(torch.floor(clamped), size - 2)
-    f = clamped - lower                                                       # (3, N) in [0, 1]
-    L = lower.long()
+    return clamped - lower, lower.long()                                      # f in [0, 1]
+
+
+def _lines(phi: torch.Tensor, L: torch.Tensor):
+    """What `_trilinear_with_gradient` needs of each point's cell (lower corners `L` `(3, N)`): the
+    gradient along each axis at the cell's two layers on its 4 lines, `g0`, `g1` `(3, 4, N)`, and
+    phi's values on the 4 lines along x at the two layers, `(4, N)` each. Depends on the cell alone."""
+    X, Y, Z = phi.shape
+    dev, dt = L.device, phi.dtype
     index_dtype = torch.int32 if phi.numel() < 2 ** 31 else torch.int64
     stride = (Y * Z, Z, 1)
     base = (L[0] * stride[0] + L[1] * stride[1] + L[2]).to(index_dtype)      # (N,) the cell's first corner
@@ -395,20 +538,26 @@ def _trilinear_with_gradient(phi: torch.Tensor, coords: torch.Tensor) -> tuple[t
         offsets.append([[p * stride[a] + q for q in across] for p in (-1, 0, 1, 2)])
     offsets = torch.tensor(offsets, dtype=index_dtype, device=dev).reshape(48, 1)
     lines = (offsets + base).view(3, 4, 4, -1)                               # (axis, sample, line across, N)
+    size = torch.tensor([[X], [Y], [Z]], device=dev)
     at_low = L == 0                                                           # sample L - 1 clamps to L
-    at_high = L == size.long() - 2                                            # sample L + 2 clamps to L + 1
+    at_high = L == size - 2                                                   # sample L + 2 clamps to L + 1
     steps = torch.tensor([[s] for s in stride], dtype=index_dtype, device=dev)
     lines[:, 0] += (steps * at_low)[:, None]
     lines[:, 3] -= (steps * at_high)[:, None]
     s = phi.reshape(-1).index_select(0, lines.reshape(-1)).view(3, 4, 4, -1)
     g0 = (s[:, 2] - s[:, 0]) / (2 - at_low.to(dt))[:, None]                  # (3, 4, N) gradient at layer L
     g1 = (s[:, 3] - s[:, 1]) / (2 - at_high.to(dt))[:, None]                 # at layer L + 1
+    return g0, g1, s[0, 1], s[0, 2]
+
+
+def _from_lines(f, g0, g1, s1, s2):
+    """phi's value `(N,)` and interpolated gradient `(3, N)` at points with fractions `f` `(3, N)` from `_lines`."""
     w0, w1 = 1 - f, f                                                         # (3, N) weights of layers L, L + 1
     pair = torch.stack([w0, w1], dim=1)                                       # (3, 2, N)
     across = torch.stack([(pair[o1][:, None] * pair[o2][None, :]).reshape(4, -1)
                           for o1, o2 in ((1, 2), (0, 2), (0, 1))])           # (3, 4, N) weights across each axis
     grad = (across * (w0[:, None] * g0 + w1[:, None] * g1)).sum(dim=1)       # (3, N)
-    value = (across[0] * (w0[0] * s[0, 1] + w1[0] * s[0, 2])).sum(dim=0)     # (N,)
+    value = (across[0] * (w0[0] * s1 + w1[0] * s2)).sum(dim=0)               # (N,)
     return value, grad
 
 
@@ -468,13 +617,43 @@ def pixel_rays(K: torch.Tensor, T: torch.Tensor, height: int, width: int):
 
 def raycast(tsdf, weight, K, cam_to_world, height, width, origin, voxel_size):
     """First + to - zero crossing per pixel ray (half-voxel steps, linear refinement); `(points, normals)`,
-    each `(height, width, 3)` in world coordinates, NaN for misses (see reference.raycast)."""
+    each `(height, width, 3)` in world coordinates, NaN for misses (see reference.raycast).
+
+    Work in proportion to the surface: each ray is marched only over the stretch where it passes
+    blocks of the volume holding an observed voxel with TSDF <= 0 (`_crossing_range`; the result is
+    the full march's, bit for bit), and the normals' gradient is taken at the hits' cells alone."""
     tsdf, weight = check_tsdf(tsdf, weight)
     K = check_intrinsics(K, like=tsdf)
     T = check_pose(cam_to_world, like=tsdf)
     height = as_int(height, "height", low=1)
     width = as_int(width, "width", low=1)
     origin, voxel_size = check_grid(origin, voxel_size, tsdf)
+    return _raycast(tsdf, weight, K, T, height, width, origin, voxel_size, surface_blocks(tsdf, weight))
+
+
+#: voxels per side of the blocks the ray casting (and the pipeline's bookkeeping) tracks
+BLOCK = 8
+
+
+def _block_grid(shape) -> tuple[int, int, int]:
+    return tuple(-(-n // BLOCK) for n in shape)
+
+
+def surface_blocks(tsdf: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """`(nx, ny, nz)` bool: the BLOCK^3 blocks holding an observed voxel (weight > 0) with TSDF <= 0,
+    found one slab of BLOCK layers at a time (no volume-sized temporaries)."""
+    X, Y, Z = tsdf.shape
+    out = torch.zeros(_block_grid(tsdf.shape), dtype=torch.bool)
+    for i, i0 in enumerate(range(0, X, BLOCK)):
+        layer = ((tsdf[i0:i0 + BLOCK] <= 0) & (weight[i0:i0 + BLOCK] > 0)).any(dim=0)   # (Y, Z)
+        out[i] = torch.nn.functional.max_pool2d(layer[None, None].to(torch.float32), BLOCK,
+                                                ceil_mode=True)[0, 0].cpu() > 0
+    return out
+
+
+def _raycast(tsdf, weight, K, T, height, width, origin, voxel_size, blocks):
+    """`raycast` on checked inputs; `blocks` `(nx, ny, nz)` bool (BLOCK^3 blocks) must hold every block
+    with an observed voxel of TSDF <= 0 (more only costs a search)."""
     o, d = pixel_rays(K, T, height, width)
     size = torch.tensor(tsdf.shape, dtype=tsdf.dtype, device=tsdf.device)
     t_near, t_far, inside_slab = _slab(o, d, origin, origin + (size - 1) * voxel_size)
@@ -483,9 +662,11 @@ def raycast(tsdf, weight, K, cam_to_world, height, width, origin, voxel_size):
     n_pairs = torch.floor((t_far - t_near) / step)                            # samples 0..n_pairs lie in the box
     n_pairs = torch.where(inside_slab, n_pairs, torch.zeros_like(n_pairs))
     # Sample pairs whose second sample cannot be <= 0 are skipped (exactly: they are never crossings).
-    k_first, n_pairs = _crossing_range(tsdf, weight, o, d, t_near, n_pairs, step, origin, voxel_size)
-    values = tsdf[..., None]
-    observed = (weight > 0).to(tsdf.dtype)[..., None]
+    k_first, n_pairs = _crossing_range(_surface_cells(tsdf, weight, blocks), K, T, height, width, t_near, n_pairs,
+                                       step, origin, voxel_size)
+    values = tsdf.reshape(-1)
+    observed = weight.reshape(-1)
+    steps = torch.tensor(_corner_steps(tsdf.shape), device=tsdf.device)
     t_hit = torch.full((d.shape[0],), math.nan, dtype=tsdf.dtype, device=tsdf.device)
     active = torch.nonzero(n_pairs > k_first).squeeze(1)                      # rays still marching
     start = 0
@@ -495,9 +676,10 @@ def raycast(tsdf, weight, K, cam_to_world, height, width, origin, voxel_size):
         k = k_first[active, None] + (start + offsets)                         # (A, S) sample numbers
         t = t_near[active, None] + k * step                                   # (A, S)
         p = (o + t[..., None] * d[active, None] - origin) / voxel_size        # (A, S, 3) voxel coords
-        flat = p.reshape(-1, 3)
-        f = _trilinear(values, flat)[:, 0].reshape(t.shape)                   # (A, S)
-        ok = _all_corners(observed, flat).reshape(t.shape)
+        base, _, frac = _cell(p.reshape(-1, 3), tsdf.shape)
+        at = (base[:, None] + steps).view(-1)                                 # (A S 8,) the cells' corners
+        f = _interpolate(values.index_select(0, at).view(-1, 8, 1), frac)[:, 0].reshape(t.shape)  # as _trilinear
+        ok = (observed.index_select(0, at) > 0).view(-1, 8).all(dim=1).reshape(t.shape)  # all 8 observed
         pair = k[:, :-1]                                                      # pair number of (s, s + 1)
         crossing = ok[:, :-1] & ok[:, 1:] & (f[:, :-1] > 0) & (f[:, 1:] <= 0) & (pair < n_pairs[active, None])
         any_hit = crossing.any(dim=1)
@@ -514,7 +696,9 @@ def raycast(tsdf, weight, K, cam_to_world, height, width, origin, voxel_size):
     hit = torch.isfinite(t_hit)
     if bool(hit.any()):
         ph = o + t_hit[hit, None] * d[hit]
-        g = _trilinear(_sdf_gradient(tsdf), (ph - origin) / voxel_size)
+        base, lower, frac = _cell((ph - origin) / voxel_size, tsdf.shape)
+        bits = torch.tensor(_BITS, device=lower.device)
+        g = _interpolate(_gradient_at(tsdf, lower[:, None] + bits), frac)     # _trilinear(_sdf_gradient(tsdf), .)
         norm = g.norm(dim=1, keepdim=True)
         points[hit] = ph
         normals[hit] = torch.where(norm > 1e-12, g / norm.clamp(min=1e-12), -d[hit])
@@ -533,46 +717,91 @@ def _slab(o, d, lo, hi):
     return t_in, t_out, (nonzero | ((o >= lo) & (o <= hi))).all(dim=1)
 
 
-def _crossing_range(tsdf, weight, o, d, t_near, n_pairs, step: float, origin, voxel_size: float):
+#: voxels per side of the cells the ray casting splats (finer than BLOCK: the march starts nearer the surface)
+_RAY_CELL = 2
+
+
+def _surface_cells(tsdf, weight, blocks) -> torch.Tensor:
+    """`(C, 3)` int64: the _RAY_CELL^3 cells holding an observed voxel with TSDF <= 0, found in `blocks`."""
+    if not bool(blocks.any()):
+        return torch.zeros((0, 3), dtype=torch.int64)
+    _, Y, Z = tsdf.shape
+    voxels = Blocks(tsdf.shape, tsdf.device).voxels(blocks).reshape(-1)
+    surface = voxels[(tsdf.view(-1)[voxels] <= 0) & (weight.view(-1)[voxels] > 0)].cpu()
+    ny, nz = -(-Y // _RAY_CELL), -(-Z // _RAY_CELL)
+    cell = ((surface // (Y * Z)) // _RAY_CELL * ny + (surface // Z) % Y // _RAY_CELL) * nz + surface % Z // _RAY_CELL
+    cell = torch.unique(cell)
+    return torch.stack([cell // (ny * nz), (cell // nz) % ny, cell % nz], dim=1)
+
+
+def _crossing_range(cells, K, T, height, width, t_near, n_pairs, step: float, origin, voxel_size: float):
     """Per ray, the sample pairs `k_first <= k < n_end` that can hold the first zero crossing.
 
     A pair (k, k + 1) is a crossing only if F(t_{k+1}) <= 0 with all 8 corners observed, so one of
-    those corners is an observed voxel with TSDF <= 0, and the sample lies within one voxel of it:
-    inside the box of such voxels grown by one voxel. Pairs whose second sample is outside that box
-    (grown by another half voxel for rounding, and one more sample each way) are never crossings,
-    so skipping them leaves the first crossing, and the sample positions `t_near + k step`, as they
-    are: the result is the half-voxel march's, bit for bit, at a fraction of the samples when the
-    surface fills a small part of the volume. Returns `(k_first, n_end)` as float tensors `(R,)`.
+    those corners is an observed voxel with TSDF <= 0 and the sample lies within one voxel of it:
+    inside one of the `cells` (`(C, 3)` indices of _RAY_CELL^3 cells) that hold such voxels, grown by
+    one voxel (and half a voxel more for rounding). Each grown cell is splatted into the image: a ray
+    through a pixel centre meets the
+    box only inside the box's projection, which lies in the rectangle of its 8 corners' projections
+    (widened by a pixel; the whole image when a corner is not in front of the camera), and only at
+    distances between the box's nearest and farthest points from the camera (widened by a voxel). Per
+    pixel the union of its blocks' distance intervals is bounded by their smallest start and largest
+    end; pairs whose second sample lies outside (one more sample each way) are never crossings, so
+    skipping them leaves the first crossing, and the sample positions `t_near + k step`, as they are:
+    the result is the half-voxel march's, bit for bit, with samples only near the surface. Returns
+    `(k_first, n_end)` as float tensors `(R,)`; rays meeting no block get `k_first = n_end`.
     """
-    surface = (tsdf <= 0) & (weight > 0)
-    if not bool(surface.any()):
-        return torch.zeros_like(n_pairs), torch.zeros_like(n_pairs)
-    idx = [torch.nonzero(surface.any(dim=tuple(b for b in range(3) if b != a))).squeeze(1) for a in range(3)]
-    lo = origin + (torch.stack([i.min() for i in idx]).to(tsdf.dtype) - 1.5) * voxel_size
-    hi = origin + (torch.stack([i.max() for i in idx]).to(tsdf.dtype) + 1.5) * voxel_size
-    t_in, t_out, inside = _slab(o, d, lo, hi)
-    # second sample k + 1 within [t_in, t_out]  <=>  k in [(t_in - t_near) / step - 1, (t_out - t_near) / step - 1]
-    k_first = (torch.floor((t_in - t_near) / step) - 2).clamp(min=0.0)
-    k_end = torch.floor((t_out - t_near) / step) + 2
-    miss = ~inside | (t_out < t_in)
-    k_first = torch.where(miss, n_pairs, k_first)
+    dt, dev = t_near.dtype, t_near.device
+    idx = cells.to(torch.float64)                                             # (B, 3) cell indices
+    lo_all = torch.full((height * width,), math.inf, dtype=torch.float64)
+    hi_all = torch.full((height * width,), -math.inf, dtype=torch.float64)
+    if idx.shape[0]:
+        Kd, Td, o = K.detach().cpu().double(), T.detach().cpu().double(), origin.detach().cpu().double()
+        vs = float(voxel_size)
+        lo = o + (idx * _RAY_CELL - 1.5) * vs                                 # grown boxes, world (B, 3)
+        hi = o + ((idx + 1) * _RAY_CELL - 1 + 1.5) * vs
+        bits = torch.tensor(_BITS, dtype=torch.float64)
+        corners = lo[:, None] + bits[None] * (hi - lo)[:, None]               # (B, 8, 3)
+        R, t = Td[:3, :3], Td[:3, 3]
+        cam = (corners - t) @ R                                               # (B, 8, 3) camera coordinates
+        near = torch.linalg.norm(torch.clamp(t, lo, hi) - t, dim=1) - vs      # the box's nearest point
+        far = torch.linalg.norm(corners - t, dim=2).amax(dim=1) + vs
+        z = cam[..., 2]
+        front = (z > 1e-9 * (1.0 + z.abs().amax())).all(dim=1)
+        behind = (z <= 0).all(dim=1)                                          # rays (t >= 0) never reach it
+        zs = torch.where(z > 0, z, torch.ones_like(z))
+        u = (Kd[0, 0] * cam[..., 0] + Kd[0, 1] * cam[..., 1]) / zs + Kd[0, 2]
+        v = Kd[1, 1] * cam[..., 1] / zs + Kd[1, 2]
+        c0 = torch.floor(u.amin(1)) - 1
+        c1 = torch.ceil(u.amax(1)) + 1
+        r0 = torch.floor(v.amin(1)) - 1
+        r1 = torch.ceil(v.amax(1)) + 1
+        seen = front & (c1 >= 0) & (c0 <= width - 1) & (r1 >= 0) & (r0 <= height - 1)
+        c0, c1 = c0.clamp(0, width - 1).long(), c1.clamp(0, width - 1).long()
+        r0, r1 = r0.clamp(0, height - 1).long(), r1.clamp(0, height - 1).long()
+        w, h = c1 - c0 + 1, r1 - r0 + 1
+        large = seen & (w * h > height * width // 4)
+        everywhere = (~front & ~behind) | large                               # straddling the camera plane, or big
+        if bool(everywhere.any()):
+            lo_all.fill_(float(near[everywhere].min()))
+            hi_all.fill_(float(far[everywhere].max()))
+        small = torch.nonzero(seen & ~large).squeeze(1)
+        if small.numel():
+            area = (w * h)[small]
+            which = torch.repeat_interleave(small, area)
+            local = torch.arange(int(area.sum())) - torch.repeat_interleave(torch.cumsum(area, 0) - area, area)
+            pix = (r0[which] + local // w[which]) * width + c0[which] + local % w[which]
+            lo_all.scatter_reduce_(0, pix, near[which], "amin")
+            hi_all.scatter_reduce_(0, pix, far[which], "amax")
+    lo_all, hi_all = lo_all.to(dev), hi_all.to(dev)
+    miss = ~torch.isfinite(lo_all)
+    t_lo = torch.where(miss, torch.zeros_like(lo_all), lo_all).to(dt)
+    t_hi = torch.where(miss, torch.zeros_like(hi_all), hi_all).to(dt)
+    # second sample k + 1 within [t_lo, t_hi]  <=>  k in [(t_lo - t_near) / step - 1, (t_hi - t_near) / step - 1]
+    k_first = (torch.floor((t_lo - t_near) / step) - 2).clamp(min=0.0)
+    k_end = torch.floor((t_hi - t_near) / step) + 2
+    k_first = torch.where(miss, n_pairs, torch.minimum(k_first, n_pairs))
     return k_first, torch.minimum(n_pairs, torch.where(miss, n_pairs, k_end))
-
-
-def _all_corners(observed: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
-    """True where all 8 voxels around each coordinate are observed (a trilinear sample of the 0/1
-    indicator equals 1 exactly when every corner with a nonzero weight is 1, so test the corners)."""
-    X, Y, Z, _ = observed.shape
-    size = torch.tensor([X, Y, Z], dtype=coords.dtype, device=coords.device)
-    lower = torch.minimum(torch.floor(torch.minimum(coords.clamp(min=0.0), size - 1)), size - 2).long()
-    flat = observed.reshape(-1)
-    base = (lower[:, 0] * Y + lower[:, 1]) * Z + lower[:, 2]
-    ok = torch.ones(coords.shape[0], dtype=torch.bool, device=coords.device)
-    for a in (0, 1):
-        for b in (0, 1):
-            for c in (0, 1):
-                ok &= flat[base + (a * Y + b) * Z + c] > 0
-    return ok
 
 
 # --- meshes -----------------------------------------------------------------------------------------

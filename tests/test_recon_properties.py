@@ -404,9 +404,32 @@ def test_raycast_skipping_equals_the_full_march_bit_for_bit(seed, float32, monke
         skipped = fast.raycast(*call)
         with monkeypatch.context() as m:
             m.setattr(fast.tsdf, "_crossing_range",
-                      lambda tsdf, weight, o, d, t_near, n_pairs, *rest: (torch.zeros_like(n_pairs), n_pairs))
+                      lambda cells, K, T, height, width, t_near, n_pairs, *rest: (torch.zeros_like(n_pairs), n_pairs))
             full = fast.raycast(*call)
         hits.append(int(np.isfinite(_np(full[0])[..., 0]).sum()))
         for a, b in zip(skipped, full):
             np.testing.assert_array_equal(_np(a), _np(b))
     assert min(hits) > 20, hits
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_trilinear_weights_are_the_per_axis_products_in_order(dtype):
+    """fast.tsdf._interpolate forms the corner weights (w_x w_y) w_z from (1 - f, f) per axis; they must
+    be `_corner_weights(f).prod(dim=2)`'s to the bit (ray casting's crossings and the refinement's
+    energies depend on the exact values), and the interpolation the same einsum's."""
+    from fast.tsdf import _corner_weights, _interpolate
+    g = torch.Generator().manual_seed(0)
+    f = torch.rand(200_000, 3, generator=g, dtype=dtype)
+    f[:1000] = torch.tensor([0.0, 1.0, 0.5], dtype=dtype)                    # the cell's faces
+    corners = torch.randn(200_000, 8, 3, generator=g, dtype=dtype)
+    want = torch.einsum("nk,nkc->nc", _corner_weights(f).prod(dim=2), corners)
+    assert torch.equal(_interpolate(corners, f), want)
+
+
+@pytest.mark.parametrize("float32", [False, True])
+def test_gradient_at_voxels_is_the_gradient_volume_bit_for_bit(float32):
+    from fast.tsdf import _gradient_at, _sdf_gradient
+    rng = np.random.default_rng(1)
+    phi = torch.from_numpy(rng.uniform(-1, 1, size=(5, 2, 7))).to(torch.float32 if float32 else torch.float64)
+    voxels = torch.stack(torch.meshgrid(*(torch.arange(n) for n in phi.shape), indexing="ij"), dim=-1)
+    assert torch.equal(_gradient_at(phi, voxels), _sdf_gradient(phi))
