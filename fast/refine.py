@@ -4,7 +4,9 @@ Fields `v` are `(X, Y, Z, 3)` tensors in voxel units. `refine_field` gathers the
 both truncation bands, observed in both when weights are given) once, by flat index, and iterates on it
 alone, so an iteration costs O(band), not O(volume); the gradient of phi_live at x + v is interpolated
 from central differences taken on the fly at the cell's corners (`_trilinear_with_gradient`), so no
-(X, Y, Z, 3) gradient volume is built either.
+(X, Y, Z, 3) gradient volume is built either; what a point needs of its cell is gathered again only
+when the point moves into another cell (`_descend_band`). `fuse` has an in-place twin on a set of
+voxels for the pipeline (`_fuse_region`).
 """
 from __future__ import annotations
 
@@ -13,7 +15,8 @@ import math
 import torch
 
 from ._checks import as_int, as_positive, as_tensor, check_finite
-from .tsdf import _shaped_volume, _trilinear, _trilinear_with_gradient, check_max_weight, check_volume, finite_range
+from .tsdf import (_cell_lines, _from_lines, _lines, _shaped_volume, _trilinear, _trilinear_with_gradient,
+                   check_max_weight, check_volume, finite_range)
 
 _SLAB = 1 << 18        # voxels per pass of the band test (a few MiB of temporaries)
 _BAND_CHUNK = 1 << 13  # band voxels iterated together (their temporaries and phi's cells stay in the L2 cache)
@@ -108,8 +111,13 @@ def refine_energy(phi_live, phi_global, v, mask=None) -> torch.Tensor:
     phi_live, phi_global = check_pair(phi_live, phi_global)
     v = check_field(v, phi_live)
     flat, idx = _band(_check_mask(mask, phi_live))
-    x = idx.T.to(v.dtype) + v.reshape(-1, 3).index_select(0, flat)           # (M, 3)
-    residual = _trilinear(phi_live[..., None], x)[:, 0] - phi_global.reshape(-1).index_select(0, flat)
+    return _band_energy(phi_live, phi_global.reshape(-1).index_select(0, flat), idx.T.to(v.dtype),
+                        v.reshape(-1, 3).index_select(0, flat))
+
+
+def _band_energy(phi_live, target, x, v) -> torch.Tensor:
+    """Eq. 6 over M voxels: coordinates `x` `(M, 3)` (float), their field `v` `(M, 3)` and phi_global there."""
+    residual = _trilinear(phi_live[..., None], x + v)[:, 0] - target
     return 0.5 * (residual ** 2).sum()
 
 
@@ -139,18 +147,35 @@ def refine_field(phi_live, phi_global, v0, iterations=30, step=0.1, weight_live=
     iterations = as_int(iterations, "iterations", low=0)
     step = as_positive(step, "step")
     flat, x = _band(mask)                                                     # (M,), (3, M) band voxels
-    x = x.to(phi_live.dtype)
-    target = phi_global.reshape(-1).index_select(0, flat)                     # (M,)
     rows = v.view(-1, 3)
-    vb = rows.index_select(0, flat).T.contiguous()                            # (3, M): points along the last axis
-    for c in range(0, flat.numel(), _BAND_CHUNK):                             # voxels evolve independently: all the
-        s = slice(c, c + _BAND_CHUNK)                                         # iterations of a cache-sized chunk
-        xc, tc, vc = x[:, s], target[s], vb[:, s]                             # at a time
-        for _ in range(iterations):
-            vc = vc - step * _band_grad(phi_live, tc, xc, vc)
-        vb[:, s] = vc
+    vb = _descend_band(phi_live, phi_global.reshape(-1).index_select(0, flat), x.to(phi_live.dtype),
+                       rows.index_select(0, flat).T.contiguous(), iterations, step)
     rows.index_copy_(0, flat, vb.T)
     return v
+
+
+def _descend_band(phi_live, target, x, vb, iterations: int, step: float) -> torch.Tensor:
+    """Eq. 7 on M band voxels: coordinates `x` `(3, M)`, phi_global there `(M,)`, field `vb` `(3, M)`
+    (updated and returned); points along the last axis, so every elementwise step runs over
+    contiguous values."""
+    for c in range(0, x.shape[1], _BAND_CHUNK):                               # voxels evolve independently: all the
+        s = slice(c, c + _BAND_CHUNK)                                         # iterations of a cache-sized chunk
+        xc, tc, vc = x[:, s], target[s], vb[:, s]                             # at a time
+        cells = lines = None
+        for _ in range(iterations):                                           # _band_grad, with each point's
+            f, L = _cell_lines(phi_live.shape, xc + vc)                       # cell read again only when the
+            if lines is None:                                                 # point has moved into another
+                cells, lines = L, list(_lines(phi_live, L))
+            else:
+                moved = torch.nonzero((L != cells).any(dim=0)).squeeze(1)
+                if moved.numel():
+                    for kept, fresh in zip(lines, _lines(phi_live, L[:, moved])):
+                        kept[..., moved] = fresh
+                    cells[:, moved] = L[:, moved]
+            value, grad = _from_lines(f, *lines)                              # _trilinear_with_gradient's
+            vc = vc - step * ((value - tc) * grad)
+        vb[:, s] = vc
+    return vb
 
 
 def warp_volume(phi, v) -> torch.Tensor:
@@ -162,11 +187,10 @@ def warp_volume(phi, v) -> torch.Tensor:
     """
     phi = check_volume(phi, "phi")
     v = check_field(v, phi)
-    flat, idx = _band((v != 0).any(dim=-1))                                   # the moving voxels
+    flat, _ = _band((v != 0).any(dim=-1))                                     # the moving voxels
     out = phi.clone(memory_format=torch.contiguous_format)
     if flat.numel():
-        coords = idx.T.to(phi.dtype) + v.reshape(-1, 3).index_select(0, flat)  # (M, 3) voxel coordinates
-        out.view(-1).index_copy_(0, flat, _trilinear(phi[..., None], coords)[:, 0])
+        out.view(-1).index_copy_(0, flat, _warped(phi, flat, v.reshape(-1, 3).index_select(0, flat)))
     return out
 
 
@@ -181,7 +205,44 @@ def fuse(phi_g, w_g, phi_l, w_l, max_weight=math.inf):
             raise ValueError(f"{name} must be >= 0, got {w.min().item():.6g}")
     max_weight = check_max_weight(max_weight)
     w_g, w_l = w_g.to(phi_g.device, phi_g.dtype), w_l.to(phi_g.device, phi_g.dtype)
+    return _fuse_values(phi_g, w_g, phi_l, w_l, max_weight)
+
+
+def _fuse_values(phi_g, w_g, phi_l, w_l, max_weight: float):
+    """`fuse`'s formula, elementwise on tensors of any (common) shape."""
     total = w_g + w_l
     phi = torch.where(total > 0, (w_g * phi_g + w_l * phi_l) / total.clamp(min=torch.finfo(total.dtype).tiny),
                       torch.ones_like(phi_g)).clamp(-1.0, 1.0)   # convex combination: clip rounding past +-1
     return phi, total.clamp(max=max_weight)
+
+
+def _warped(phi, flat, v_rows) -> torch.Tensor:
+    """phi(x + v) at the voxels `flat` `(M,)` with their field rows `v_rows` `(M, 3)` (`warp_volume`'s samples)."""
+    _, Y, Z = phi.shape
+    idx = torch.stack([flat // (Y * Z), (flat // Z) % Y, flat % Z])
+    return _trilinear(phi[..., None], idx.T.to(phi.dtype) + v_rows)[:, 0]
+
+
+def _fuse_region(phi_g, w_g, phi_n, w_n, region, moving, v_moving, max_weight: float) -> None:
+    """`fuse_live(phi_g, w_g, phi_n, w_n, v)` written in place into the (contiguous) canonical volume at
+    the voxels `region` (flat, any order; repeats allowed), where v is `v_moving` `(M, 3)` at the voxels
+    `moving` (inside `region`) and 0 elsewhere.
+
+    Every voxel the whole-volume `fuse_live` would change must lie in `region`: it gets the same
+    elementwise arithmetic on the same values (the warped live values where v != 0, `_warped`), so
+    the canonical volume ends up as `fuse_live` returns it, bit for bit. The pipeline takes for
+    `region` the blocks its live integration touched and the canonical's `active_blocks`: elsewhere
+    the live weight is 0 and every canonical voxel is TSDF 1 with a weight within the cap, which
+    fusion returns unchanged ((w * 1 + 0) / w = 1 exactly)."""
+    G, Wg, L, Wl = (t.view(-1) for t in (phi_g, w_g, phi_n, w_n))
+    r = region.reshape(-1)
+    phi, w = _fuse_values(G[r], Wg[r], L[r], Wl[r], max_weight)
+    if moving.numel():
+        pm, wm = _fuse_values(G[moving], Wg[moving], _warped(phi_n, moving, v_moving),
+                              _warped(w_n, moving, v_moving), max_weight)
+    G[r] = phi.clamp(-1.0, 1.0)
+    Wg[r] = w
+    if moving.numel():
+        G[moving] = pm.clamp(-1.0, 1.0)
+        Wg[moving] = wm
+
