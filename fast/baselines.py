@@ -321,19 +321,21 @@ class _BandSolver:
       clamp(x + k) (the border extension, nearest) when that voxel is in B.
     """
 
-    def __init__(self, phi_live, phi_global, mask, scale: float, omega_s: float):
-        X, Y, Z = phi_live.shape
+    def __init__(self, shape, flat, sample, canonical, scale: float, omega_s: float):
+        """`flat` `(M,)` the band's voxels (sorted flat indices), `sample(index)` the live TSDF at flat
+        indices `(K,)`, `canonical` `(M,)` the canonical TSDF at the band's voxels (both unscaled)."""
+        X, Y, Z = shape
         self.shape = (X, Y, Z)
-        self.device, self.dtype = phi_live.device, phi_live.dtype
-        self.flat = torch.nonzero(mask.reshape(-1)).squeeze(1)                 # (M,) sorted
+        self.device, self.dtype = canonical.device, canonical.dtype
+        self.flat = flat
         self.M = M = self.flat.numel()
         f = self.flat
         self.coords = torch.stack([f // (Y * Z), (f // Z) % Y, f % Z])          # (3, M) int64
         self.xf = self.coords.to(self.dtype)
-        self.phi = phi_live.reshape(-1)
+        self.sample = sample
         self.scale = scale
         self.omega_s = float(omega_s)
-        self.target = scale * phi_global.reshape(-1).index_select(0, f)        # psi_g on B, (M,)
+        self.target = scale * canonical                                       # psi_g on B, (M,)
         self.index = torch.int32 if X * Y * Z < 2 ** 31 else torch.int64
         self.strides = (Y * Z, Z, 1)
         self.high = torch.tensor([[X - 1], [Y - 1], [Z - 1]], dtype=self.dtype, device=self.device)
@@ -384,7 +386,7 @@ class _BandSolver:
         idx = base + self.offsets                                             # (32, m)
         idx[8:20] += (self.face_steps * at_low[:, None]).expand(3, 4, m).reshape(12, m)   # layer -1 -> 0 at the low
         idx[20:32] -= (self.face_steps * at_high[:, None]).expand(3, 4, m).reshape(12, m)  # border, 2 -> 1 at the high
-        v = self.phi.index_select(0, idx.view(-1)).view(32, m).mul_(self.scale)   # psi_l
+        v = self.sample(idx.view(-1)).view(32, m).mul_(self.scale)            # psi_l
         core = v[:8].view(2, 2, 2, m)
         low, high = v[8:20].view(3, 2, 2, m), v[20:32].view(3, 2, 2, m)
         den_low = 2.0 - at_low.to(self.dtype)                                 # 1 where one-sided
@@ -565,9 +567,16 @@ def _descend_band(u, gradient, M, iterations, step, min_update):
     return ub, {"iterations": it, "max_update": largest}
 
 
-def _killing_band(phi_live, phi_global, mask, v0, iterations, step, omega_k, gamma, omega_s, scale, min_update):
-    """KillingFusion on the band `mask`: `(flat (M,), u on B (M, 3), info)`."""
-    solver = _BandSolver(phi_live, phi_global, mask, scale, omega_s)
+def _problem(phi_live, phi_global, mask):
+    """The band's voxels `(M,)`, a sampler of phi_live and phi_global on the band: `_BandSolver`'s inputs."""
+    flat = torch.nonzero(mask.reshape(-1)).squeeze(1)
+    live = phi_live.reshape(-1)
+    return flat, (lambda index: live.index_select(0, index)), phi_global.reshape(-1).index_select(0, flat)
+
+
+def _killing_band(shape, flat, sample, canonical, v0, iterations, step, omega_k, gamma, omega_s, scale, min_update):
+    """KillingFusion on the band `flat` (`_BandSolver`'s inputs): `(u on B (M, 3), info)`."""
+    solver = _BandSolver(shape, flat, sample, canonical, scale, omega_s)
     shell, cols, coefs, C = solver.killing_rows(omega_k, gamma)
     u = _band_field(solver, v0, shell)                                        # (3, C)
     M = solver.M
@@ -579,12 +588,12 @@ def _killing_band(phi_live, phi_global, mask, v0, iterations, step, omega_k, gam
         return out
 
     ub, info = _descend_band(u, gradient, M, iterations, step, min_update)
-    return solver.flat, ub.T, info
+    return ub.T, info
 
 
-def _sobolev_band(phi_live, phi_global, mask, v0, iterations, step, omega_s, lam, kernel_size, scale, min_update):
-    """SobolevFusion on the band `mask`: `(flat (M,), u on B (M, 3), info)`."""
-    solver = _BandSolver(phi_live, phi_global, mask, scale, omega_s)
+def _sobolev_band(shape, flat, sample, canonical, v0, iterations, step, omega_s, lam, kernel_size, scale, min_update):
+    """SobolevFusion on the band `flat` (`_BandSolver`'s inputs): `(u on B (M, 3), info)`."""
+    solver = _BandSolver(shape, flat, sample, canonical, scale, omega_s)
     P = solver.smoothing_matrix(sobolev_kernel(lam, kernel_size))
     u = _band_field(solver, v0)                                               # (3, M)
     g = torch.empty_like(u)
@@ -595,7 +604,25 @@ def _sobolev_band(phi_live, phi_global, mask, v0, iterations, step, omega_s, lam
         return out
 
     ub, info = _descend_band(u, gradient, solver.M, iterations, step, min_update)
-    return solver.flat, ub.T, info
+    return ub.T, info
+
+
+def _killing_fusion_band(shape, flat, sample, canonical, iterations=100, step=0.1, omega_k=0.5, gamma=0.1,
+                         omega_s=0.2, trunc_voxels=4, min_update=0.01):
+    """`killing_fusion` (band rule, v0 = 0) on a band given by its voxels and samplers (`_BandSolver`):
+    `(u on B (M, 3), info)`, the same numbers as the public function on the volumes they read."""
+    return _killing_band(shape, flat, sample, canonical, None, as_int(iterations, "iterations", low=0),
+                         as_positive(step, "step"), omega_k, gamma, omega_s, as_positive(trunc_voxels, "trunc_voxels"),
+                         as_positive(min_update, "min_update", allow_zero=True))
+
+
+def _sobolev_fusion_band(shape, flat, sample, canonical, iterations=100, step=0.1, omega_s=0.2, lam=0.1,
+                         kernel_size=7, trunc_voxels=4, min_update=0.01):
+    """`sobolev_fusion` (band rule, v0 = 0) on a band given by its voxels and samplers."""
+    return _sobolev_band(shape, flat, sample, canonical, None, as_int(iterations, "iterations", low=0),
+                         as_positive(step, "step"), omega_s, as_positive(lam, "lam"),
+                         as_int(kernel_size, "kernel_size", low=1), as_positive(trunc_voxels, "trunc_voxels"),
+                         as_positive(min_update, "min_update", allow_zero=True))
 
 
 def _dense(flat, values, v0, like) -> torch.Tensor:
@@ -617,8 +644,9 @@ def killing_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omeg
     if _check_flag(band_union_only, "band_union_only"):
         phi_live, phi_global, v0, scale, iterations, step, min_update = _start_band(
             phi_live, phi_global, v0, trunc_voxels, iterations, step, min_update)
-        flat, ub, info = _killing_band(phi_live, phi_global, _union_band(phi_live, phi_global), v0, iterations,
-                                       step, omega_k, gamma, omega_s, scale, min_update)
+        flat, sample, canonical = _problem(phi_live, phi_global, _union_band(phi_live, phi_global))
+        ub, info = _killing_band(phi_live.shape, flat, sample, canonical, v0, iterations, step, omega_k, gamma,
+                                 omega_s, scale, min_update)
         u = _dense(flat, ub, v0, phi_live)
         return (u, info) if return_info else u
     psi_l, psi_g, u, iterations, step, min_update = _start(phi_live, phi_global, v0, trunc_voxels,
@@ -706,8 +734,9 @@ def sobolev_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omeg
             phi_live, phi_global, v0, trunc_voxels, iterations, step, min_update)
         lam = as_positive(lam, "lam")
         kernel_size = as_int(kernel_size, "kernel_size", low=1)
-        flat, ub, info = _sobolev_band(phi_live, phi_global, _union_band(phi_live, phi_global), v0, iterations,
-                                       step, omega_s, lam, kernel_size, scale, min_update)
+        flat, sample, canonical = _problem(phi_live, phi_global, _union_band(phi_live, phi_global))
+        ub, info = _sobolev_band(phi_live.shape, flat, sample, canonical, v0, iterations, step, omega_s, lam,
+                                 kernel_size, scale, min_update)
         u = _dense(flat, ub, v0, phi_live)
         return (u, info) if return_info else u
     psi_l, psi_g, u, iterations, step, min_update = _start(phi_live, phi_global, v0, trunc_voxels,

@@ -11,6 +11,23 @@ Flow sources: `oracle_flow(targets)`, `flownet_flow(model, config, frame)` (a tr
 through `fast.evaluate.predict_flow` with the per-axis scale) or None (the KillingFusion /
 SobolevFusion baseline). Every step is timed (`time_*` in the returned figures); on CUDA the clock
 synchronises first, so the times are the GPU's.
+
+Work in proportion to the surface (`Reconstruction(sparse=True)`, the default). The step functions
+above take and return whole volumes; `Reconstruction` composes them so that a frame touches only the
+blocks (BLOCK^3 voxels, `fast.tsdf.Blocks`) where something happens, with the same result bit for bit
+(`sparse=False` runs the step functions on whole volumes; tests/test_pipeline.py compares the two):
+
+* it tracks the canonical volume's `active_blocks` (those holding anything but TSDF 1 at a weight
+  within the cap), updated after each fusion for the blocks fusion wrote;
+* ray casting marches only where those blocks are (`fast.tsdf._raycast`);
+* the live volume is integrated in place into a buffer kept between frames, whose boxes from the
+  previous frame are first reset to unobserved (`fast.tsdf._integrate` reports the boxes it works on);
+* the band is searched only in the live integration's per-voxel boxes and the active blocks, and
+  the refinement (`fast.refine._descend_band`) or the baseline (`fast.baselines._killing_band`, the
+  observed-only volumes read through a sampler instead of being built) runs on it; the field exists
+  only there;
+* fusion writes into the canonical volume, in place, the voxels of the live boxes and the active
+  blocks (`fast.refine._fuse_region`): elsewhere it would change nothing.
 """
 from __future__ import annotations
 
@@ -22,13 +39,15 @@ import torch
 from reference.pipeline import AUTO_EXTENT, PipelineConfig  # the shared table (no computation)
 
 from ._checks import as_int, as_points
+from . import baselines as _baselines
 from .baselines import killing_fusion, sobolev_fusion
 from .camera import check_depth, check_intrinsics, depth_to_points, project_to_depth
 from .evaluate import predict_flow
 from .icp import point_to_plane_icp
 from .neighbours import interpolate_three_nn
-from .refine import band_mask, fuse, refine_energy, refine_field, warp_volume
-from .tsdf import empty_volume, integrate_tsdf, raycast
+from .refine import _band_energy, _descend_band, _fuse_region, band_mask, fuse, refine_energy, refine_field, warp_volume
+from .tsdf import (BEHIND, FULL, Blocks, _active_voxels, _integrate, _integration_inputs, _raycast, active_blocks,
+                   empty_volume, integrate_tsdf, raycast)
 
 __all__ = ["PipelineConfig", "Reconstruction", "volume_origin", "downsample", "rigid_alignment", "oracle_flow",
            "flyingthings_scale", "sample_indices", "flownet_flow", "warp_points", "synthetic_depth", "live_volume",
@@ -169,17 +188,26 @@ def fuse_live(phi_g, w_g, phi_n, w_n, v, max_weight=float("inf")) -> tuple[torch
 
 
 class Reconstruction:
-    """The canonical model and the camera pose, updated frame by frame (`first_frame`, then `process_frame`)."""
+    """The canonical model and the camera pose, updated frame by frame (`first_frame`, then `process_frame`).
+
+    `sparse=True` (default): each frame works on the blocks where something happens (module
+    docstring) and updates `tsdf` and `weight` in place; `sparse=False`: the step functions on whole
+    volumes, each frame returning new ones. Both give the same volumes, pose and figures."""
 
     def __init__(self, K, height: int, width: int, config: PipelineConfig | None = None,
-                 dtype=torch.float32, device=None):
+                 dtype=torch.float32, device=None, sparse: bool = True):
         self.config = PipelineConfig() if config is None else config
         self.dtype, self.device = dtype, torch.device(device) if device is not None else torch.device("cpu")
         self.K = check_intrinsics(torch.as_tensor(np.asarray(K, dtype=np.float64))).to(self.device, dtype)
         self.height, self.width = as_int(height, "height", low=1), as_int(width, "width", low=1)
+        if not isinstance(sparse, bool):
+            raise ValueError(f"sparse must be True or False, got {sparse!r}")
+        self.sparse = sparse
         self.origin = None
         self.tsdf = self.weight = None
         self.pose = torch.eye(4, dtype=dtype, device=self.device)
+        self._blocks = self._active = self._live = None                  # the sparse path's state
+        self._live_boxes = []
 
     def first_frame(self, depth) -> dict:
         """Place the volume on frame 0's cloud and integrate it at the identity pose (world = this camera)."""
@@ -189,6 +217,9 @@ class Reconstruction:
             raise ValueError("depth of the first frame has no valid pixel")
         self.origin = volume_origin(points, self.config.volume, self.config.voxel_size)
         self.tsdf, self.weight = live_volume(depth, self.K, self.pose, self.origin, self.config)
+        if self.sparse:
+            self._blocks = Blocks(self.config.shape, self.device)
+            self._active = active_blocks(self.tsdf, self.weight, self.config.max_weight)
         return {"points": int(points.shape[0])}
 
     def process_frame(self, depth, flow_fn=None) -> dict:
@@ -199,8 +230,12 @@ class Reconstruction:
         depth = self._depth(depth)
         clock = _Clock(self.device)
         live_cam = depth_to_points(depth, self.K, torch.eye(4, dtype=self.dtype, device=self.device))  # (N, 3)
-        points, normals = raycast(self.tsdf, self.weight, self.K, self.pose, self.height, self.width,
-                                  self.origin, cfg.voxel_size)                     # (H, W, 3) each
+        if self.sparse:
+            points, normals = _raycast(self.tsdf, self.weight, self.K, self.pose, self.height, self.width,
+                                       self.origin, cfg.voxel_size, self._active)  # (H, W, 3) each
+        else:
+            points, normals = raycast(self.tsdf, self.weight, self.K, self.pose, self.height, self.width,
+                                      self.origin, cfg.voxel_size)
         hit = torch.isfinite(points[..., 0])
         canonical, canonical_normals = points[hit], normals[hit]                    # (M, 3) each
         times["raycast"] = clock.lap()
@@ -212,16 +247,92 @@ class Reconstruction:
         flow = torch.zeros_like(live_world) if flow_fn is None else flow_fn(live_world, canonical, self.pose)
         times["flow"] = clock.lap()
         depth_n = synthetic_depth(warp_points(live_world, flow), self.K, self.pose, self.height, self.width)
-        phi_n, w_n = live_volume(depth_n, self.K, self.pose, self.origin, cfg)
-        times["live_volume"] = clock.lap()
-        v, info = refine(phi_n, w_n, self.tsdf, self.weight, cfg, baseline=cfg.baseline if flow_fn is None else None)
-        times["refine"] = clock.lap()
-        self.tsdf, self.weight = fuse_live(self.tsdf, self.weight, phi_n, w_n, v, cfg.max_weight)
-        times["fuse"] = clock.lap()
+        baseline = cfg.baseline if flow_fn is None else None
+        if self.sparse:
+            boxes = self._live_volume(depth_n)
+            times["live_volume"] = clock.lap()
+            moving, v_moving, info = self._refine(boxes, baseline)
+            times["refine"] = clock.lap()
+            self._fuse(boxes, moving, v_moving)
+            times["fuse"] = clock.lap()
+        else:
+            phi_n, w_n = live_volume(depth_n, self.K, self.pose, self.origin, cfg)
+            times["live_volume"] = clock.lap()
+            v, info = refine(phi_n, w_n, self.tsdf, self.weight, cfg, baseline=baseline)
+            times["refine"] = clock.lap()
+            self.tsdf, self.weight = fuse_live(self.tsdf, self.weight, phi_n, w_n, v, cfg.max_weight)
+            times["fuse"] = clock.lap()
         return {"icp_rmse": icp["rmse"], "icp_fitness": icp["fitness"], "icp_iterations": icp["iterations"],
                 "live_points": int(live_cam.shape[0]), "canonical_points": int(canonical.shape[0]),
                 "flow_mean": float(flow.norm(dim=1).mean()), **info,
                 **{f"time_{k}": t for k, t in times.items()}}
+
+    # -- the sparse path (module docstring) -----------------------------------------------------------
+    def _live_volume(self, depth_n):
+        """`live_volume` into the kept buffer: last frame's boxes reset, then integrated in place; returns
+        the boxes this integration worked on (every live voxel with weight > 0 lies in one)."""
+        cfg = self.config
+        if self._live is None:
+            self._live = empty_volume(cfg.shape, dtype=self.dtype, device=self.device)
+        F, W = self._live
+        self._blocks.reset(F, W, self._live_boxes)
+        args = _integration_inputs(F, depth_n, self.K, self.pose, self.origin, cfg.voxel_size, cfg.trunc_voxels,
+                                   float("inf"))
+        self._live_boxes = _integrate(F, W, *args)
+        return self._live_boxes
+
+    def _refine(self, boxes, baseline):
+        """`refine` on the band alone: `(moving voxels (M,), their field (M, 3), info)`, the field 0
+        elsewhere. The intersection band (Eq. 6-8 and the reported energies) lies in the live
+        volume's per-voxel boxes and the active blocks; the baselines' union band in the union of the
+        two (outside, the live volume is unobserved or d = 1 exactly, and the canonical is TSDF 1)."""
+        cfg = self.config
+        phi_n, w_n = self._live
+        phi_g, w_g = self.tsdf, self.weight
+        Fn, Wn, G, Wg = (t.view(-1) for t in (phi_n, w_n, phi_g, w_g))
+        per_voxel = self._blocks.of_boxes(boxes, kinds=(FULL, BEHIND))
+        V = torch.unique(self._blocks.voxels(per_voxel & self._active))       # sorted, as band_mask's nonzero
+        inside = (torch.maximum(Fn[V].abs(), G[V].abs()) - 1 < 0) & (torch.minimum(Wn[V], Wg[V]) > 0)
+        band = V[inside]                                                      # band_mask(phi_n, phi_g, w_n, w_g)
+        _, Y, Z = phi_n.shape
+        coords = torch.stack([band // (Y * Z), (band // Z) % Y, band % Z])    # (3, M)
+        x = coords.to(self.dtype)
+        target = G[band]
+        zero = torch.zeros((band.numel(), 3), dtype=self.dtype, device=self.device)
+        before = float(_band_energy(phi_n, target, x.T, zero))
+        if baseline is None:
+            vb = _descend_band(phi_n, target, x, zero.T.clone(), cfg.refine_iterations, cfg.refine_step)
+            flat, values, iterations = band, vb.T, cfg.refine_iterations
+            at_band = values
+        else:                                                                 # observed_only, read through a sampler
+            V = torch.unique(self._blocks.voxels(per_voxel | self._active))
+            live = torch.where(Wn[V] > 0, Fn[V], G[V])
+            canonical = torch.where(Wg[V] > 0, G[V], live)
+            flat = V[torch.minimum(live.abs(), canonical.abs()) < 1]          # solver_band(observed_only(...))
+
+            def sample(index):
+                return torch.where(Wn[index] > 0, Fn[index], G[index])
+
+            live_b = sample(flat)
+            solve = {"killing": _baselines._killing_fusion_band, "sobolev": _baselines._sobolev_fusion_band}[baseline]
+            values, out = solve(phi_n.shape, flat, sample, torch.where(Wg[flat] > 0, G[flat], live_b),
+                                iterations=cfg.baseline_iterations, step=cfg.baseline_step,
+                                trunc_voxels=cfg.trunc_voxels)
+            iterations = out["iterations"]
+            at_band = values[torch.searchsorted(flat, band)] if band.numel() else zero
+        after = float(_band_energy(phi_n, target, x.T, at_band))
+        keep = (values != 0).any(dim=1)                                       # warp_volume's moving voxels
+        return flat[keep], values[keep], {"energy_before": before, "energy_after": after,
+                                          "refine_iterations": iterations, "band_voxels": int(band.numel())}
+
+    def _fuse(self, boxes, moving, v_moving):
+        """`fuse_live` in place on the voxels it can change, then the active blocks updated there."""
+        region_blocks = self._blocks.of_boxes(boxes) | self._active
+        region = self._blocks.voxels(region_blocks)                           # (B, BLOCK^3)
+        phi_n, w_n = self._live
+        _fuse_region(self.tsdf, self.weight, phi_n, w_n, region, moving, v_moving, self.config.max_weight)
+        G, Wg = self.tsdf.view(-1)[region], self.weight.view(-1)[region]
+        self._active[region_blocks] = _active_voxels(G, Wg, self.config.max_weight).any(dim=1).cpu()
 
     def _depth(self, depth) -> torch.Tensor:
         if isinstance(depth, np.ndarray):

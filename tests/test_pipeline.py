@@ -56,6 +56,37 @@ def test_reference_and_fast_pipelines_agree(arm, flow):
         assert info_r["energy_after"] < 0.8 * info_r["energy_before"]
 
 
+@pytest.mark.parametrize("flow", ["oracle", "zero", "killing", "sobolev"])
+@pytest.mark.parametrize("volume, max_weight, dtype", [(24, float("inf"), torch.float32),
+                                                       (21, 1.5, torch.float64)], ids=["24-f32", "21-capped-f64"])
+def test_the_sparse_frames_equal_the_whole_volume_steps_bit_for_bit(arm, flow, volume, max_weight, dtype):
+    """Reconstruction(sparse=True) works only on the blocks where something happens (the canonical's
+    active blocks, the live integration's boxes, the band); it must give what the step functions on
+    whole volumes give (sparse=False): the same TSDF and weight bits, pose and figures, frame after
+    frame; also with a volume not a multiple of the block size (partial blocks) and a weight cap."""
+    cfg = rp.PipelineConfig(volume=volume, voxel_size=0.016, baseline_iterations=3, max_weight=max_weight,
+                            baseline="sobolev" if flow == "sobolev" else "killing")
+    d0, K, _ = _frame(arm, 0)
+    recs = [fp.Reconstruction(K, *d0.shape, cfg, dtype=dtype, sparse=sparse) for sparse in (True, False)]
+    for rec in recs:
+        rec.first_frame(d0)
+    for i in (1, 2, 1):                                                    # back to frame 1: motion both ways
+        depth, _, targets = _frame(arm, i)
+        infos = []
+        for rec in recs:
+            flow_fn = (fp.oracle_flow(torch.from_numpy(targets)) if flow == "oracle" else
+                       (lambda live, canonical, pose: torch.zeros_like(live)) if flow == "zero" else None)
+            infos.append(rec.process_frame(depth, flow_fn))
+        sparse, dense = recs
+        assert torch.equal(sparse.tsdf, dense.tsdf) and torch.equal(sparse.weight, dense.weight), f"frame {i}"
+        assert torch.equal(sparse.pose, dense.pose)
+        assert {k: v for k, v in infos[0].items() if not k.startswith("time_")} == \
+               {k: v for k, v in infos[1].items() if not k.startswith("time_")}
+        assert infos[0]["band_voxels"] > 20
+        from fast.tsdf import active_blocks
+        assert torch.equal(sparse._active, active_blocks(sparse.tsdf, sparse.weight, max_weight))  # kept up to date
+
+
 def test_model_flow_agrees_between_reference_and_fast(tmp_path):
     torch.manual_seed(0)
     small = FlowNet3DConfig(features="xyz", sa_npoints=(256, 128, 32, 8))  # fewer points: quick
