@@ -1,21 +1,32 @@
-"""Speed of the reconstruction core: fast (torch) against reference (NumPy) and Open3D, in one run.
+"""Speed of the reconstruction at 256^3: this code against the code at commit fe55ea6 and Open3D, in one run.
 
-    python benchmarks/recon.py [--repeats 3] [--out benchmarks/results/recon.md]
+    python benchmarks/recon.py --checkpoint CKPT [--baseline-ref fe55ea6] [--frames 4] [--repeats 3]
 
-Tasks (issue 4): integrating one 640x480 depth frame into a 256^3 TSDF (the paper's Snoopy setting,
-3 mm voxels, truncation 4 voxels; out of place as `fast.integrate_tsdf` returns by default, and in place
-as Open3D works); one `refine_field` iteration on 256^3, restricted to the band;
-point-to-plane ICP on 20k points (7-Scenes frame 2 -> 0, 30 iterations). Each time is the median of
-`--repeats` runs after one warm-up, fast and Open3D timed in interleaved rounds (so that they share the
-machine's spells of load); all on the CPU, torch at its default thread count unless `--threads` says
-otherwise.
+Part 1, the pipeline per frame (issue 21): `python -m fast.reconstruct`'s frames (`process_frame`
+alone, no file input or meshing) at its defaults, 256^3 at 3 mm, 640x480, on a generated arm-bend
+sequence (`fast.sequences`), with `--flow none` (KillingFusion to its cap of 100 iterations) and
+`--flow model` (the FlowNet3D checkpoint given, then the 30 Eq. 6-8 iterations), timed for this
+checkout and for a `git worktree` of `--baseline-ref`, each in a subprocess
+(`benchmarks/_frame_run.py`), one after the other in the same run; the final volumes are compared
+(SHA-256 of the TSDF, weight and pose). The baseline code runs KillingFusion over the whole volume
+(minutes a frame), so it runs one live frame; this code runs `--frames`.
+
+Part 2, the core steps (issue 4): integrating one 640x480 depth frame into a 256^3 TSDF (the paper's
+Snoopy setting, 3 mm voxels, truncation 4 voxels; out of place as `fast.integrate_tsdf` returns by
+default, and in place as Open3D works); ray casting that volume; one `refine_field` iteration and one
+KillingFusion iteration on 256^3, restricted to the band; point-to-plane ICP on 20k points (7-Scenes
+frame 2 -> 0, 30 iterations). Each time is the median of `--repeats` runs after one warm-up, fast and
+Open3D timed in interleaved rounds (so that they share the machine's spells of load); all on the CPU,
+torch at its default thread count unless `--threads` says otherwise.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -27,6 +38,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import fast  # noqa: E402
 import reference  # noqa: E402
+from benchmarks._results import write_keeping_findings  # noqa: E402
+from fast.pipeline import STEPS  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 ITERATIONS = 30  # refine_field iterations timed (the paper's fixed count), set-up subtracted
@@ -129,6 +142,147 @@ def bench_refine(repeats):
                     f"fast {fast_one:.3f} s"}
 
 
+def bench_raycast(repeats, o3d):
+    """Ray casting the Snoopy frame's 256^3 volume from a camera 1 cm to the side (fast), and Open3D's
+    VoxelBlockGrid (its hashed, block-sparse TSDF; the dense UniformTSDFVolume has no ray casting)
+    integrating the same frame and casting the same rays."""
+    K, depths, n, vs, origin = snoopy_volume()
+    F, W = fast.integrate_tsdf(*fast.empty_volume((n, n, n), dtype=torch.float32), torch.from_numpy(depths[0]).float(),
+                               K, np.eye(4), origin, vs)
+    T = np.eye(4)
+    T[0, 3] = 0.01
+    Tt = torch.from_numpy(T).float()
+    fns = {"fast": lambda: fast.raycast(F, W, K, Tt, 480, 640, origin, vs)}
+    hits = int(torch.isfinite(fns["fast"]()[0][..., 0]).sum())
+    row = {"task": f"ray cast 640x480 rays into that 256^3 volume ({hits} hits)", "reference": None}
+    if o3d is not None:
+        o3c = o3d.core
+        cpu = o3c.Device("CPU:0")
+        vbg = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32),
+                                            attr_channels=((1), (1)), voxel_size=vs, block_resolution=8,
+                                            block_count=100000, device=cpu)
+        depth_img = o3d.t.geometry.Image(o3c.Tensor(np.round(depths[0] * 1000).astype(np.uint16)))
+        intr = o3c.Tensor(K, o3c.float64)
+        extr = o3c.Tensor(np.linalg.inv(T), o3c.float64)
+        eye = o3c.Tensor(np.eye(4), o3c.float64)
+
+        def integrate():
+            coords = vbg.compute_unique_block_coordinates(depth_img, intr, eye, 1000.0, 3.0, 4.0)
+            vbg.integrate(coords, depth_img, intr, eye, 1000.0, 3.0, 4.0)
+            return coords
+
+        integrate()
+        frustum = vbg.compute_unique_block_coordinates(depth_img, intr, extr, 1000.0, 3.0, 4.0)
+        fns["open3d"] = lambda: vbg.ray_cast(frustum, intr, extr, 640, 480, ["depth", "normal"], 1000.0, 0.1, 3.0,
+                                             0.5, 4.0, 8)
+        fns["open3d integrate"] = integrate
+    t = timed_rounds(fns, repeats)
+    row["fast"] = t["fast"][0]
+    row["note"] = (f"fast marches each ray only where it passes 2^3-voxel cells holding an observed voxel with TSDF "
+                   f"<= 0 (the result is the full half-voxel march's, bit for bit) and takes the normals' gradient "
+                   f"at the hits alone; CPU seconds per call {t['fast'][1]:.3f}")
+    if o3d is not None:
+        row["open3d"] = t["open3d"][0]
+        row["note"] += (f"; Open3D `VoxelBlockGrid.ray_cast` (8^3 blocks, the blocks in the frustum, depth and "
+                        f"normal, CPU seconds {t['open3d'][1]:.3f}); integrating the frame into that grid takes "
+                        f"{t['open3d integrate'][0]:.3f} s (against fast's dense 256^3 in the rows above)")
+    return row
+
+
+def bench_killing(repeats):
+    """One KillingFusion iteration at 256^3 on the observed-only Snoopy pair, band and whole volume."""
+    K, depths, n, vs, origin = snoopy_volume()
+    vols = [fast.integrate_tsdf(*fast.empty_volume((n, n, n), dtype=torch.float32), torch.from_numpy(d).float(),
+                                K, np.eye(4), origin, vs) for d in depths]
+    (phi_l, w_l), (phi_g, w_g) = vols
+    from fast.pipeline import observed_only
+
+    live, canonical = observed_only(phi_l, w_l, phi_g, w_g)
+    band = int(fast.solver_band(live, canonical).sum())
+    kw = dict(min_update=0.0)
+
+    def per_iteration(band_only, reps):
+        one = timed(lambda: fast.killing_fusion(live, canonical, iterations=1, band_union_only=band_only, **kw), reps)
+        many = timed(lambda: fast.killing_fusion(live, canonical, iterations=1 + 10, band_union_only=band_only, **kw),
+                     reps)
+        return (many - one) / 10, one
+
+    band_it, band_one = per_iteration(True, repeats)
+    whole_it, whole_one = per_iteration(False, 1)
+    return {"task": f"one KillingFusion iteration, 256^3, band (union) of {band} voxels (set-up excluded)",
+            "reference": None, "fast": band_it, "whole": whole_it,
+            "note": f"fast on the band (the default, `band_union_only=True`) against fast over the whole volume "
+                    f"(`band_union_only=False`, the solver of commit fe55ea6): {whole_it:.3f} s an iteration, "
+                    f"{whole_it / band_it:.0f}x; one call with 1 iteration including set-up (band, Killing rows, "
+                    f"the (X, Y, Z, 3) result): band {band_one:.3f} s, whole volume {whole_one:.3f} s"}
+
+
+def sequence(work: Path, frames: int) -> Path:
+    """The generated arm-bend sequence of part 1 (made once under `work`)."""
+    from fast.sequences import generate_sequence
+
+    data = work / f"arm-bend-s0-f{frames}"
+    if not (data / "sequence.json").is_file():
+        generate_sequence(data, "arm", "bend", frames=frames, seed=0)
+    return data
+
+
+def baseline_checkout(ref: str, work: Path) -> Path:
+    """A detached `git worktree` of `ref` under `work` (made once)."""
+    sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", ref], check=True, capture_output=True,
+                         text=True).stdout.strip()
+    path = work / f"code-{sha[:7]}"
+    if not (path / "fast" / "__init__.py").is_file():
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), sha], check=True,
+                       capture_output=True)
+    return path
+
+
+def run_frames(code: Path, data: Path, flow: str, frames: str, work: Path, checkpoint, threads, save=False) -> dict:
+    """`benchmarks/_frame_run.py` in a subprocess; its JSON (plus the saved volumes' path with `save`)."""
+    tag = f"{code.name}-{flow}-{frames.replace(':', '_')}"
+    out = work / f"{tag}.json"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "_frame_run.py"), "--code", str(code), "--data", str(data),
+           "--flow", flow, "--frames", frames, "--out", str(out)]
+    if checkpoint is not None:
+        cmd += ["--checkpoint", str(checkpoint)]
+    if threads is not None:
+        cmd += ["--threads", str(threads)]
+    if save:
+        cmd += ["--save", str(work / f"{tag}.pt")]
+    print("+", " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True, env={**os.environ, "PYTHONPATH": str(code)})
+    result = json.loads(out.read_text())
+    result["volumes"] = str(work / f"{tag}.pt") if save else None
+    return result
+
+
+def bench_frames(args) -> list[dict]:
+    """Part 1: per frame at 256^3, this code against the baseline checkout, `--flow none` and `--flow model`."""
+    work = args.work
+    work.mkdir(parents=True, exist_ok=True)
+    data = sequence(work, max(args.frames + 1, 4))
+    base = baseline_checkout(args.baseline_ref, work)
+    rows = []
+    flows = ["none"] + (["model"] if args.checkpoint is not None else [])
+    for flow in flows:
+        ckpt = args.checkpoint if flow == "model" else None
+        first = run_frames(ROOT, data, flow, "0:1", work, ckpt, args.threads, save=True)
+        many = run_frames(ROOT, data, flow, f"0:{args.frames}", work, ckpt, args.threads)
+        base_frames = "0:1" if flow == "none" else f"0:{min(args.frames, 3)}"
+        old = run_frames(base, data, flow, base_frames, work, ckpt, args.threads, save=True)
+        old_first = old if base_frames == "0:1" else run_frames(base, data, flow, "0:1", work, ckpt, args.threads,
+                                                               save=True)
+        a, b = torch.load(first["volumes"]), torch.load(old_first["volumes"])
+        diff = (a[0] - b[0]).abs()
+        rows.append({"flow": flow, "new": many, "new_first": first, "old": old, "old_first": old_first,
+                     "same": first["sha256"] == old_first["sha256"], "max_tsdf_diff": float(diff.max()),
+                     "voxels_differing": int((diff > 0).sum()), "weights_equal": bool(torch.equal(a[1], b[1]))})
+        for r in (first, old_first):
+            Path(r["volumes"]).unlink()
+    return rows
+
+
 def bench_icp(repeats, o3d):
     root = DATA / "7scenes"
     K = fast.read_intrinsics(root / "camera-intrinsics.txt")
@@ -179,6 +333,34 @@ def bench_icp(repeats, o3d):
     return rows
 
 
+def frame_lines(rows, ref: str) -> list[str]:
+    """Part 1 of the report."""
+    mean = lambda xs: sum(xs) / len(xs)  # noqa: E731
+    lines = ["## Part 1: the pipeline per frame, 256^3 at 3 mm, 640x480", "",
+             f"| flow source | commit {ref} (s/frame) | this code, same frame (s) | ratio | this code, mean of "
+             "frames (s/frame) | frames/s | final volumes |", "| --- | ---: | ---: | ---: | ---: | ---: | --- |"]
+    for r in rows:
+        old, new = mean(r["old"]["walls"]), r["new_first"]["walls"][0]
+        many = r["new"]["walls"]
+        label = ("`--flow none`: KillingFusion to its cap (100 iterations)" if r["flow"] == "none" else
+                 "`--flow model`: FlowNet3D, then 30 Eq. 6-8 iterations")
+        same = ("identical (SHA-256 of TSDF, weight and pose)" if r["same"] else
+                f"differ: {r['voxels_differing']} TSDF voxels, by up to {r['max_tsdf_diff']:.3g}; weights "
+                f"{'equal' if r['weights_equal'] else 'differ'}")
+        lines.append(f"| {label} | {old:.2f} ({len(r['old']['walls'])} frame(s)) | {new:.3f} | {old / new:.0f}x | "
+                     f"{mean(many):.3f} ({len(many)} frames) | {1 / mean(many):.2f} | {same} |")
+    lines += ["", "Per step (s/frame, mean over the frames run; `live_volume` includes the synthetic depth map):", "",
+              "| flow source | code | " + " | ".join(STEPS) + " | band voxels | iterations |",
+              "| --- | --- |" + " ---: |" * (len(STEPS) + 2)]
+    for r in rows:
+        for name, run in ((f"commit {ref}", r["old"]), ("this code", r["new"])):
+            steps = [mean([i[f"time_{s}"] for i in run["infos"]]) for s in STEPS]
+            lines.append(f"| `--flow {r['flow']}` | {name} | " + " | ".join(f"{t:.3f}" for t in steps)
+                         + f" | {mean([i['band_voxels'] for i in run['infos']]):.0f}"
+                         + f" | {mean([i['refine_iterations'] for i in run['infos']]):.0f} |")
+    return lines
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
@@ -186,6 +368,14 @@ def main(argv=None) -> int:
     parser.add_argument("--threads", type=int, default=None,
                         help="torch (and cKDTree) threads; default torch's own choice. On a shared, loaded "
                              "machine 1 avoids the thread pool's spin-waits, which cost 10-20x there")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="FlowNet3D checkpoint (xyz variant) for the `--flow model` frames; without it part 1 "
+                             "times `--flow none` only")
+    parser.add_argument("--baseline-ref", default="fe55ea6", help="the commit this code is timed against in part 1")
+    parser.add_argument("--frames", type=int, default=4, help="live frames this code runs per flow source in part 1")
+    parser.add_argument("--work", type=Path, default=Path("/tmp/recon-benchmark"),
+                        help="sequence, baseline checkout and per-run files of part 1")
+    parser.add_argument("--skip-frames", action="store_true", help="part 2 only")
     args = parser.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -194,34 +384,46 @@ def main(argv=None) -> int:
     except ImportError:  # Open3D is optional: a test/bench extra
         o3d = None
     load_before = os.getloadavg()
-    rows = [*bench_integrate(args.repeats, o3d), bench_refine(args.repeats), *bench_icp(args.repeats, o3d)]
+    started = time.time()
+    frames = [] if args.skip_frames else bench_frames(args)
+    rows = [*bench_integrate(args.repeats, o3d), bench_raycast(args.repeats, o3d), bench_refine(args.repeats),
+            bench_killing(args.repeats), *bench_icp(args.repeats, o3d)]
     load_after = os.getloadavg()
+    command = "python benchmarks/recon.py " + " ".join(argv if argv is not None else sys.argv[1:])
     lines = [
-        "# Reconstruction core: speed (fast vs reference vs Open3D)", "",
-        f"Command: `python benchmarks/recon.py --repeats {args.repeats}"
-        + (f" --threads {args.threads}" if args.threads is not None else "")
-        + f"` (median of {args.repeats} runs after a warm-up; fast and Open3D interleaved, round by round).",
+        "# Reconstruction: speed at 256^3 (this code vs commit " + args.baseline_ref + ", the reference and Open3D)", "",
+        f"Command: `{command}` ({(time.time() - started) / 60:.0f} min; part 2: median of {args.repeats} runs after a "
+        "warm-up, fast and Open3D interleaved, round by round).",
         f"Machine: {platform.platform()}, {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores; "
         f"Python {platform.python_version()}, torch {torch.__version__} ({torch.get_num_threads()} threads), "
         f"NumPy {np.__version__}" + (f", Open3D {o3d.__version__}" if o3d is not None else ", Open3D absent") + ".",
         f"Load average (1, 5, 15 min) before: {', '.join(f'{x:.1f}' for x in load_before)}; after: "
         f"{', '.join(f'{x:.1f}' for x in load_after)} (other jobs share these cores: read the ratios, "
         "which were measured side by side, rather than the absolute times).",
-        "fast runs in float32, the reference in float64.", "",
-        "| task | reference (s) | fast (s) | Open3D (s) | reference / fast | Open3D / fast |",
-        "| --- | ---: | ---: | ---: | ---: | ---: |",
-    ]
+        "fast runs in float32, the reference in float64.", ""]
+    if frames:
+        lines += frame_lines(frames, args.baseline_ref) + [""]
+    lines += ["## Part 2: the core steps", "",
+              "| task | reference (s) | fast (s) | Open3D (s) | reference / fast | Open3D / fast |",
+              "| --- | ---: | ---: | ---: | ---: | ---: |"]
     for r in rows:
         o = r.get("open3d")
         o_time = "" if o is None else f"{o:.4f}"
         o_ratio = "n/a" if o is None else f"{o / r['fast']:.2f}x"
-        lines.append(f"| {r['task']} | {r['reference']:.4f} | {r['fast']:.4f} | {o_time} | "
-                     f"{r['reference'] / r['fast']:.1f}x | {o_ratio} |")
+        ref = r.get("reference")
+        ref_time = "" if ref is None else f"{ref:.4f}"
+        ref_ratio = "n/a" if ref is None else f"{ref / r['fast']:.1f}x"
+        lines.append(f"| {r['task']} | {ref_time} | {r['fast']:.4f} | {o_time} | {ref_ratio} | {o_ratio} |")
     notes = [f"- {r['task']}: {r['note']}" for r in rows if "note" in r]
     lines += ["", "Notes:", *notes,
-              "- Open3D has no counterpart of `refine_field` (the paper's Eq. 6-8).", ""]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines))
+              "- Open3D has no counterpart of `refine_field` (the paper's Eq. 6-8) or KillingFusion; the reference "
+              "is not timed for ray casting and KillingFusion at 256^3 (minutes a call).", ""]
+    if frames:
+        lines += ["Part 1 runs: " + "; ".join(f"`--flow {r['flow']}` on frames {r['new']['frames']} (this code, "
+                                               f"{r['new']['threads']} threads, npoints {r['new']['npoints']}) and "
+                                               f"{r['old']['frames']} (commit {args.baseline_ref})" for r in frames)
+                  + f"; checkpoint `{args.checkpoint}`." if args.checkpoint else ".", ""]
+    write_keeping_findings(args.out, lines)
     print("\n".join(lines))
     return 0
 

@@ -63,7 +63,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--f3d", type=Path, help="FlowNet3D checkpoint (trained with --loss l2)")
     p.add_argument("--f3dpp", type=Path, help="FlowNet3D++ checkpoint (trained with --loss l2+pp+cos)")
-    p.add_argument("--frames", type=int, default=6, help="frames per sequence (default 6)")
+    p.add_argument("--frames", type=int, default=12, help="frames per sequence (default 12)")
     p.add_argument("--sequences", type=int, default=len(SEQUENCES), help="how many of the three sequences")
     p.add_argument("--volume", type=int, default=128, help="voxels per side for the table (default 128)")
     p.add_argument("--voxel", type=float, default=0.004, help="voxel size in metres (default 0.004)")
@@ -123,6 +123,16 @@ def write_report(a, table, timing, seconds, argv) -> None:
     means = [[table[(n, l)]["mesh_error_mm"]["mean"] for n in names if table[(n, l)]] for l in labels]
     lines.append("| **mean** | " + " | ".join(f"**{sum(m) / len(m):.3f}**" if len(m) == len(names) else "-"
                                              for m in means) + " |")
+    lines += ["", "Frames per second of each run (its frame loop: reading the depth map, the flow source and "
+              "`process_frame`, over the live frames; the last row: all the sequences' frames over their time):", "",
+              "| sequence | " + " | ".join(labels) + " |", "|---" * (len(labels) + 1) + "|"]
+    for n in names:
+        lines.append(f"| {n} | " + " | ".join(f"{table[(n, l)]['fps']:.2f}" if table[(n, l)] else "-" for l in labels)
+                     + " |")
+    overall = [[table[(n, l)] for n in names if table[(n, l)]] for l in labels]
+    lines.append("| **all** | " + " | ".join(
+        f"**{sum(len(s['frames']) - 1 for s in runs) / sum(s['seconds'] for s in runs):.2f}**" if runs else "-"
+        for runs in overall) + " |")
     lines += ["", "For orientation, the paper's Table 3 (real KillingFusion data, its own trained models; "
               "no SobolevFusion or oracle rows): Snoopy KF 3.543, KF + FlowNet3D 2.348, KF + FlowNet3D++ 2.297; "
               "Duck 3.896, 3.012, 2.561 mm."]

@@ -449,8 +449,8 @@ class _BandSolver:
         X, Y, Z = self.shape
         coords, flat = self.coords.cpu(), self.flat.cpu()
         r = size // 2
-        lut = torch.full((X * Y * Z,), -1, dtype=torch.int64)                # voxel -> band position
-        lut[flat] = torch.arange(M)
+        lut = torch.full((X * Y * Z,), -1, dtype=torch.int32)                # voxel -> band position
+        lut[flat] = torch.arange(M, dtype=torch.int32)
         n = torch.tensor(self.shape).view(3, 1)
         lo = torch.clamp(-coords, min=-r)                                     # (3, M) offsets that stay inside
         hi = torch.clamp(n - 1 - coords, max=r)
@@ -465,7 +465,7 @@ class _BandSolver:
             chunk = max(1, (1 << 20) // dflat.numel())
             for m0 in range(0, rows.numel(), chunk):
                 rr = rows[m0:m0 + chunk]
-                pos = lut[flat[rr, None] + dflat]                             # (m, K') band position or -1
+                pos = lut[flat[rr, None] + dflat].long()                      # (m, K') band position or -1
                 keep = pos >= 0
                 counts[rr] = keep.sum(dim=1)
                 parts.append((rr, pos, keep, weights))

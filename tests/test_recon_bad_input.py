@@ -88,7 +88,8 @@ CASES = (
     + [("fuse", dict(phi_g=PHI, w_g=VOL[1], phi_l=PHI, w_l=VOL[1]), a, v) for a, v in
        [("w_l", -np.ones((6, 6, 6))), ("phi_l", PHI[:, :5]), ("w_g", np.zeros((6, 6, 6, 1)))]]
     + [(solver, dict(phi_live=PHI, phi_global=PHI), a, v) for solver in ("killing_fusion", "sobolev_fusion")
-       for a, v in [("phi_global", PHI[:, :, :5]), ("v0", FIELD[:5]), ("step", -0.1), ("trunc_voxels", 0.0)]]
+       for a, v in [("phi_global", PHI[:, :, :5]), ("v0", FIELD[:5]), ("step", -0.1), ("trunc_voxels", 0.0),
+                    ("band_union_only", 1), ("band_union_only", "yes")]]
     + [("killing_energy_grad", dict(u=FIELD), "u", FIELD[..., 0])]
     + [("point_to_plane_icp", dict(src=np.ones((10, 3)), dst=np.ones((10, 3)), dst_normals=np.ones((10, 3))), a, v)
        for a, v in [("dst_normals", np.ones((9, 3))), ("src", np.zeros((0, 3))), ("dst", np.full((10, 3), np.nan)),
