@@ -17,7 +17,7 @@ import trimesh
 from ._checks import as_int, as_points, as_positive, as_tensor, check_finite
 from .camera import check_depth, check_intrinsics, check_pose
 
-_RAY_CHUNK = 16  # ray-marching samples evaluated together per ray
+_RAY_CHUNK = 8  # sample pairs evaluated together per ray in each step of the march
 
 
 def empty_volume(shape, dtype=torch.float32, device=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -193,19 +193,27 @@ def _tile_table(proj: _Projection):
 
 
 def _range_extremes(hi, lo, r0, r1, c0, c1):
-    """Max of `hi` and min of `lo` over the inclusive tile rectangles [r0, r1] x [c0, c1] (sparse tables)."""
+    """Max of `hi` and min of `lo` over the inclusive tile rectangles [r0, r1] x [c0, c1] (sparse tables:
+    the extremes over every 2^a x 2^b window, each level from the one below by the extreme of two
+    shifted copies, and each rectangle covered by four windows)."""
     out_hi = torch.empty(r0.shape, dtype=torch.float64)
     out_lo = torch.empty(r0.shape, dtype=torch.float64)
     la = torch.floor(torch.log2((r1 - r0 + 1).double())).long()
     lb = torch.floor(torch.log2((c1 - c0 + 1).double())).long()
-    pool = torch.nn.functional.max_pool2d
     level = la * 64 + lb
+    rows = {0: (hi, lo)}                                                      # a -> extremes over 2^a x 1 windows
     for key in torch.unique(level).tolist():
         a, b = divmod(key, 64)
         sel = torch.nonzero(level == key).squeeze(1)
+        while max(rows) < a:                                                  # 2^(a+1) rows: two 2^a windows
+            m = max(rows)
+            h, l = rows[m]
+            rows[m + 1] = (torch.maximum(h[:-(1 << m)], h[1 << m:]), torch.minimum(l[:-(1 << m)], l[1 << m:]))
+        level_hi, level_lo = rows[a]
+        for j in range(b):                                                    # then 2^b columns likewise
+            level_hi = torch.maximum(level_hi[:, :-(1 << j)], level_hi[:, 1 << j:])
+            level_lo = torch.minimum(level_lo[:, :-(1 << j)], level_lo[:, 1 << j:])
         size = (1 << a, 1 << b)
-        level_hi = pool(hi[None, None], size, stride=1)[0, 0]                 # max over each 2^a x 2^b window
-        level_lo = -pool(-lo[None, None], size, stride=1)[0, 0]
         ra, rb = r0[sel], r1[sel] - size[0] + 1                               # two overlapping windows per axis
         ca, cb = c0[sel], c1[sel] - size[1] + 1
         out_hi[sel] = torch.stack([level_hi[ra, ca], level_hi[ra, cb], level_hi[rb, ca], level_hi[rb, cb]]).amax(0)
@@ -663,23 +671,23 @@ def _raycast(tsdf, weight, K, T, height, width, origin, voxel_size, blocks):
     n_pairs = torch.where(inside_slab, n_pairs, torch.zeros_like(n_pairs))
     # Sample pairs whose second sample cannot be <= 0 are skipped (exactly: they are never crossings).
     k_first, n_pairs = _crossing_range(_surface_cells(tsdf, weight, blocks), K, T, height, width, t_near, n_pairs,
-                                       step, origin, voxel_size)
+                                       step, origin, voxel_size, o, d)
     values = tsdf.reshape(-1)
     observed = weight.reshape(-1)
     steps = torch.tensor(_corner_steps(tsdf.shape), device=tsdf.device)
     t_hit = torch.full((d.shape[0],), math.nan, dtype=tsdf.dtype, device=tsdf.device)
     active = torch.nonzero(n_pairs > k_first).squeeze(1)                      # rays still marching
-    start = 0
+    k_next = k_first[active]                                                  # each one's next pair
     n_samples = _RAY_CHUNK + 1
     offsets = torch.arange(n_samples, device=tsdf.device, dtype=tsdf.dtype)
     while active.numel():
-        k = k_first[active, None] + (start + offsets)                         # (A, S) sample numbers
+        k = k_next[:, None] + offsets                                         # (A, S) sample numbers
         t = t_near[active, None] + k * step                                   # (A, S)
         p = (o + t[..., None] * d[active, None] - origin) / voxel_size        # (A, S, 3) voxel coords
         base, _, frac = _cell(p.reshape(-1, 3), tsdf.shape)
         at = (base[:, None] + steps).view(-1)                                 # (A S 8,) the cells' corners
         f = _interpolate(values.index_select(0, at).view(-1, 8, 1), frac)[:, 0].reshape(t.shape)  # as _trilinear
-        ok = (observed.index_select(0, at) > 0).view(-1, 8).all(dim=1).reshape(t.shape)  # all 8 observed
+        ok = (observed.index_select(0, at).view(-1, 8).amin(dim=1) > 0).reshape(t.shape)  # all 8 observed
         pair = k[:, :-1]                                                      # pair number of (s, s + 1)
         crossing = ok[:, :-1] & ok[:, 1:] & (f[:, :-1] > 0) & (f[:, 1:] <= 0) & (pair < n_pairs[active, None])
         any_hit = crossing.any(dim=1)
@@ -688,9 +696,9 @@ def _raycast(tsdf, weight, K, T, height, width, origin, voxel_size, blocks):
         s = first[rows]
         fa, fb = f[rows, s], f[rows, s + 1]
         t_hit[active[rows]] = t[rows, s] + step * fa / (fa - fb)
-        start += _RAY_CHUNK
-        keep = ~any_hit & (n_pairs[active] > k_first[active] + start)
-        active = active[keep]
+        k_next = k_next + _RAY_CHUNK
+        keep = ~any_hit & (n_pairs[active] > k_next)
+        active, k_next = active[keep], k_next[keep]
     points = torch.full((d.shape[0], 3), math.nan, dtype=tsdf.dtype, device=tsdf.device)
     normals = torch.full_like(points, math.nan)
     hit = torch.isfinite(t_hit)
@@ -734,32 +742,37 @@ def _surface_cells(tsdf, weight, blocks) -> torch.Tensor:
     return torch.stack([cell // (ny * nz), (cell // nz) % ny, cell % nz], dim=1)
 
 
-def _crossing_range(cells, K, T, height, width, t_near, n_pairs, step: float, origin, voxel_size: float):
+_GROW = 1.0 + 1.0 / 16  # voxels each side of a cell: the one-voxel reach of a cell's corners, and rounding
+
+
+def _crossing_range(cells, K, T, height, width, t_near, n_pairs, step: float, origin, voxel_size: float, o, d):
     """Per ray, the sample pairs `k_first <= k < n_end` that can hold the first zero crossing.
 
     A pair (k, k + 1) is a crossing only if F(t_{k+1}) <= 0 with all 8 corners observed, so one of
     those corners is an observed voxel with TSDF <= 0 and the sample lies within one voxel of it:
     inside one of the `cells` (`(C, 3)` indices of _RAY_CELL^3 cells) that hold such voxels, grown by
-    one voxel (and half a voxel more for rounding). Each grown cell is splatted into the image: a ray
-    through a pixel centre meets the
+    one voxel (and 1/16 voxel more for the rounding of the samples' positions, ~1e-5 voxel). Each grown
+    cell is splatted into the image: a ray through a pixel centre meets the
     box only inside the box's projection, which lies in the rectangle of its 8 corners' projections
     (widened by a pixel; the whole image when a corner is not in front of the camera), and only at
-    distances between the box's nearest and farthest points from the camera (widened by a voxel). Per
-    pixel the union of its blocks' distance intervals is bounded by their smallest start and largest
-    end; pairs whose second sample lies outside (one more sample each way) are never crossings, so
+    distances where the pixel's ray (`o + t d`, the march's own rays) passes through the box (the slab
+    test in float64; for a box seen from everywhere, between its nearest and farthest points, widened
+    by a voxel). Per pixel the union of its cells' intervals is bounded by their smallest start and
+    largest end; pairs whose second sample lies outside (one more sample each way) are never crossings, so
     skipping them leaves the first crossing, and the sample positions `t_near + k step`, as they are:
     the result is the half-voxel march's, bit for bit, with samples only near the surface. Returns
     `(k_first, n_end)` as float tensors `(R,)`; rays meeting no block get `k_first = n_end`.
     """
     dt, dev = t_near.dtype, t_near.device
     idx = cells.to(torch.float64)                                             # (B, 3) cell indices
+    camera, rays = o, d
     lo_all = torch.full((height * width,), math.inf, dtype=torch.float64)
     hi_all = torch.full((height * width,), -math.inf, dtype=torch.float64)
     if idx.shape[0]:
         Kd, Td, o = K.detach().cpu().double(), T.detach().cpu().double(), origin.detach().cpu().double()
         vs = float(voxel_size)
-        lo = o + (idx * _RAY_CELL - 1.5) * vs                                 # grown boxes, world (B, 3)
-        hi = o + ((idx + 1) * _RAY_CELL - 1 + 1.5) * vs
+        lo = o + (idx * _RAY_CELL - _GROW) * vs                               # grown boxes, world (B, 3)
+        hi = o + ((idx + 1) * _RAY_CELL - 1 + _GROW) * vs
         bits = torch.tensor(_BITS, dtype=torch.float64)
         corners = lo[:, None] + bits[None] * (hi - lo)[:, None]               # (B, 8, 3)
         R, t = Td[:3, :3], Td[:3, 3]
@@ -791,8 +804,11 @@ def _crossing_range(cells, K, T, height, width, t_near, n_pairs, step: float, or
             which = torch.repeat_interleave(small, area)
             local = torch.arange(int(area.sum())) - torch.repeat_interleave(torch.cumsum(area, 0) - area, area)
             pix = (r0[which] + local // w[which]) * width + c0[which] + local % w[which]
-            lo_all.scatter_reduce_(0, pix, near[which], "amin")
-            hi_all.scatter_reduce_(0, pix, far[which], "amax")
+            t_in, t_out, ok = _slab(camera.detach().cpu().double(), rays.detach().cpu().double()[pix],
+                                    lo[which], hi[which])
+            meets = ok & (t_in <= t_out) & (t_out >= 0)
+            lo_all.scatter_reduce_(0, pix[meets], t_in[meets], "amin")
+            hi_all.scatter_reduce_(0, pix[meets], t_out[meets], "amax")
     lo_all, hi_all = lo_all.to(dev), hi_all.to(dev)
     miss = ~torch.isfinite(lo_all)
     t_lo = torch.where(miss, torch.zeros_like(lo_all), lo_all).to(dt)

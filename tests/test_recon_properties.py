@@ -7,6 +7,8 @@ differences of its energy (each stencil, the Killing divergence part and the sig
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -433,3 +435,21 @@ def test_gradient_at_voxels_is_the_gradient_volume_bit_for_bit(float32):
     phi = torch.from_numpy(rng.uniform(-1, 1, size=(5, 2, 7))).to(torch.float32 if float32 else torch.float64)
     voxels = torch.stack(torch.meshgrid(*(torch.arange(n) for n in phi.shape), indexing="ij"), dim=-1)
     assert torch.equal(_gradient_at(phi, voxels), _sdf_gradient(phi))
+
+
+def test_depth_extremes_over_tile_rectangles_are_the_direct_ones():
+    """fast.tsdf._range_extremes (the integration's culling: max and min depth over rectangles of tiles,
+    from sparse tables built level by level) equals the extremes taken rectangle by rectangle."""
+    from fast.tsdf import _range_extremes
+    g = torch.Generator().manual_seed(0)
+    hi = torch.randn(37, 53, generator=g, dtype=torch.float64)
+    lo = torch.randn(37, 53, generator=g, dtype=torch.float64)
+    hi[torch.rand(37, 53, generator=g) < 0.3] = -math.inf                     # tiles without depth
+    r0 = torch.randint(0, 37, (500,), generator=g)
+    r1 = torch.minimum(r0 + torch.randint(0, 37, (500,), generator=g), torch.tensor(36))
+    c0 = torch.randint(0, 53, (500,), generator=g)
+    c1 = torch.minimum(c0 + torch.randint(0, 53, (500,), generator=g), torch.tensor(52))
+    got_hi, got_lo = _range_extremes(hi, lo, r0, r1, c0, c1)
+    boxes = list(zip(r0.tolist(), r1.tolist(), c0.tolist(), c1.tolist()))
+    assert torch.equal(got_hi, torch.stack([hi[a:b + 1, c:d + 1].max() for a, b, c, d in boxes]))
+    assert torch.equal(got_lo, torch.stack([lo[a:b + 1, c:d + 1].min() for a, b, c, d in boxes]))
