@@ -19,7 +19,7 @@ from .tsdf import (_cell_lines, _from_lines, _lines, _shaped_volume, _trilinear,
                    check_max_weight, check_volume, finite_range)
 
 _SLAB = 1 << 18        # voxels per pass of the band test (a few MiB of temporaries)
-_BAND_CHUNK = 1 << 13  # band voxels iterated together (their temporaries and phi's cells stay in the L2 cache)
+_BAND_CHUNK = 1 << 15  # band voxels iterated together (fewer, larger passes: measured 1.4x faster than 2^13)
 
 
 def voxel_grid(shape, like: torch.Tensor) -> torch.Tensor:
