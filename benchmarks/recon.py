@@ -267,18 +267,19 @@ def bench_frames(args) -> list[dict]:
     flows = ["none"] + (["model"] if args.checkpoint is not None else [])
     for flow in flows:
         ckpt = args.checkpoint if flow == "model" else None
-        first = run_frames(ROOT, data, flow, "0:1", work, ckpt, args.threads, save=True)
-        many = run_frames(ROOT, data, flow, f"0:{args.frames}", work, ckpt, args.threads)
-        base_frames = "0:1" if flow == "none" else f"0:{min(args.frames, 3)}"
-        old = run_frames(base, data, flow, base_frames, work, ckpt, args.threads, save=True)
-        old_first = old if base_frames == "0:1" else run_frames(base, data, flow, "0:1", work, ckpt, args.threads,
-                                                               save=True)
-        a, b = torch.load(first["volumes"]), torch.load(old_first["volumes"])
+        many = run_frames(ROOT, data, flow, f"0:{args.frames}", work, ckpt, args.threads, save=flow == "model")
+        if flow == "none":                                                    # the old solver: minutes a frame
+            first = run_frames(ROOT, data, flow, "0:1", work, ckpt, args.threads, save=True)
+            old = run_frames(base, data, flow, "0:1", work, ckpt, args.threads, save=True)
+        else:                                                                 # the same frames, the same volumes
+            first = many
+            old = run_frames(base, data, flow, f"0:{args.frames}", work, ckpt, args.threads, save=True)
+        a, b = torch.load(first["volumes"]), torch.load(old["volumes"])
         diff = (a[0] - b[0]).abs()
-        rows.append({"flow": flow, "new": many, "new_first": first, "old": old, "old_first": old_first,
-                     "same": first["sha256"] == old_first["sha256"], "max_tsdf_diff": float(diff.max()),
+        rows.append({"flow": flow, "new": many, "old": old, "compared": old["frames"],
+                     "same": first["sha256"] == old["sha256"], "max_tsdf_diff": float(diff.max()),
                      "voxels_differing": int((diff > 0).sum()), "weights_equal": bool(torch.equal(a[1], b[1]))})
-        for r in (first, old_first):
+        for r in {id(first): first, id(old): old}.values():
             Path(r["volumes"]).unlink()
     return rows
 
@@ -337,19 +338,25 @@ def frame_lines(rows, ref: str) -> list[str]:
     """Part 1 of the report."""
     mean = lambda xs: sum(xs) / len(xs)  # noqa: E731
     lines = ["## Part 1: the pipeline per frame, 256^3 at 3 mm, 640x480", "",
-             f"| flow source | commit {ref} (s/frame) | this code, same frame (s) | ratio | this code, mean of "
-             "frames (s/frame) | frames/s | final volumes |", "| --- | ---: | ---: | ---: | ---: | ---: | --- |"]
+             f"| flow source | commit {ref} (s/frame) | this code, the same frames (s/frame) | ratio | this code, "
+             "all its frames (s/frame) | frames/s | frames/s after the first frame | final volumes |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]
     for r in rows:
-        old, new = mean(r["old"]["walls"]), r["new_first"]["walls"][0]
-        many = r["new"]["walls"]
+        n = len(r["old"]["walls"])
+        old, walls = mean(r["old"]["walls"]), r["new"]["walls"]
+        same_frames = mean(walls[:n])
         label = ("`--flow none`: KillingFusion to its cap (100 iterations)" if r["flow"] == "none" else
                  "`--flow model`: FlowNet3D, then 30 Eq. 6-8 iterations")
-        same = ("identical (SHA-256 of TSDF, weight and pose)" if r["same"] else
-                f"differ: {r['voxels_differing']} TSDF voxels, by up to {r['max_tsdf_diff']:.3g}; weights "
-                f"{'equal' if r['weights_equal'] else 'differ'}")
-        lines.append(f"| {label} | {old:.2f} ({len(r['old']['walls'])} frame(s)) | {new:.3f} | {old / new:.0f}x | "
-                     f"{mean(many):.3f} ({len(many)} frames) | {1 / mean(many):.2f} | {same} |")
-    lines += ["", "Per step (s/frame, mean over the frames run; `live_volume` includes the synthetic depth map):", "",
+        frames = f"frames {r['compared'][1]}-{r['compared'][-1]}" if n > 1 else f"frame {r['compared'][1]}"
+        same = (f"identical after {frames} (SHA-256 of TSDF, weight and pose)" if r["same"] else
+                f"differ after {frames}: {r['voxels_differing']} TSDF voxels, by up to {r['max_tsdf_diff']:.3g}; "
+                f"weights {'equal' if r['weights_equal'] else 'differ'}")
+        later = f"{1 / mean(walls[1:]):.2f}" if len(walls) > 1 else "-"
+        lines.append(f"| {label} | {old:.2f} ({n} frame{'s' if n > 1 else ''}) | {same_frames:.3f} | "
+                     f"{old / same_frames:.0f}x | {mean(walls):.3f} ({len(walls)} frames) | {1 / mean(walls):.2f} | "
+                     f"{later} | {same} |")
+    lines += ["", "Per step (s/frame, mean over the frames run; `live_volume` includes the synthetic depth map; "
+              "the first frame includes one-off costs such as the network's first call):", "",
               "| flow source | code | " + " | ".join(STEPS) + " | band voxels | iterations |",
               "| --- | --- |" + " ---: |" * (len(STEPS) + 2)]
     for r in rows:
@@ -358,6 +365,9 @@ def frame_lines(rows, ref: str) -> list[str]:
             lines.append(f"| `--flow {r['flow']}` | {name} | " + " | ".join(f"{t:.3f}" for t in steps)
                          + f" | {mean([i['band_voxels'] for i in run['infos']]):.0f}"
                          + f" | {mean([i['refine_iterations'] for i in run['infos']]):.0f} |")
+    lines += ["", "Per frame (s): " + "; ".join(
+        f"`--flow {r['flow']}` commit {ref} " + ", ".join(f"{w:.3f}" for w in r["old"]["walls"])
+        + ", this code " + ", ".join(f"{w:.3f}" for w in r["new"]["walls"]) for r in rows) + "."]
     return lines
 
 
