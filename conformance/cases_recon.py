@@ -161,6 +161,10 @@ def field_cases():
         ("refine_field", "observed_only", dict(phi_live=live, phi_global=canon, v0=np.zeros(shape + (3,)),
                                                weight_live=w_l, weight_global=w_g)),
         ("refine_field", "zero_iterations", dict(phi_live=live, phi_global=canon, v0=field, iterations=0)),
+        ("refine_field", "normalised_units", dict(phi_live=live, phi_global=canon, v0=np.zeros(shape + (3,)),
+                                                  iterations=5, trunc_voxels=1.0)),   # Eq. 7 on phi as given
+        ("refine_field", "two_voxel_truncation", dict(phi_live=live, phi_global=canon, v0=0.3 * field,
+                                                      iterations=5, trunc_voxels=2.0)),  # rate alpha s^2
         ("warp_volume", "random_field", dict(phi=live, v=field)),
         ("warp_volume", "field_leaves_the_volume", dict(phi=live, v=field * 8.0)),
         ("fuse", "weights", dict(phi_g=canon, w_g=w_g, phi_l=live, w_l=w_l)),
@@ -178,6 +182,12 @@ def field_cases():
         ("sobolev_fusion", "small_kernel", dict(phi_live=sphere_tsdf(small, (2.6, 2.4, 2.5), 1.8),
                                                 phi_global=sphere_tsdf(small, (2.3, 2.5, 2.6), 1.8),
                                                 iterations=4, lam=0.2, kernel_size=3, min_update=0.0)),
+        ("sobolev_fusion", "level_set_variant", dict(phi_live=sphere_tsdf(small, (2.6, 2.4, 2.5), 1.8),
+                                                     phi_global=sphere_tsdf(small, (2.3, 2.5, 2.6), 1.8),
+                                                     iterations=5, omega_smooth=0.0, omega_s=0.2, min_update=0.0)),
+        ("sobolev_fusion", "strong_smoothing", dict(phi_live=sphere_tsdf(small, (2.6, 2.4, 2.5), 1.8),
+                                                    phi_global=sphere_tsdf(small, (2.3, 2.5, 2.6), 1.8),
+                                                    iterations=5, omega_smooth=1.0, min_update=0.0)),
         # a band (truncation 2 voxels) that leaves out the volume's corners, where the field is held at v0
         *[(fn, name, dict(phi_live=sphere_tsdf(banded, (4.7, 4.4, 5.2), 2.6, 2.0),
                           phi_global=sphere_tsdf(banded, (4.3, 4.6, 5.0), 2.6, 2.0), trunc_voxels=2.0,

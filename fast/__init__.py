@@ -22,7 +22,7 @@ from .tsdf import (
 from .refine import band_mask, fuse, refine_energy, refine_energy_grad, refine_field, warp_volume
 from .baselines import (
     data_energy, data_energy_grad, killing_energy, killing_energy_grad, killing_fusion, level_set_energy,
-    level_set_energy_grad, sobolev_fusion, sobolev_kernel, solver_band,
+    level_set_energy_grad, smoothness_energy, smoothness_energy_grad, sobolev_fusion, sobolev_kernel, solver_band,
 )
 # --- depth-frame files (fast.data.io)
 from .data.io import read_depth, read_intrinsics, read_mask, read_pose, write_depth

@@ -93,6 +93,16 @@ def _killing_grad(u, omega_k, gamma):
     return 2.0 * omega_k * grad
 
 
+def smoothness_energy(u, omega=0.2) -> torch.Tensor:
+    """SobolevFusion's Tikhonov term omega/2 * sum ||J||_F^2 = killing_energy(u, omega / 2, gamma=0)."""
+    return killing_energy(u, 0.5 * omega, 0.0)
+
+
+def smoothness_energy_grad(u, omega=0.2) -> torch.Tensor:
+    """omega sum_b D_b^T D_b u ~ -omega Laplacian u."""
+    return killing_energy_grad(u, 0.5 * omega, 0.0)
+
+
 def level_set_energy(phi_live, u, omega_s=0.2, target=1.0) -> torch.Tensor:
     """omega_s / 2 * sum (|grad phi_live(x + u)| - target)^2, central-difference gradient interpolated."""
     phi_live = check_volume(phi_live, "phi_live")
@@ -591,19 +601,25 @@ def _killing_band(shape, flat, sample, canonical, v0, iterations, step, omega_k,
     return ub.T, info
 
 
-def _sobolev_band(shape, flat, sample, canonical, v0, iterations, step, omega_s, lam, kernel_size, scale, min_update):
-    """SobolevFusion on the band `flat` (`_BandSolver`'s inputs): `(u on B (M, 3), info)`."""
+def _sobolev_band(shape, flat, sample, canonical, v0, iterations, step, omega_smooth, omega_s, lam, kernel_size, scale,
+                  min_update):
+    """SobolevFusion on the band `flat` (`_BandSolver`'s inputs): `(u on B (M, 3), info)`. The smoothness
+    term is the Killing rows with omega_k = omega_smooth / 2, gamma = 0 (`smoothness_energy`)."""
     solver = _BandSolver(shape, flat, sample, canonical, scale, omega_s)
     P = solver.smoothing_matrix(sobolev_kernel(lam, kernel_size))
-    u = _band_field(solver, v0)                                               # (3, M)
-    g = torch.empty_like(u)
+    shell, cols, coefs, C = solver.killing_rows(0.5 * omega_smooth, 0.0)
+    u = _band_field(solver, v0, shell)                                        # (3, C)
+    M = solver.M
+    flat_u = u.view(-1)
+    g = torch.empty((3, M), dtype=u.dtype, device=u.device)
 
     def gradient(u, out):
-        solver.data_level_set(u, g)
+        solver.data_level_set(u[:, :M], g)
+        g.add_((flat_u.index_select(0, cols.view(-1)).view(cols.shape) * coefs).sum(dim=1).view(3, M))  # E_smooth
         out.copy_((P @ g.T.contiguous()).T)                                   # [S * g]_B
         return out
 
-    ub, info = _descend_band(u, gradient, solver.M, iterations, step, min_update)
+    ub, info = _descend_band(u, gradient, M, iterations, step, min_update)
     return ub.T, info
 
 
@@ -616,11 +632,11 @@ def killing_fusion_band(shape, flat, sample, canonical, iterations=100, step=0.1
                          as_positive(min_update, "min_update", allow_zero=True))
 
 
-def sobolev_fusion_band(shape, flat, sample, canonical, iterations=100, step=0.1, omega_s=0.2, lam=0.1,
-                         kernel_size=7, trunc_voxels=4, min_update=0.01):
+def sobolev_fusion_band(shape, flat, sample, canonical, iterations=100, step=0.1, omega_smooth=0.2, lam=0.1,
+                        kernel_size=7, trunc_voxels=4, min_update=0.01, omega_s=0.0):
     """`sobolev_fusion` (band rule, v0 = 0) on a band given by its voxels and samplers."""
     return _sobolev_band(shape, flat, sample, canonical, None, as_int(iterations, "iterations", low=0),
-                         as_positive(step, "step"), omega_s, as_positive(lam, "lam"),
+                         as_positive(step, "step"), omega_smooth, omega_s, as_positive(lam, "lam"),
                          as_int(kernel_size, "kernel_size", low=1), as_positive(trunc_voxels, "trunc_voxels"),
                          as_positive(min_update, "min_update", allow_zero=True))
 
@@ -721,9 +737,12 @@ class _Smoother:
         return out.copy_(torch.fft.irfftn(spectrum, s=self.size, dim=(1, 2, 3))[:, :X, :Y, :Z])
 
 
-def sobolev_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omega_s=0.2, lam=0.1,
-                   kernel_size=7, trunc_voxels=4, min_update=0.01, return_info=False, band_union_only=True):
-    """Sobolev gradient flow: u <- u - step * S * (grad E_data + grad E_level), S the 7^3 kernel.
+def sobolev_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omega_smooth=0.2, lam=0.1,
+                   kernel_size=7, trunc_voxels=4, min_update=0.01, return_info=False, band_union_only=True,
+                   omega_s=0.0):
+    """Sobolev gradient flow: u <- u - step * S * (grad E_data + grad E_smooth + grad E_level), S the 7^3
+    kernel, E_smooth Tikhonov smoothing of weight `omega_smooth`, E_level of weight `omega_s`
+    (`reference.sobolev_fusion`).
 
     `band_union_only` (default): the gradient set to 0 outside the band B, smoothed, and applied on B
     alone (`u` held at `v0` elsewhere), with the smoothing read on B a sparse matrix (`_BandSolver`).
@@ -735,8 +754,8 @@ def sobolev_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omeg
         lam = as_positive(lam, "lam")
         kernel_size = as_int(kernel_size, "kernel_size", low=1)
         flat, sample, canonical = _problem(phi_live, phi_global, _union_band(phi_live, phi_global))
-        ub, info = _sobolev_band(phi_live.shape, flat, sample, canonical, v0, iterations, step, omega_s, lam,
-                                 kernel_size, scale, min_update)
+        ub, info = _sobolev_band(phi_live.shape, flat, sample, canonical, v0, iterations, step, omega_smooth,
+                                 omega_s, lam, kernel_size, scale, min_update)
         u = _dense(flat, ub, v0, phi_live)
         return (u, info) if return_info else u
     psi_l, psi_g, u, iterations, step, min_update = _start(phi_live, phi_global, v0, trunc_voxels,
@@ -744,8 +763,9 @@ def sobolev_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omeg
     sample = _Sampler(psi_l, psi_g, omega_s)
     smooth = _Smoother(sobolev_kernel(lam, kernel_size, psi_l.dtype, psi_l.device), psi_l.shape)
     g = torch.empty_like(u)
+    buf = torch.empty((2,) + tuple(u.shape[1:]), dtype=u.dtype, device=u.device)  # (2, X, Y, Z)
 
     def gradient(u, out):
-        return smooth(sample(u, g), out)
+        return smooth(_add_killing_grad(u, sample(u, g), 0.5 * omega_smooth, 0.0, buf), out)  # + E_smooth
 
     return _descend(u, gradient, iterations, step, min_update, return_info)

@@ -159,7 +159,8 @@ def refine(phi_n, w_n, phi_g, w_g, config: PipelineConfig, baseline: str | None 
     band = band_mask(phi_n, phi_g, w_n, w_g)                                        # (X, Y, Z) bool
     before = float(refine_energy(phi_n, phi_g, zero, band))
     if baseline is None:
-        v = refine_field(phi_n, phi_g, zero, config.refine_iterations, config.refine_step, w_n, w_g)
+        v = refine_field(phi_n, phi_g, zero, config.refine_iterations, config.refine_step, w_n, w_g,
+                         trunc_voxels=config.trunc_voxels)
         iterations = config.refine_iterations
     else:
         solver = {"killing": killing_fusion, "sobolev": sobolev_fusion}[baseline]
@@ -301,7 +302,8 @@ class Reconstruction:
         zero = torch.zeros((band.numel(), 3), dtype=self.dtype, device=self.device)
         before = float(band_energy(phi_n, target, x.T, zero))
         if baseline is None:
-            vb = descend_band(phi_n, target, x, zero.T.clone(), cfg.refine_iterations, cfg.refine_step)
+            vb = descend_band(phi_n, target, x, zero.T.clone(), cfg.refine_iterations,
+                              cfg.refine_step * cfg.trunc_voxels ** 2)   # refine_field's rate
             flat, values, iterations = band, vb.T, cfg.refine_iterations
             at_band = values
         else:                                                                 # observed_only, read through a sampler

@@ -140,24 +140,26 @@ def _band_grad(live: torch.Tensor, target: torch.Tensor, x: torch.Tensor, v: tor
     return (value - target) * grad                                            # (3, M)
 
 
-def refine_field(phi_live, phi_global, v0, iterations=30, step=0.1, weight_live=None, weight_global=None):
-    """Eq. 7: v <- v - step * E'(v), a fixed number of iterations over the band; returns the new field."""
+def refine_field(phi_live, phi_global, v0, iterations=30, step=0.1, weight_live=None, weight_global=None,
+                 trunc_voxels=4):
+    """Eq. 7 on the voxel-distance TSDFs psi = trunc_voxels * phi: v <- v - step * trunc_voxels^2 * E'(v),
+    a fixed number of iterations over the band; returns the new field (`reference.refine_field`)."""
     mask, phi_live, phi_global = _checked_band(phi_live, phi_global, weight_live, weight_global)
     v = check_field(v0, phi_live, "v0").clone(memory_format=torch.contiguous_format)
     iterations = as_int(iterations, "iterations", low=0)
-    step = as_positive(step, "step")
+    rate = as_positive(step, "step") * as_positive(trunc_voxels, "trunc_voxels") ** 2   # Eq. 7 on psi = s phi
     flat, x = _band(mask)                                                     # (M,), (3, M) band voxels
     rows = v.view(-1, 3)
     vb = descend_band(phi_live, phi_global.reshape(-1).index_select(0, flat), x.to(phi_live.dtype),
-                       rows.index_select(0, flat).T.contiguous(), iterations, step)
+                       rows.index_select(0, flat).T.contiguous(), iterations, rate)
     rows.index_copy_(0, flat, vb.T)
     return v
 
 
 def descend_band(phi_live, target, x, vb, iterations: int, step: float) -> torch.Tensor:
     """Eq. 7 on M band voxels: coordinates `x` `(3, M)`, phi_global there `(M,)`, field `vb` `(3, M)`
-    (updated and returned); points along the last axis, so every elementwise step runs over
-    contiguous values."""
+    (updated and returned), `step` the rate on phi as given (`refine_field` passes alpha
+    trunc_voxels^2); points along the last axis, so every elementwise step runs over contiguous values."""
     for c in range(0, x.shape[1], _BAND_CHUNK):                               # voxels evolve independently: all the
         s = slice(c, c + _BAND_CHUNK)                                         # iterations of a cache-sized chunk
         xc, tc, vc = x[:, s], target[s], vb[:, s]                             # at a time

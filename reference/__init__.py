@@ -31,7 +31,8 @@ _EXPORTS = {
              "trilinear_derivative", "trilinear_sample"),
     "refine": ("band_mask", "fuse", "refine_energy", "refine_energy_grad", "refine_field", "warp_volume"),
     "baselines": ("data_energy", "data_energy_grad", "killing_energy", "killing_energy_grad", "killing_fusion",
-                  "level_set_energy", "level_set_energy_grad", "sobolev_fusion", "sobolev_kernel", "solver_band"),
+                  "level_set_energy", "level_set_energy_grad", "smoothness_energy", "smoothness_energy_grad",
+                  "sobolev_fusion", "sobolev_kernel", "solver_band"),
     "pipeline_config": ("PipelineConfig",),
 }
 _MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}

@@ -7,8 +7,9 @@ the tests), so gradient descent provably descends.
 
 Units. KillingFusion's level-set term asks for :math:`|\nabla\phi| = 1`: a signed *distance*. The solvers
 therefore run on :math:`\psi = \text{trunc\_voxels} \cdot \phi` (distances in voxels, unit gradient in the
-band) with voxel-unit warps, so that step 0.1 means what it does in the papers. (On the normalised
-TSDF the same terms need the target :math:`1 / \text{trunc\_voxels}`; `level_set_energy` takes it.)
+band) with voxel-unit warps, so that step 0.1 means what it does in the papers; `refine_field`
+(Eq. 6-8) descends in the same units (docs/SPECIFICATION.md, section 10). (On the normalised TSDF the
+same terms need the target :math:`1 / \text{trunc\_voxels}`; `level_set_energy` takes it.)
 
 Stopping. An update is about step x (misalignment in voxels), so a rule of "largest update < 0.1
 voxel" (docs/SPECIFICATION.md, KillingFusion and SobolevFusion) would stop
@@ -121,6 +122,22 @@ def killing_energy_grad(u, omega_k=0.5, gamma=0.1) -> np.ndarray:
         for b in range(3):
             grad[..., a] += _forward_diff_adjoint(J[..., a, b] + gamma * J[..., b, a], b)  # D_b^T (D_b u_a + g D_a u_b)
     return 2.0 * omega_k * grad
+
+
+def smoothness_energy(u, omega=0.2) -> float:
+    r"""SobolevFusion's motion regulariser, Tikhonov smoothing of the field:
+
+    .. math:: E_{smooth} = \tfrac{\omega}{2} \sum_{\mathbf x} \|J_{\mathbf u}\|_F^2
+              = E_{Killing}(\mathbf u;\ \omega_k = \omega / 2,\ \gamma = 0)
+
+    (the same forward differences and border as `killing_energy`).
+    """
+    return killing_energy(u, 0.5 * omega, 0.0)
+
+
+def smoothness_energy_grad(u, omega=0.2) -> np.ndarray:
+    r"""Exact gradient of `smoothness_energy`: :math:`\omega \sum_b D_b^\top D_b \mathbf u \approx -\omega \Delta \mathbf u`."""
+    return killing_energy_grad(u, 0.5 * omega, 0.0)
 
 
 # --- level-set term ---------------------------------------------------------------------------------
@@ -246,24 +263,30 @@ def sobolev_kernel(lam=0.1, size=7) -> np.ndarray:
     return s / s.sum()
 
 
-def sobolev_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omega_s=0.2, lam=0.1,
-                   kernel_size=7, trunc_voxels=4, min_update=0.01, return_info=False, band_union_only=True):
-    r"""SobolevFusion: the Sobolev gradient flow of :math:`E_{data} + E_{level}` (weight 0.2, lambda 0.1).
+def sobolev_fusion(phi_live, phi_global, v0=None, iterations=100, step=0.1, omega_smooth=0.2, lam=0.1,
+                   kernel_size=7, trunc_voxels=4, min_update=0.01, return_info=False, band_union_only=True,
+                   omega_s=0.0):
+    r"""SobolevFusion: the Sobolev gradient flow of :math:`E_{data} + E_{smooth}` (weight 0.2, lambda 0.1).
 
     .. math:: \mathbf u(\mathbf x) \leftarrow \mathbf u(\mathbf x) - \alpha\, \Big(S * \big[\nabla E_{data}
-              + \nabla E_{level}\big]_B\Big)(\mathbf x), \quad \mathbf x \in B,
+              + \nabla E_{smooth} + \nabla E_{level}\big]_B\Big)(\mathbf x), \quad \mathbf x \in B,
               \qquad S = (I - \lambda\Delta)^{-1} \text{ as a } 7^3 \text{ kernel (`sobolev_kernel`)}
 
-    with :math:`[\mathbf g]_B` the gradient set to 0 outside the band B of `solver_band` (`u` held at
-    `v0` there; B is every voxel with `band_union_only=False`). The convolution extends the border
-    (nearest). Units, start and stopping as `killing_fusion`.
+    :math:`E_{smooth}` is `smoothness_energy` with weight `omega_smooth`, as LevelSetFusion-Python's
+    SobolevFusion minimises it (data + Tikhonov 0.2, no level-set term); `omega_s` weights
+    KillingFusion's level-set term, 0 by default (`omega_smooth=0, omega_s=0.2` is this project's
+    SobolevFusion before 2026-12-18). :math:`[\mathbf g]_B` is the gradient set to 0 outside the band B
+    of `solver_band` (`u` held at `v0` there; B is every voxel with `band_union_only=False`). The
+    convolution extends the border (nearest). Units, start and stopping as `killing_fusion`
+    (docs/SPECIFICATION.md, section 10, for LevelSetFusion-Python's stopping rule).
     """
     psi_l, psi_g, u, band, iterations, step, min_update = _start(phi_live, phi_global, v0, trunc_voxels,
                                                                  iterations, step, min_update, band_union_only)
     S = sobolev_kernel(lam, kernel_size)
 
     def gradient(u):
-        g = (data_energy_grad(psi_l, psi_g, u) + level_set_energy_grad(psi_l, u, omega_s, 1.0)) * band[..., None]
+        g = (data_energy_grad(psi_l, psi_g, u) + smoothness_energy_grad(u, omega_smooth)
+             + level_set_energy_grad(psi_l, u, omega_s, 1.0)) * band[..., None]
         return np.stack([scipy.ndimage.convolve(g[..., a], S, mode="nearest") for a in range(3)], axis=-1)
 
     return _descend(u, gradient, band, iterations, step, min_update, return_info)

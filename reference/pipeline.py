@@ -188,7 +188,8 @@ def refine(phi_n, w_n, phi_g, w_g, config: PipelineConfig, baseline: str | None 
     band = band_mask(phi_n, phi_g, w_n, w_g)
     before = refine_energy(phi_n, phi_g, zero, band)
     if baseline is None:
-        v = refine_field(phi_n, phi_g, zero, config.refine_iterations, config.refine_step, w_n, w_g)
+        v = refine_field(phi_n, phi_g, zero, config.refine_iterations, config.refine_step, w_n, w_g,
+                         trunc_voxels=config.trunc_voxels)
         iterations = config.refine_iterations
     else:
         solver = {"killing": killing_fusion, "sobolev": sobolev_fusion}[baseline]

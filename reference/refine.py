@@ -89,9 +89,17 @@ def _refine_grad(phi_live, phi_global, grad_live, v, mask, band=None) -> np.ndar
     return out
 
 
-def refine_field(phi_live, phi_global, v0, iterations=30, step=0.1, weight_live=None, weight_global=None):
-    r"""Paper Eq. 7: gradient descent :math:`\mathbf v^{(k+1)} = \mathbf v^{(k)} - \alpha E'(\mathbf v^{(k)})` on Eq. 6.
+def refine_field(phi_live, phi_global, v0, iterations=30, step=0.1, weight_live=None, weight_global=None,
+                 trunc_voxels=4):
+    r"""Paper Eq. 7: gradient descent :math:`\mathbf v^{(k+1)} = \mathbf v^{(k)} - \alpha E'(\mathbf v^{(k)})` on Eq. 6,
+    with Eq. 6 taken on the TSDFs in voxel distances :math:`\psi = s\,\phi`, :math:`s` = `trunc_voxels`:
 
+    .. math:: \mathbf v \leftarrow \mathbf v - \alpha \big(\psi_n(\mathbf x + \mathbf v) - \psi_{global}(\mathbf x)\big)
+              \nabla\psi_n(\mathbf x + \mathbf v) = \mathbf v - \alpha s^2 E'_\phi(\mathbf v)
+
+    the units of the KillingFusion / SobolevFusion baselines, so that one `step` means the same in all
+    three (docs/SPECIFICATION.md, section 10). `trunc_voxels=1` descends on the normalised TSDF as
+    given (this project's convention before 2026-12-18, :math:`s^2` = 16 times weaker at 4 voxels).
     A fixed number of iterations (the paper benchmarks with 30, alpha = 0.1), over the band
     (module docstring). `v0` is `(X, Y, Z, 3)` in voxel units; returns the refined field.
     """
@@ -99,11 +107,12 @@ def refine_field(phi_live, phi_global, v0, iterations=30, step=0.1, weight_live=
     v = check_field(v0, phi_live.shape, "v0").copy()
     iterations = as_int(iterations, "iterations", low=0)
     step = as_positive(step, "step")
+    rate = step * as_positive(trunc_voxels, "trunc_voxels") ** 2  # alpha s^2: Eq. 7 on psi = s phi
     mask = band_mask(phi_live, phi_global, weight_live, weight_global)
     grad_live = sdf_gradient(phi_live)  # the live volume is fixed; only where it is sampled moves
     band = np.argwhere(mask).astype(np.float64)
     for _ in range(iterations):
-        v = v - step * _refine_grad(phi_live, phi_global, grad_live, v, mask, band)
+        v = v - rate * _refine_grad(phi_live, phi_global, grad_live, v, mask, band)
     return v
 
 

@@ -177,10 +177,11 @@ def test_refine_field_is_the_whole_volume_descent_on_its_band(impl, seed):
     w_l = (rng.uniform(size=shape) < 0.8).astype(float)
     w_g = (rng.uniform(size=shape) < 0.8).astype(float)
     v0 = rng.uniform(-0.3, 0.3, size=shape + (3,))
-    got = _call(impl, "refine_field", live, canon, v0, iterations=5, step=0.3, weight_live=w_l, weight_global=w_g)
+    got = _call(impl, "refine_field", live, canon, v0, iterations=5, step=0.3, weight_live=w_l, weight_global=w_g,
+                trunc_voxels=2.0)
     v = v0.copy()
-    for _ in range(5):
-        v = v - 0.3 * _call(impl, "refine_energy_grad", live, canon, v)
+    for _ in range(5):                         # Eq. 7 on psi = 2 phi: the rate on phi is 0.3 * 2^2
+        v = v - (0.3 * 2.0 ** 2) * _call(impl, "refine_energy_grad", live, canon, v)
     band = reference.band_mask(live, canon, w_l, w_g)
     assert 0 < band.sum() < band.size
     np.testing.assert_allclose(got[band], v[band], atol=1e-10)

@@ -52,8 +52,10 @@ def test_reference_and_fast_pipelines_agree(arm, flow):
     np.testing.assert_allclose(fas.weight.numpy(), ref.weight, atol=1e-7)
     for key in ("energy_before", "energy_after", "icp_rmse", "band_voxels", "refine_iterations"):
         np.testing.assert_allclose(info_f[key], info_r[key], rtol=1e-6, err_msg=key)
-    if flow:  # the Eq. 6-8 refinement lowers Eq. 6 (the baseline at its default step need not: see README)
-        assert info_r["energy_after"] < 0.8 * info_r["energy_before"]
+    if flow:  # the Eq. 6-8 refinement lowers Eq. 6 (the baseline at its default step need not: see README);
+        # at alpha 0.1 on voxel distances it oscillates where the band meets unobserved voxels, so by less
+        # than the weaker step on the normalised TSDF did (docs/SPECIFICATION.md, section 10)
+        assert info_r["energy_after"] < 0.9 * info_r["energy_before"]
 
 
 @pytest.mark.parametrize("flow", ["oracle", "zero", "killing", "sobolev"])

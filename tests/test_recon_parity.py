@@ -121,6 +121,10 @@ def killing_inputs(rng):
     return dict(u=_field(rng, _shape(rng))), dict(omega_k=0.5, gamma=float(rng.uniform(0, 1)))
 
 
+def smoothness_inputs(rng):
+    return dict(u=_field(rng, _shape(rng))), dict(omega=float(rng.uniform(0.05, 1.0)))
+
+
 def warp_inputs(rng):
     live, _ = _sphere_pair(rng, _shape(rng))
     return dict(phi=live, v=_field(rng, live.shape, 2.0)), {}
@@ -167,6 +171,8 @@ TABLE = [
     ("level_set_energy_grad", level_inputs, True),
     ("killing_energy", killing_inputs, True),
     ("killing_energy_grad", killing_inputs, True),
+    ("smoothness_energy", smoothness_inputs, True),
+    ("smoothness_energy_grad", smoothness_inputs, True),
     ("warp_volume", warp_inputs, True),
     ("fuse", fuse_inputs, True),
     ("killing_fusion", solver_inputs, True),

@@ -339,6 +339,21 @@ def test_level_set_gradient_matches_finite_differences(impl):
               lambda x: call("level_set_energy_grad", psi, x, 0.2, 1.0), u, rng, n_checks=25)
 
 
+@path
+def test_smoothness_term_is_tikhonov_and_its_gradient_matches_finite_differences(impl):
+    """SobolevFusion's E_smooth = omega/2 sum ||J||_F^2 with forward differences (zero past the last
+    voxel), written out here independently of the Killing term it is computed from."""
+    rng = np.random.default_rng(6)
+    shape = (6, 7, 5)
+    u = _fd_field(rng, shape)
+    call = PATHS[impl]
+    diffs = [np.diff(u[..., a], axis=b, append=u[..., a].take([-1], axis=b)) for a in range(3) for b in range(3)]
+    want = 0.5 * 0.3 * sum(float(np.sum(d ** 2)) for d in diffs)
+    assert float(call("smoothness_energy", u, 0.3)) == pytest.approx(want, rel=1e-12)
+    _fd_check(lambda x: float(call("smoothness_energy", x, 0.3)),
+              lambda x: call("smoothness_energy_grad", x, 0.3), u, rng, n_checks=25)
+
+
 def test_sobolev_kernel_inverts_the_operator():
     for impl in ("reference", "fast"):
         s = _np(__import__(impl).sobolev_kernel(0.1, 7))
