@@ -1,6 +1,6 @@
 """The shape of the paper's Table 3 on generated deforming sequences, and the pipeline's frame rate.
 
-    python benchmarks/reconstruction.py --f3d runs/.../xyz-l2-s0/best.pt --f3dpp runs/.../xyz-l2+pp+cos-s0/best.pt
+    python benchmarks/reconstruction.py            # the shipped flownet3d-xyz and flownet3dpp-xyz
 
 For each sequence of `fast.data.sequences` (arm bending, bar twisting, sheet waving) it runs
 `python -m fast.reconstruct` with every flow source and reports the mean distance of the canonical
@@ -61,14 +61,18 @@ def run_one(data: Path, out: Path, extra: list[str], common: list[str], reuse: b
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--f3d", type=Path, help="FlowNet3D checkpoint (trained with --loss l2)")
-    p.add_argument("--f3dpp", type=Path, help="FlowNet3D++ checkpoint (trained with --loss l2+pp+cos)")
+    p.add_argument("--f3d", default="flownet3d-xyz",
+                   help="FlowNet3D: a shipped model name, .npz or checkpoint (default %(default)s, trained with --loss l2)")
+    p.add_argument("--f3dpp", default="flownet3dpp-xyz",
+                   help="FlowNet3D++: a shipped model name, .npz or checkpoint (default %(default)s, --loss l2+pp+cos)")
     p.add_argument("--frames", type=int, default=12, help="frames per sequence (default 12)")
     p.add_argument("--sequences", type=int, default=len(SEQUENCES), help="how many of the three sequences")
     p.add_argument("--volume", type=int, default=128, help="voxels per side for the table (default 128)")
     p.add_argument("--voxel", type=float, default=0.004, help="voxel size in metres (default 0.004)")
     p.add_argument("--downsample", type=int, default=2, help="pixel step for the table (default 2)")
     p.add_argument("--baseline-step", type=float, default=None, help="override the baselines' step")
+    p.add_argument("--refine-step", type=float, default=None,
+                   help="override Eq. 7's step (0.1 / trunc^2 = 0.00625: the normalised TSDF's units)")
     p.add_argument("--timing-volume", type=int, default=256, help="volume of the timing run (0: skip)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--reuse", action="store_true",
@@ -79,6 +83,8 @@ def main(argv=None) -> int:
     common = ["--volume", str(a.volume), "--voxel", str(a.voxel), "--downsample", str(a.downsample)]
     if a.baseline_step is not None:
         common += ["--baseline-step", str(a.baseline_step)]
+    if a.refine_step is not None:
+        common += ["--refine-step", str(a.refine_step)]
     table, started = {}, time.time()
     for shape, motion in SEQUENCES[:a.sequences]:
         name = f"{shape}-{motion}"

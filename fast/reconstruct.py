@@ -87,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trunc", type=float, default=d.trunc_voxels, help="truncation in voxels (default %(default)s)")
     p.add_argument("--refine-iterations", type=int, default=d.refine_iterations,
                    help="Eq. 7 steps per frame (default %(default)s, the paper's benchmark setting)")
+    p.add_argument("--refine-step", type=float, default=d.refine_step,
+                   help="alpha of Eq. 7 on the TSDF in voxel distances (default %(default)s, the paper's; "
+                        "divide by trunc^2 for the normalised TSDF's units)")
     p.add_argument("--baseline-iterations", type=int, default=d.baseline_iterations,
                    help="iteration cap of the baseline solver (default %(default)s)")
     p.add_argument("--baseline-step", type=float, default=d.baseline_step,
@@ -254,7 +257,7 @@ def run(args) -> dict:
                          f"trained with python -m fast.train --input xyz")
     npoints = args.npoints if args.npoints is not None else trained_npoints or PipelineConfig.npoints  # trained density
     cfg = PipelineConfig(volume=args.volume, voxel_size=args.voxel, trunc_voxels=args.trunc,
-                         refine_iterations=args.refine_iterations, baseline=args.baseline,
+                         refine_iterations=args.refine_iterations, refine_step=args.refine_step, baseline=args.baseline,
                          baseline_iterations=args.baseline_iterations, baseline_step=args.baseline_step,
                          icp_max_distance=args.icp_max_distance,
                          scale=tuple(args.scale) if args.scale else None, npoints=npoints, seed=args.seed)
