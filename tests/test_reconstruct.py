@@ -22,7 +22,9 @@ def bar(tmp_path_factory):
 
 def test_oracle_run_writes_mesh_csv_pictures_and_prints_the_error(bar, tmp_path, capsys):
     out = tmp_path / "oracle"
-    assert reconstruct.main([str(bar), "--flow", "oracle", "--out", str(out), *SMALL]) == 0
+    # at 16 mm voxels and every 8th pixel the default step (0.1 on voxel distances) overshoots at the
+    # band's edges and can raise Eq. 6 (docs/SPECIFICATION.md, section 10); a quarter of it descends
+    assert reconstruct.main([str(bar), "--flow", "oracle", "--out", str(out), "--refine-step", "0.025", *SMALL]) == 0
     captured = capsys.readouterr()
     printed = captured.out
     assert "mean error" in printed and " mm" in printed and "symmetric" in printed  # both directions named

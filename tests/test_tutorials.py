@@ -190,19 +190,18 @@ def test_08_flow_integrator_refinement(tmp_path, monkeypatch):
     ns = run_tutorial("08_flow_integrator_refinement.py", tmp_path, monkeypatch)
     r = ns["results"]
     e = r["energy"]
-    for name, curve in e.items():
+    for curve in e.values():
         assert len(curve) == ns["iterations"] + 1
-        assert curve[-1] < 0.8 * curve[0], name               # Eq. 7 lowers Eq. 6
-    assert e["exact flow"][0] < e["flow with error"][0] < e["no flow"][0]     # the flow does most of the work
-    assert e["exact flow"][-1] < e["flow with error"][-1] < e["no flow"][-1]
-    assert e["no flow"][-1] > 3 * e["flow with error"][-1]    # 30 local steps cannot replace the flow
-    assert np.abs(ns["fields"]["no flow"]).max() < 1.0        # the refined field stays under a voxel
+    for name in ("no flow", "flow with error"):               # Eq. 7 lowers Eq. 6 where the flow left work
+        assert e[name][-1] < 0.9 * e[name][0], name
+    assert e["exact flow"][0] < e["flow with error"][0] < e["no flow"][0]     # the flow starts it lower
     assert r["chain_gap"] == 0.0
     assert r["slope_fd"] < 0 and r["slope_eq8"] < 0           # -E' is a descent direction
     assert 0.5 < r["slope_fd"] / r["slope_eq8"] < 2.0
     err = r["errors"]
     assert err["exact flow|before"] < err["no flow|before"]
-    assert err["no flow|after"] < err["no flow|before"]
+    assert err["no flow|after"] < 0.5 * err["no flow|before"]      # a strong descent from no flow
+    assert err["flow with error|after"] < err["flow with error|before"]
     assert_figures(tmp_path, "08_refinement.png")
 
 

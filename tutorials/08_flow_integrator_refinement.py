@@ -109,7 +109,10 @@ for name, (synthetic, _) in live_volumes.items():
 # Refinement runs over the voxels inside both truncation bands (where both volumes carry distance
 # information), from $\mathbf v = 0$: the scene flow's work is already in $\phi_n$. We call
 # `refine_field` one iteration at a time to record Eq. 6 after each; one call with 30 iterations
-# gives the same field.
+# gives the same field. The descent runs on the TSDFs in voxel distances, $\psi = s\,\phi$ with
+# $s$ = `trunc_voxels` = 4, the units of the KillingFusion and SobolevFusion baselines, so the paper's
+# $\alpha = 0.1$ is a rate of $\alpha s^2 = 1.6$ on the normalised $\phi$ (`trunc_voxels=1` descends
+# on $\phi$ as given, 16 times more slowly).
 
 # %%
 iterations, step = pick(30, 30), 0.1
@@ -155,13 +158,17 @@ print(f"dE along -E': finite difference {slope_fd:.4f}, Eq. 8 {slope_eq8:.4f}")
 # surface (`mesh_error`: distances from the reconstructed vertices to the true surface), with and
 # without refinement.
 #
-# Reading the numbers (8 mm voxels under `TUTORIAL_SMALL`, 4 mm at full size): the flow does most of
-# the work. It starts refinement from an energy an order of magnitude lower, and after the same 30
-# iterations the energy is still about ten times lower than from no flow: Eq. 7 is a local descent,
-# its field stays under a voxel, and it cannot find a deformation of several voxels by itself (the
-# local minima the paper points at when it starts from a deep scene flow instead of KillingFusion's
-# zero field). Refinement lowers the surface error in every case; with an imperfect flow it removes
-# part of what the flow left.
+# Reading the numbers (8 mm voxels under `TUTORIAL_SMALL`, 4 mm at full size). The flow starts the
+# refinement from an energy one to two orders of magnitude lower than no flow. At the paper's step
+# on voxel distances the descent is strong: from no flow it moves voxels by up to a few voxels and
+# lowers the surface error several times over (under `TUTORIAL_SMALL`: 4.4 mm to 0.7 mm), more than
+# it gains after an imperfect flow. It is not monotone everywhere: with the exact flow, Eq. 6 *rises*
+# over the 30 steps (1.3 to 5.5 under `TUTORIAL_SMALL`) while the surface error stays where it was.
+# The voxels that overshoot lie at the band's edge, where the central-difference gradient of
+# $\phi_n$ reads an unobserved neighbour (TSDF 1) and reaches a voxel's worth of TSDF per voxel, so
+# that $\alpha s^2 |\nabla\phi_n|^2$ approaches the descent's stability limit of 2. The old units
+# (`trunc_voxels=1`, 16 times slower) lower Eq. 6 in all three cases but leave most of a
+# several-voxel deformation in place.
 
 # %%
 errors = {}
