@@ -2,9 +2,10 @@
 
 Real libraries differ from the protocol in a handful of well-known ways (tie order, ``<`` or ``<=`` at
 the radius, nearest-first or index order in a ball, the sampling order of FPS, the centre of a normal's
-PCA, the TSDF measured along the ray, voxel-corner or voxel-centre origins, meshing unobserved cubes,
-the faces' winding). `diagnose` looks at a failing output and returns one sentence naming the
-difference and the protocol's rule, or None; `compare.compare` appends it to the failure message, so
+PCA, the TSDF measured along the ray, voxel-corner or voxel-centre origins, meshing unobserved cubes
+or the cubes next to the observed ones, the faces' winding). `diagnose` looks at a failing output and
+returns one sentence naming the difference and the protocol's rule, or None; `compare.compare`
+appends it to the failure message, so
 ``ball_query(at_radius): got 3 at index (0, 0), reference 0, tolerance exact; point 3 lies exactly at
 the radius ...``. A diagnosis only explains: it never turns a failure into a pass.
 """
@@ -219,12 +220,30 @@ def extract_mesh(got, want, kw):
         "vertices half a voxel off (a voxel-corner origin): the protocol's voxel (i, j, k) has its centre at "
         "origin + (i, j, k) voxel_size": lambda: reference.extract_mesh(kw["tsdf"], kw["weight"], np.asarray(
             kw["origin"], np.float64) + 0.5 * s, s)[0],
+        "those of the cubes one voxel below the observed ones (scikit-image's mask set at each observed cube's "
+        "lower corner; scikit-image reads a cube's mask at its upper corner, (i+1, j+1, k+1) for the cube "
+        "(i..i+1, j..j+1, k..k+1))": lambda: _lower_corner_mask_vertices(kw),
     }
     for text, alt in candidates.items():
         verts = alt()
         if _same_vertex_set(got[0], verts, s) and not _same_vertex_set(want[0], verts, s):
             return f"the port's vertices are {text}"
     return None
+
+
+def _lower_corner_mask_vertices(kw):
+    import skimage.measure
+
+    tsdf, observed = np.asarray(kw["tsdf"], np.float64), np.asarray(kw["weight"]) > 0
+    nx, ny, nz = observed.shape
+    mask = np.zeros_like(observed)
+    mask[:-1, :-1, :-1] = np.logical_and.reduce([observed[a:nx - 1 + a, b:ny - 1 + b, c:nz - 1 + c]
+                                                 for a in (0, 1) for b in (0, 1) for c in (0, 1)])
+    try:
+        verts = skimage.measure.marching_cubes(tsdf, level=0.0, mask=mask)[0]
+    except (ValueError, RuntimeError):                  # nothing to mesh
+        return np.zeros((0, 3))
+    return np.asarray(kw["origin"], np.float64) + verts * float(kw["voxel_size"])
 
 
 def _unmasked_vertices(kw):

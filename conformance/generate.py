@@ -4,7 +4,9 @@ Runs the reference on every input of `conformance.cases.golden_inputs` (fixed se
 ``conformance/cases/<function>.npz`` per function. ``--check`` regenerates in memory and compares
 with the stored files instead, exiting non-zero if the reference or the inputs have drifted from
 them (run it after changing the reference: a changed golden output is a change of the contract and
-belongs in PROTOCOL.md).
+belongs in PROTOCOL.md). ``--only FUNCTION`` (repeatable) builds, checks or writes only that function's
+cases, and writes no weights: a change of one function rewrites one file, whatever the last bits of
+the others do on this machine's BLAS.
 """
 from __future__ import annotations
 
@@ -21,10 +23,12 @@ from .cases import golden_inputs, model_weights
 from .store import CASES_DIR, Case, load, load_weights, save, save_weights
 
 
-def build(weights: dict) -> dict[str, list[Case]]:
-    """function -> its golden cases with the reference's outputs."""
+def build(weights: dict, only: set[str] | None = None) -> dict[str, list[Case]]:
+    """function -> its golden cases with the reference's outputs (of the functions in `only`, if given)."""
     by_fn: dict[str, list[Case]] = defaultdict(list)
     for fn, name, kwargs, meta in golden_inputs(weights):
+        if only is not None and fn not in only:
+            continue
         output = getattr(reference, fn)(**kwargs)
         by_fn[fn].append(Case(fn, name, kwargs, output, meta))
     return by_fn
@@ -41,10 +45,10 @@ def _same(a, b) -> bool:
     return a.shape == b.shape and a.dtype.kind == b.dtype.kind and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
 
 
-def check(by_fn: dict[str, list[Case]], directory: Path) -> list[str]:
+def check(by_fn: dict[str, list[Case]], directory: Path, only: set[str] | None = None) -> list[str]:
     """Differences between freshly built cases and the stored ones, as readable lines."""
     problems = []
-    stored_files = {p.stem for p in directory.glob("*.npz")}
+    stored_files = {p.stem for p in directory.glob("*.npz") if only is None or p.stem in only}
     for fn in sorted(set(by_fn) | stored_files):
         if fn not in stored_files:
             problems.append(f"{fn}: no stored cases ({directory / (fn + '.npz')} is missing)")
@@ -69,24 +73,28 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m conformance.generate", description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="compare with the stored cases instead of writing them")
     parser.add_argument("--out", type=Path, default=CASES_DIR, help="directory of the case files (default: %(default)s)")
+    parser.add_argument("--only", action="append", metavar="FUNCTION",
+                        help="only this function's cases, and no weights (repeatable)")
     args = parser.parse_args(argv)
+    only = set(args.only) if args.only else None
     weights = model_weights()
+    by_fn = build(weights, only)
+    if only is not None and only - set(by_fn):
+        parser.error(f"no golden cases of {', '.join(sorted(only - set(by_fn)))}")
     if args.check:
         problems = [f"weights {name}: the stored weights differ from cases.py"
                     for name, (params, config) in weights.items()
-                    if not (args.out / "weights" / f"{name}.npz").exists()
-                    or not _same((params, config), load_weights(name, args.out))]
-        by_fn = build(weights)
-        problems += check(by_fn, args.out)
+                    if only is None and (not (args.out / "weights" / f"{name}.npz").exists()
+                                         or not _same((params, config), load_weights(name, args.out)))]
+        problems += check(by_fn, args.out, only)
         for line in problems:
             print(line)
         n = sum(len(v) for v in by_fn.values())
         print(f"{n} golden cases of {len(by_fn)} functions: "
               + ("up to date" if not problems else f"{len(problems)} difference(s)"))
         return 1 if problems else 0
-    by_fn = build(weights)
     total = 0
-    for name, (params, config) in weights.items():
+    for name, (params, config) in weights.items() if only is None else ():
         path = save_weights(name, params, config, args.out)
         total += path.stat().st_size
         print(f"{path}: FlowNet3D weights ({config.features} variant)")

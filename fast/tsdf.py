@@ -829,13 +829,13 @@ def extract_mesh(tsdf, weight, origin, voxel_size) -> tuple[torch.Tensor, torch.
     tsdf, weight = check_tsdf(tsdf, weight)
     origin, voxel_size = check_grid(origin, voxel_size, tsdf)
     obs = weight > 0
-    cube = torch.zeros_like(obs)
+    cube = torch.zeros_like(obs)  # at each cube's upper corner, where scikit-image reads its mask
     X, Y, Z = obs.shape
-    cube[:-1, :-1, :-1] = torch.stack([obs[a:X - 1 + a, b:Y - 1 + b, c:Z - 1 + c]
-                                       for a in (0, 1) for b in (0, 1) for c in (0, 1)]).all(dim=0)
+    cube[1:, 1:, 1:] = torch.stack([obs[a:X - 1 + a, b:Y - 1 + b, c:Z - 1 + c]
+                                    for a in (0, 1) for b in (0, 1) for c in (0, 1)]).all(dim=0)
     empty = (torch.zeros((0, 3), dtype=tsdf.dtype, device=tsdf.device),
              torch.zeros((0, 3), dtype=torch.int64, device=tsdf.device))
-    values = tsdf[cube]
+    values = tsdf[obs]  # no crossing among the observed voxels: none in an observed cube
     if values.numel() == 0 or values.min() > 0 or values.max() < 0:
         return empty
     try:

@@ -295,11 +295,13 @@ def extract_mesh(tsdf, weight, origin, voxel_size) -> tuple[np.ndarray, np.ndarr
     tsdf, weight = check_tsdf(tsdf, weight)
     origin, voxel_size = check_grid(origin, voxel_size)
     observed = weight > 0
-    cube = np.zeros_like(observed)  # cube at lower corner (i, j, k) counts if its 8 corners are observed
-    cube[:-1, :-1, :-1] = np.logical_and.reduce([
+    # scikit-image reads a cube's mask at its upper corner: the cube spanning voxels (i..i+1, j..j+1,
+    # k..k+1) is meshed where cube[i+1, j+1, k+1]; mark it there when its 8 voxels are observed
+    cube = np.zeros_like(observed)
+    cube[1:, 1:, 1:] = np.logical_and.reduce([
         observed[a:observed.shape[0] - 1 + a, b:observed.shape[1] - 1 + b, c:observed.shape[2] - 1 + c]
         for a in (0, 1) for b in (0, 1) for c in (0, 1)])
-    values = tsdf[cube]
+    values = tsdf[observed]  # no crossing among the observed voxels: none in an observed cube
     if values.size == 0 or values.min() > 0 or values.max() < 0:
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
     try:

@@ -57,6 +57,13 @@ def test_mesh_half_a_voxel_off_and_reversed_winding_are_named():
                                                                      (verts, faces[:, ::-1]))
 
 
+def test_mesh_of_the_cubes_below_the_observed_ones_is_named():
+    broken = pytest.importorskip("conformance.broken_ports.mesh_mask_lower_corner")
+    kw = CASES[("extract_mesh", "sphere")].kwargs
+    msg = _message("extract_mesh", "sphere", broken.extract_mesh(**kw))
+    assert "the cubes one voxel below the observed ones" in msg, msg
+
+
 def test_normals_about_the_point_are_named():
     kw = CASES[("estimate_normals", "curved_sheet")].kwargs
     got = diagnose._pca_normals(np.asarray(kw["points"]), kw["k"], np.asarray(kw["viewpoint"]), about_point=True)

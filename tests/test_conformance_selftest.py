@@ -39,6 +39,7 @@ VALUE_MISMATCH = r"{fn}\([^\n]*\): got [^\n]* at index [^\n]*, reference [^\n]*,
 EXPECTED = {
     "cosine_raises_when_static": r"cosine_loss\(all_gt_zero\): raised ZeroDivisionError where it must return",
     "l2_nan_on_empty_mask": r"l2_loss\(mask selects nothing\): returned float where bad input must raise ValueError",
+    "mesh_mask_lower_corner": r"extract_mesh\(sphere\): got shape \(201, 3\) verts, reference shape \(228, 3\)",
 }
 
 #: the convention a broken port follows, as the suite's diagnosis (`conformance.diagnose`) names it in
@@ -49,6 +50,7 @@ DIAGNOSED = {
     "knn_ties_high_index": r"knn\([^\n]*; a tie: points \d+ and \d+ are equally far",
     "fps_random_start": r"farthest_point_sample\([^\n]*; the first index is \d+: the protocol starts at index 0",
     "normals_unoriented": r"estimate_normals\([^\n]*the normal faces away from the viewpoint",
+    "mesh_mask_lower_corner": r"extract_mesh\(sphere\)[^\n]*the cubes one voxel below the observed ones",
 }
 
 

@@ -162,6 +162,59 @@ def test_sphere_tsdf_zero_level_lies_on_the_sphere(impl):
     assert np.mean(np.einsum("ij,ij->i", normal, tri.mean(axis=1) - centre) > 0) > 0.95
 
 
+def _cubes_meshed(verts, faces, origin, vs) -> set:
+    """The cube (lower corner, voxel units) of each triangle: the floor of its centroid (the centroid of
+    a marching-cubes triangle lies inside the cube that produced it)."""
+    centroid = (verts[faces].mean(axis=1) - origin) / vs
+    return {tuple(c) for c in np.floor(centroid).astype(int)}
+
+
+def _cubes_expected(F, Wt) -> set:
+    """Brute force: the cubes whose 8 voxels are observed and whose corners change sign (scikit-image's
+    test, value > 0), one cube at a time."""
+    X, Y, Z = F.shape
+    out = set()
+    for i, j, k in np.ndindex(X - 1, Y - 1, Z - 1):
+        w = Wt[i:i + 2, j:j + 2, k:k + 2]
+        f = F[i:i + 2, j:j + 2, k:k + 2]
+        if (w > 0).all() and (f > 0).any() and not (f > 0).all():
+            out.add((i, j, k))
+    return out
+
+
+@path
+@pytest.mark.parametrize("hole", [None, (0, 0, 0), (5, 6, 4), (2, 3, 1), (3, 0, 4)])
+def test_mesh_covers_exactly_the_fully_observed_cubes(impl, hole):
+    """Every observed cube with a sign change has triangles, no other cube does: one unobserved voxel
+    (`hole`, at a corner, an edge or inside) removes exactly the up to 8 cubes it is a corner of."""
+    call = PATHS[impl]
+    rng = np.random.default_rng(20)
+    F = rng.uniform(-1.0, 1.0, size=(6, 7, 5))
+    Wt = np.ones_like(F)
+    if hole is not None:
+        Wt[hole] = 0.0
+    origin, vs = np.array([0.1, -0.2, 0.3]), 0.25
+    verts, faces = call("extract_mesh", F, Wt, origin, vs)
+    want = _cubes_expected(F, Wt)
+    assert len(want) > 50 and _cubes_meshed(verts, faces, origin, vs) == want
+    if hole is not None:
+        touching = {tuple(np.subtract(hole, d)) for d in np.ndindex(2, 2, 2)}
+        assert not touching & _cubes_meshed(verts, faces, origin, vs)
+
+
+@path
+@pytest.mark.parametrize("corner", [(0, 0, 0), (-1, -1, -1)])
+def test_mesh_of_a_single_negative_corner_voxel(impl, corner):
+    """The only crossing lies in the first (or the last) cube of the volume: it is meshed, by one
+    triangle cutting off that corner."""
+    call = PATHS[impl]
+    F = np.ones((4, 5, 3))
+    F[corner] = -1.0
+    verts, faces = call("extract_mesh", F, np.ones_like(F), np.zeros(3), 1.0)
+    cube = tuple(0 if c == 0 else n - 2 for c, n in zip(corner, F.shape))
+    assert len(faces) == 1 and _cubes_meshed(verts, faces, np.zeros(3), 1.0) == {cube}
+
+
 @path
 def test_raycast_points_lie_on_the_surface_and_give_back_the_depth(impl):
     call = PATHS[impl]

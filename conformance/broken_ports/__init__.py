@@ -19,4 +19,5 @@ BROKEN = {
     "l2_nan_on_empty_mask": "l2_loss",
     "zbuffer_farthest": "project_to_depth",
     "integrate_no_band_skip": "integrate_tsdf",
+    "mesh_mask_lower_corner": "extract_mesh",
 }

@@ -35,18 +35,6 @@ _NEAREST_FIRST = ("{lib} returns the points within the radius nearest first, so 
 _AT_RADIUS = ("{lib} counts a point at exactly the radius as inside (distance <= r), the protocol outside "
               "(squared distance < r^2, strictly, as FlowNet3D's CUDA kernel: the paper's side); the golden "
               "cases `at_radius` and `only_point_on_sphere` put a point on the sphere.")
-_MASK_BUG = ("`reference.extract_mesh` passes scikit-image a mask that marks each fully observed cube at its "
-             "*lower* corner, but scikit-image looks the mask up at the cube's *upper* corner, so the reference "
-             "meshes the cube at (i, j, k) when the cube at (i+1, j+1, k+1) is observed, and never the last layer "
-             "of cubes. {lib} meshes exactly the cubes whose 8 voxels are observed, as PROTOCOL.md says: on the "
-             "golden `sphere` case scikit-image with the mask at the upper corner gives Open3D's mesh exactly "
-             "(228 vertices, 339 faces; the reference has 201 and 312). Reproduction of scikit-image's reading: "
-             "`F = np.ones((3, 3, 3)); F[0, 0, 0] = -1; m = np.zeros((3, 3, 3), bool); m[0, 0, 0] = True; "
-             "skimage.measure.marching_cubes(F, 0, mask=m)` raises \"No surface found\", while `m[1, 1, 1] = True` "
-             "alone meshes the cube at the origin. The analytic sphere passes because its surface stays off the "
-             "border. The fix is one line in `reference/tsdf.py` (mark `cube[:-1, :-1, :-1]` at `[1:, 1:, 1:]`) "
-             "and regenerating the golden cases, outside `conformance/`.")
-
 CAUSES: dict[tuple[str, str], Cause] = {
     ("open3d_port", "knn"): Cause("convention", _TIES.format(lib="Open3D's KDTreeFlann")),
     ("open3d_port", "ball_query"): Cause("convention", _NEAREST_FIRST.format(lib="Open3D's `search_radius_vector_3d`")
@@ -67,7 +55,6 @@ CAUSES: dict[tuple[str, str], Cause] = {
         "that factor to within 1e-6 on every voxel. Besides, Open3D has no weight cap: the `max_weight` cases "
         "raise `NotImplementedError` in the adapter (a missing feature). With the half-voxel origin translated "
         "(Open3D's origin is the volume's corner), no origin difference remains."),
-    ("open3d_port", "extract_mesh"): Cause("reference bug", _MASK_BUG.format(lib="Open3D")),
     ("scipy_port", "knn"): Cause("convention", _TIES.format(lib="`cKDTree.query`")),
     ("scipy_port", "ball_query"): Cause(
         "convention", _AT_RADIUS.format(lib="`cKDTree.query_ball_point`") + " In an empty ball SciPy's nearest "
@@ -99,10 +86,6 @@ CAUSES: dict[tuple[str, str], Cause] = {
         "do: Open3D passes every case); the suite's diagnosis reproduces pcu's normals from that rule to 1e-6. "
         "The protocol's PCA is the paper's side (the normals of the point-to-plane loss, as the reference "
         "pipeline computes them). Orientation towards the viewpoint agrees."),
-    ("skimage_port", "extract_mesh"): Cause(
-        "reference bug", "the adapter places scikit-image's mask where scikit-image reads it (the cube's upper "
-        "corner), so scikit-image meshes the cubes PROTOCOL.md names and agrees with Open3D; the reference does "
-        "not. " + _MASK_BUG.format(lib="scikit-image, so used,")),
     ("pymcubes_port", "extract_mesh"): Cause(
         "convention", "PyMCubes winds its triangles the other way round: their right-hand normals point towards "
         "negative TSDF (into the surface), the protocol's towards positive TSDF (outwards, scikit-image's default "
