@@ -147,6 +147,7 @@ def plot(ratios: dict, path: Path) -> None:
         ax.plot(ep, a.mean(0), color=colour, lw=2.2, label=f"{loss} (mean of {len(runs)} seeds)")
     ax.axhline(1.0, color="k", ls="--", lw=1.2, label="zero flow")
     ax.set_xlabel("epoch")
+    ax.xaxis.set_major_locator(plt.MaxNLocator(integer=True))
     ax.set_ylabel("held-out EPE / zero flow's EPE")
     ax.set_title("Loss ablation on the built-in synthetic data (xyz): thin lines are single seeds")
     ax.grid(alpha=0.3)
