@@ -37,7 +37,10 @@ def main(argv=None) -> int:
 
     import fast
     from fast import reconstruct
-    from fast.frames import open_frames
+    try:
+        from fast.data.frames import open_frames
+    except ImportError:                              # the layout before fast/data/ (commit fe55ea6)
+        from fast.frames import open_frames
     from fast.pipeline import PipelineConfig, Reconstruction, downsample, flownet_flow
 
     if not Path(fast.__file__).resolve().is_relative_to(a.code.resolve()):
