@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from ._checks import as_device, as_int, as_positive
-from ._cli import USER_ERRORS, ArgumentParser
+from ._cli import USER_ERRORS, ArgumentParser, DefaultsHelpFormatter
 from ._files import check_output_folder, output_folder, reading, write_atomic, write_npz
 from .inference import default_npoints, load_model, predict_flow
 from .metrics import scene_flow_metrics
@@ -277,7 +277,7 @@ def open_dataset(root, fmt: str = "auto", npoints: int = 2048, seed: int = 0, tr
 def build_parser() -> argparse.ArgumentParser:
     parser = ArgumentParser(
         prog="python -m fast.evaluate", description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=DefaultsHelpFormatter)
     parser.add_argument("checkpoint", help="the model: a shipped name (flownet3d-xyz, flownet3dpp-xyz), a .npz "
                                            "weights file, or a checkpoint written by `python -m fast.train` "
                                            "(last.pt or best.pt)")

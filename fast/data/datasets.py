@@ -426,7 +426,8 @@ def main(argv=None, progress: bool | None = None) -> int:
     parser.add_argument("root", type=Path, help="folder searched recursively for .npz files")
     parser.add_argument("--normals-k", type=int, default=16, help="neighbours per normal (default 16)")
     parser.add_argument("--cache-dir", type=Path, default=None,
-                        help=f"normals cache (default {default_cache_dir() / 'normals'})")
+                        help="normals cache (default $XDG_CACHE_HOME/flownet3dpp/normals, ~/.cache/flownet3dpp/normals "
+                             "where XDG_CACHE_HOME is unset)")
     parser.add_argument("--npoints", type=int, default=None, help="also fail files with fewer points a frame")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
