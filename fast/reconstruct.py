@@ -6,13 +6,16 @@ Runs the scene-flow integrator (`fast.pipeline`, paper Sec. 3.2) over a depth-fr
 and writes to DIR:
 
 * ``canonical.ply``  the canonical (first-frame) surface, marching cubes of the fused volume, metres;
+  where ``DATA/gt_mesh.ply`` exists its vertices carry ``error.png``'s colours (uchar red, green, blue);
 * ``frames.csv``     one row per live frame: ICP residual (point-to-plane RMSE, m) and inlier fraction,
   refinement energy (Eq. 6) before and after, iterations, and the seconds of each step;
 * ``render.png``     the fused model ray-cast and shaded from the first camera;
 * ``summary.json``   the command, configuration, mean frame rate and, where ``DATA/gt_mesh.ply``
-  exists, the mesh error (mean, median, RMSE in mm; also printed as ``mean error X mm``) with
-  ``error.png``, the model coloured by its distance to the ground truth (as the paper's Fig. 4: blue
-  low, red >= 1 cm) beside the ground truth.
+  exists, the mesh error (mean, median, RMSE in mm, reconstruction to ground truth, and the symmetric
+  mean of both directions; also printed as ``mean error X mm``) with ``error.png``: the reconstructed
+  mesh rendered from the first camera, shaded and coloured by each vertex's distance to the ground
+  truth (yellow on the surface, green, blue, purple at 5 mm, red beyond; a tick every mm), beside
+  the ground-truth mesh.
 
 DIR must be absent or empty (``--overwrite`` replaces a non-empty one, once the new outputs are
 complete); the outputs are written into a fresh folder renamed to DIR at the end, so old and new
@@ -54,7 +57,9 @@ from .data.frames import DepthFrames, open_frames
 from .pipeline import STEPS, PipelineConfig, Reconstruction, downsample, flownet_flow, oracle_flow
 from .tsdf import extract_mesh, mesh_error, raycast
 
-ERROR_RANGE_MM = 10.0          # the colour scale's top (Fig. 4: red = 1 cm or more)
+ERROR_RANGE_MM = 5.0           # the colour scale's top, mm: 1.5 mm and 3 mm get clearly different colours
+ERROR_CMAP = "viridis_r"       # sequential: yellow = on the surface, green, blue, purple = ERROR_RANGE_MM
+ERROR_OVER = "#d62728"         # red: more than ERROR_RANGE_MM off
 CSV_FIELDS = ("frame", "icp_rmse", "icp_fitness", "icp_iterations", "energy_before", "energy_after",
               "refine_iterations", "band_voxels", "live_points", "flow_mean") + tuple(f"time_{s}" for s in STEPS)
 
@@ -174,52 +179,124 @@ def render_png(path: Path, rec: Reconstruction, title: str) -> None:
     plt.close(fig)
 
 
-def error_png(path: Path, rec: Reconstruction, verts: np.ndarray, errors_mm: np.ndarray, gt, title: str) -> None:
-    """Ground truth (shaded, left) and the reconstruction coloured by error (right), from the first camera."""
+def error_colours(errors_mm: np.ndarray) -> np.ndarray:
+    """`(V, 4)` uint8 RGBA of per-vertex errors in mm: `ERROR_CMAP` over [0, `ERROR_RANGE_MM`], `ERROR_OVER`
+    above (the colours of ``error.png`` and of ``canonical.ply``'s vertices)."""
+    import matplotlib
+
+    cmap = matplotlib.colormaps[ERROR_CMAP].with_extremes(over=ERROR_OVER)
+    return np.round(cmap(np.asarray(errors_mm, dtype=np.float64) / ERROR_RANGE_MM) * 255).astype(np.uint8)
+
+
+def object_camera(K: np.ndarray, points: np.ndarray, size: int) -> tuple[np.ndarray, int, int]:
+    """Intrinsics, height and width of a virtual image of the first camera cropped to `points`' projection
+    (padded) and scaled so its longer side has `size` pixels: the object fills the picture."""
+    z = points[:, 2]
+    points = points[z > 1e-6]
+    if len(points) == 0:
+        return K, size, size
+    uv = points[:, :2] / points[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    pad = 0.06 * max(hi - lo) + 1.0
+    lo, hi = lo - pad, hi + pad
+    s = size / max(hi - lo)
+    width, height = (int(np.ceil(x)) for x in (hi - lo) * s)
+    Kv = np.array([[K[0, 0] * s, 0.0, (K[0, 2] - lo[0]) * s], [0.0, K[1, 1] * s, (K[1, 2] - lo[1]) * s],
+                   [0.0, 0.0, 1.0]])
+    return Kv, height, width
+
+
+def render_mesh(verts: np.ndarray, faces: np.ndarray, K: np.ndarray, height: int, width: int,
+                vertex_values: np.ndarray | None = None, light=(0.3, -0.5, -1.0)) -> dict:
+    """Z-buffer rendering of a triangle mesh through `K` (camera at the origin looking down +z): per pixel
+    the nearest triangle (`fast.data.sequences.cast_mesh`), its Lambertian grey level ``shade`` (normal .
+    light, two-sided, the vertex normals interpolated over the triangle; 1 = background) and, where given,
+    `vertex_values` interpolated over the triangle (``value``, NaN = background)."""
+    from .data.sequences import cast_mesh
+
+    hit = cast_mesh(verts, faces, K, height, width)
+    face = hit["face"]
+    seen = face >= 0
+    tri = verts[faces]
+    face_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])          # length = 2 x area
+    _, same = np.unique(verts, axis=0, return_inverse=True)                        # coincident vertices: one normal
+    same = same.reshape(-1)
+    normals = np.zeros((same.max() + 1, 3))
+    for corner in range(3):
+        np.add.at(normals, same[faces[:, corner]], face_normals)                     # area-weighted
+    normals = normals[same] / np.maximum(np.linalg.norm(normals[same], axis=1, keepdims=True), 1e-30)
+    b = hit["bary"][seen]
+    w = np.stack([1 - b[:, 0] - b[:, 1], b[:, 0], b[:, 1]], axis=1)[..., None]      # (P, 3, 1)
+    corners = faces[face[seen]]                                                      # (P, 3)
+    n = (w * normals[corners]).sum(axis=1)
+    light = np.asarray(light, dtype=np.float64) / np.linalg.norm(light)
+    shade = np.ones(face.shape)
+    shade[seen] = np.abs(n @ light) / np.maximum(np.linalg.norm(n, axis=1), 1e-30)
+    value = np.full(face.shape, np.nan)
+    if vertex_values is not None:
+        value[seen] = (w[..., 0] * vertex_values[corners]).sum(axis=1)
+    return {"seen": seen, "shade": shade, "value": value}
+
+
+def error_image(verts: np.ndarray, faces: np.ndarray, errors_mm: np.ndarray, K: np.ndarray, height: int,
+                width: int) -> np.ndarray:
+    """`(H, W, 3)` RGB in [0, 1]: the mesh rendered through `K` (`render_mesh`), each pixel the colour of its
+    interpolated error (`error_colours`) darkened by the shading; white background."""
+    r = render_mesh(verts, faces, K, height, width, errors_mm)
+    rgb = error_colours(np.nan_to_num(r["value"]))[..., :3] / 255.0 * (0.3 + 0.7 * r["shade"])[..., None]
+    rgb[~r["seen"]] = 1.0
+    return rgb
+
+
+def grey_image(verts: np.ndarray, faces: np.ndarray, K: np.ndarray, height: int, width: int) -> np.ndarray:
+    """`(H, W)` grey levels in [0, 1]: the mesh rendered through `K` and shaded; white background."""
+    r = render_mesh(verts, faces, K, height, width)
+    return np.where(r["seen"], 0.15 + 0.8 * r["shade"], 1.0)
+
+
+def error_colorbar(fig, axes):
+    """The colour scale of `error_image` beside `axes`: 0-`ERROR_RANGE_MM` mm, a tick every mm, red beyond."""
+    import matplotlib
+    import matplotlib.pyplot as plt
+
+    cmap = matplotlib.colormaps[ERROR_CMAP].with_extremes(over=ERROR_OVER)
+    sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, ERROR_RANGE_MM))
+    bar = fig.colorbar(sm, ax=axes, fraction=0.04, shrink=0.9, extend="max",
+                       ticks=np.arange(0, ERROR_RANGE_MM + 0.5, 1.0))
+    bar.set_label(f"distance to ground truth, mm (scale 0-{ERROR_RANGE_MM:g} mm; red: over {ERROR_RANGE_MM:g} mm)",
+                  fontsize=8)
+    return bar
+
+
+def error_png(path: Path, rec: Reconstruction, verts: np.ndarray, faces: np.ndarray, errors_mm: np.ndarray,
+              gt, title: str, size: int = 600) -> None:
+    """The ground-truth mesh (shaded grey) beside the reconstructed mesh shaded and coloured by each
+    vertex's distance to the ground truth, both rendered from the first camera and cropped to the
+    object (side by side, or one above the other for a wide object); the colour scale runs over
+    0-`ERROR_RANGE_MM` mm with a tick every mm, `ERROR_OVER` beyond."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from scipy.spatial import cKDTree
 
-    from .data.sequences import cast_mesh
-
-    points, normals = raycast(rec.tsdf, rec.weight, rec.K, torch.eye(4, dtype=rec.dtype, device=rec.device),
-                              rec.height, rec.width, rec.origin, rec.config.voxel_size)
-    points, normals = points.cpu().double().numpy(), normals.cpu().double().numpy()
-    hit = np.isfinite(points[..., 0])
-    err = np.full(hit.shape, np.nan)
-    err[hit] = errors_mm[cKDTree(verts).query(points[hit])[1]]         # each pixel: its nearest vertex's error
-    cmap = plt.get_cmap("jet")
-    colour = cmap(np.clip(np.nan_to_num(err) / ERROR_RANGE_MM, 0, 1))[..., :3] * shade(normals)[..., None]
-    colour[~hit] = 1.0
-    gt_mesh = trimesh.Trimesh(*gt, process=False)
-    K = rec.K.cpu().double().numpy()
-    cast = cast_mesh(gt_mesh.vertices, gt_mesh.faces, K, rec.height, rec.width)
-    gt_normals = np.full(hit.shape + (3,), np.nan)
-    seen = cast["face"] >= 0
-    gt_normals[seen] = gt_mesh.face_normals[cast["face"][seen]]
-    rows, cols = np.nonzero(hit | seen)
-    window = None
-    if rows.size:  # both panels zoomed on the object, the same window, widened to an aspect in [0.75, 1.6]
-        pad = max(8.0, 0.12 * max(np.ptp(rows), np.ptp(cols)))
-        (c0, c1), (r0, r1) = (cols.min() - pad, cols.max() + pad), (rows.min() - pad, rows.max() + pad)
-        w, h = c1 - c0, r1 - r0
-        grow_w, grow_h = max(0.75 * h - w, 0.0) / 2, max(w / 1.6 - h, 0.0) / 2
-        window = (c0 - grow_w, c1 + grow_w, r1 + grow_h, r0 - grow_h)
-    aspect = (window[1] - window[0]) / (window[2] - window[3]) if window else hit.shape[1] / hit.shape[0]
-    fig, axes = plt.subplots(1, 2, figsize=(2 * 3.8 * aspect + 1.2, 4.6), dpi=100)
-    axes[0].imshow(shade(gt_normals), cmap="gray", vmin=0, vmax=1)
-    axes[0].set_title("ground truth (canonical frame)", fontsize=9)
-    im = axes[1].imshow(colour)
-    axes[1].set_title(textwrap.fill(title, int(40 * aspect)), fontsize=9)
+    gt_verts, gt_faces = np.asarray(gt[0], dtype=np.float64), np.asarray(gt[1])
+    K, height, width = object_camera(rec.K.cpu().double().numpy(), np.concatenate([verts, gt_verts]), size)
+    aspect = width / height
+    panel = 5.2                                                     # inches of the panels' longer side
+    if aspect > 1.4:                                                # wide: one above the other
+        fig, axes = plt.subplots(2, 1, figsize=(panel + 1.4, 2 * panel / aspect + 1.2), dpi=size / panel)
+    else:
+        fig, axes = plt.subplots(1, 2, figsize=(2 * panel * min(aspect, 1.0) + 1.4, panel / max(aspect, 1.0) + 0.9),
+                                 dpi=size / panel)
+    axes[0].imshow(grey_image(gt_verts, gt_faces, K, height, width), cmap="gray", vmin=0, vmax=1)
+    axes[0].set_title("ground-truth mesh (canonical frame)", fontsize=9)
+    axes[1].imshow(error_image(verts, faces, errors_mm, K, height, width))
+    axes[1].set_title(textwrap.fill(title, 70), fontsize=9)
     for ax in axes:
-        ax.axis("off")
-        if window:
-            ax.set_xlim(window[0], window[1])
-            ax.set_ylim(window[2], window[3])
-    sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, ERROR_RANGE_MM))
-    fig.colorbar(sm, ax=axes[1], fraction=0.04, label="distance to ground truth (mm)")
-    del im
+        ax.set_xticks([])
+        ax.set_yticks([])
+        for spine in ax.spines.values():
+            spine.set_visible(False)
+    error_colorbar(fig, list(axes))
     write_atomic(path, lambda f: fig.savefig(f, format="png", bbox_inches="tight"))
     plt.close(fig)
 
@@ -316,7 +393,6 @@ def _reconstruct(args, frames, rec, cfg, model, depth_of, gt, device, out: Path)
     verts, faces = verts.cpu().double().numpy(), faces.cpu().numpy()
     if len(faces) == 0:
         raise ValueError("the fused volume has no surface (is the object inside the volume? try --volume / --voxel)")
-    write_atomic(out / "canonical.ply", trimesh.Trimesh(verts, faces, process=False).export(file_type="ply"))
     label = ({"killing": "KillingFusion", "sobolev": "SobolevFusion"}[args.baseline] if args.flow == "none" else
              f"KF + {args.checkpoint.parent.name if args.checkpoint.suffix == '.pt' else args.checkpoint.stem}"
              if args.flow == "model" else
@@ -330,16 +406,21 @@ def _reconstruct(args, frames, rec, cfg, model, depth_of, gt, device, out: Path)
                "fps": len(rows) / elapsed, "step_seconds": step_total,
                "icp_rmse_mm": [r["icp_rmse"] * 1000 for r in rows],
                "energy_before": [r["energy_before"] for r in rows], "energy_after": [r["energy_after"] for r in rows]}
+    colours = None
     if gt is not None:
         err = mesh_error(verts, faces, *gt)
         per_vertex = trimesh.proximity.closest_point(trimesh.Trimesh(*gt, process=False), verts)[1] * 1000
         summary["mesh_error_mm"] = {k: v * 1000 for k, v in err.items()}
-        error_png(out / "error.png", rec, verts, per_vertex, gt,
-                  f"{label}: mean {err['mean'] * 1000:.3f} mm, median {err['median'] * 1000:.3f} mm")
+        colours = error_colours(per_vertex)
+        error_png(out / "error.png", rec, verts, faces, per_vertex, gt,
+                  f"{label}: mean {err['mean'] * 1000:.3f} mm, median {err['median'] * 1000:.3f} mm "
+                  f"(reconstruction to ground truth), symmetric {err['symmetric_mean'] * 1000:.3f} mm")
         print(f"mean error {err['mean'] * 1000:.3f} mm (median {err['median'] * 1000:.3f} mm, "
               f"RMSE {err['rmse'] * 1000:.3f} mm) over {len(verts)} vertices, reconstruction to ground truth; "
               f"symmetric {err['symmetric_mean'] * 1000:.3f} mm (the mean of both directions: high where "
               f"parts of the ground truth were not reconstructed)")
+    mesh = trimesh.Trimesh(verts, faces, vertex_colors=colours, process=False)    # colours: error.png's scale
+    write_atomic(out / "canonical.ply", mesh.export(file_type="ply"))
     write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 
