@@ -30,9 +30,10 @@ which the pipeline's ICP must absorb. Everything is deterministic from ``seed``.
 **Rendering** is exact ray casting: the ray through each pixel centre, :math:`K^{-1}(u, v, 1)^\top`
 (OpenCV convention: x right, y down, z forward, so the ray parameter is the depth), is intersected
 with the triangles whose projected bounding box contains that pixel (a screen-space binning that
-only prunes candidates; the hit is Moller-Trumbore's) and the nearest hit wins. A pixel's hit gives
-the triangle and barycentric coordinates of the surface point it sees, so its canonical position is
-the same barycentric combination of the frame-0 vertices: the ground-truth flow is exact, not matched.
+only prunes candidates; the hit is Moller-Trumbore's, `fast.data.rays`) and the nearest hit wins. A
+pixel's hit gives the triangle and barycentric coordinates of the surface point it sees, so its
+canonical position is the same barycentric combination of the frame-0 vertices: the ground-truth
+flow is exact, not matched.
 The flow is stored relative to the back-projection of the *stored* (millimetre-rounded, optionally
 noisy) depth, so that ``depth_to_points(depth) + flow`` is exactly the canonical surface point.
 """
@@ -52,6 +53,7 @@ from .._checks import as_int, as_positive
 from .._cli import USER_ERRORS, ArgumentParser, fail
 from .._files import output_folder, write_atomic, write_npz
 from .io import write_depth, write_mask  # the format's writers, beside its readers
+from .rays import Triangles, intersect
 
 WIDTH, HEIGHT = 640, 480
 FX = FY = 517.0                 # the KillingFusion Snoopy camera (its release's snoopy_calib.txt)
@@ -184,17 +186,8 @@ def cast_mesh(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, height: in
     pu = lo[pair_face, 0] + local % np.repeat(nu, count)
     pv = lo[pair_face, 1] + local // np.repeat(nu, count)
     d = np.stack([(pu - K[0, 2]) / K[0, 0], (pv - K[1, 2]) / K[1, 1], np.ones(len(pu))], axis=1)  # (P, 3), z = 1
-    v0, e1, e2 = tri[pair_face, 0], tri[pair_face, 1] - tri[pair_face, 0], tri[pair_face, 2] - tri[pair_face, 0]
-    pvec = np.cross(d, e2)                                            # Moller-Trumbore, ray origin 0
-    det = np.einsum("ij,ij->i", e1, pvec)
-    ok = np.abs(det) > 1e-15
-    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-    tvec = -v0
-    b1 = np.einsum("ij,ij->i", tvec, pvec) * inv
-    qvec = np.cross(tvec, e1)
-    b2 = np.einsum("ij,ij->i", d, qvec) * inv
-    t = np.einsum("ij,ij->i", e2, qvec) * inv
-    ok &= (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1) & (t > 1e-6)
+    t, b1, b2 = intersect(np.zeros(3), d, Triangles.from_corners(tri), pair_face, det_eps=1e-15, t_min=1e-6)
+    ok = np.isfinite(t)
     pix = (pv * width + pu)[ok]
     t, b1, b2, face = t[ok], b1[ok], b2[ok], fidx[pair_face[ok]]
     order = np.lexsort((t, pix))                                      # by pixel, nearest first

@@ -13,8 +13,8 @@ to 2 degrees and 0.3 m); flows come out at 0.1-1 m, FlyingThings3D's range.
 Each frame is what the camera *sees*: FlyingThings3D's camera (960 x 540 pixels, f = 1050 px,
 principal point (479.5, 269.5)) casts a ray through the centre of each pixel; the first surface hit
 is that pixel's point (exact ray/triangle intersection, vectorised: with all rays of a camera sharing
-one origin, Moller-Trumbore reduces to three (rays x 3) @ (3 x faces) products per object). As in
-FlowNet3D's FlyingThings3D preprocessing:
+one origin, Moller-Trumbore reduces to three (rays x 3) @ (3 x faces) products per object,
+`fast.data.rays`). As in FlowNet3D's FlyingThings3D preprocessing:
 
 * each frame's points are 8192 pixels drawn uniformly without replacement from those with depth
   `z < 35 m`, frame 2 independently of frame 1, in random order;
@@ -54,6 +54,7 @@ from scipy.spatial.transform import Rotation
 from .._checks import as_int, as_positive
 from .._cli import USER_ERRORS, ArgumentParser
 from .._files import output_folder, remove_stale_temporaries, write_npz
+from .rays import Triangles, cross_rows, intersect
 
 WIDTH, HEIGHT = 960, 540        # FlyingThings3D's image size
 FOCAL = 1050.0                  # its focal length in pixels
@@ -65,12 +66,6 @@ SHAPES = ("box", "icosphere", "cylinder", "capsule", "cone", "torus")
 
 # ----------------------------------------------------------------------------------------------
 # Scene description
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (F, 3) arrays (np.cross's axis handling costs more than the product)."""
-    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
 
 
 @dataclass
@@ -93,14 +88,11 @@ class Mesh:
             faces = np.nonzero(octant == g)[0]
             pts = tri[faces].reshape(-1, 3)
             centre = pts.mean(axis=0)
-            v0, e1, e2 = tri[faces, 0], tri[faces, 1] - tri[faces, 0], tri[faces, 2] - tri[faces, 0]
             self.groups.append({
                 "faces": faces, "centre": centre, "radius": float(np.linalg.norm(pts - centre, axis=1).max()),
-                "v0": v0, "e1": e1, "e2": e2, "n": _cross(e1, e2),        # (Fg, 3) each
-                "v0_e1": _cross(v0, e1), "e2_v0": _cross(e2, v0),
+                "triangles": Triangles.from_corners(tri[faces]),
             })
-            self.groups[-1]["v0_n"] = np.einsum("fi,fi->f", v0, self.groups[-1]["n"])  # (Fg,)
-        n = _cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])     # (F, 3)
+        n = cross_rows(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # (F, 3)
         self.normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
         self.radius = float(np.linalg.norm(self.vertices, axis=1).max())   # about the local origin
 
@@ -209,31 +201,6 @@ def _sphere_candidates(o: np.ndarray, d: np.ndarray, centre: np.ndarray, radius:
     return np.nonzero((disc >= 0) & (np.sqrt(np.maximum(disc, 0)) > b))[0]
 
 
-_GROUP_KEYS = ("v0", "e1", "e2", "n", "v0_e1", "e2_v0")
-
-
-def _nearest_triangle(o: np.ndarray, skew: np.ndarray, d: np.ndarray, g: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Moller-Trumbore for rays sharing the origin `o`: nearest hit `t` (C,) (inf: none) and its face (C,).
-
-    With one origin, ``tvec = o - v0`` and ``qvec = tvec x e1`` do not depend on the ray, and the
-    determinant, `u` and `v` become three (C, 3) @ (3, F) products. The cross products with `o` are
-    products with its skew matrix; those between face vectors are precomputed (``v0_e1 = v0 x e1``,
-    ``e2_v0 = e2 x v0``).
-    """
-    qvec = g["e1"] @ skew.T - g["v0_e1"]                             # (F, 3) (o - v0) x e1
-    pvec_t = -(g["e2"] @ skew.T) - g["e2_v0"]                        # (F, 3) e2 x (o - v0)
-    det = -(d @ g["n"].T)                                            # (C, F) = e1 . (d x e2)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / det
-        u = (d @ pvec_t.T) * inv                                     # tvec . (d x e2) / det
-        v = (d @ qvec.T) * inv                                       # d . qvec / det
-        t = np.einsum("fi,fi->f", g["e2"], qvec)[None, :] * inv      # e2 . qvec / det
-    ok = (np.abs(det) > 1e-14) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-9)
-    t = np.where(ok, t, np.inf)
-    f = np.argmin(t, axis=1)                                         # (C,)
-    return t[np.arange(d.shape[0]), f], f
-
-
 def cast(scene: Scene, frame: int, dirs_cam: np.ndarray) -> dict:
     """First hit of rays from the camera of `frame` (1 or 2) along `dirs_cam` (M, 3), camera coordinates.
 
@@ -260,15 +227,16 @@ def cast(scene: Scene, frame: int, dirs_cam: np.ndarray) -> dict:
         near = _sphere_candidates(o, d, np.zeros(3), mesh.radius)      # rays that may hit the mesh
         if near.size == 0:
             continue
-        skew = np.array([[0.0, -o[2], o[1]], [o[2], 0.0, -o[0]], [-o[1], o[0], 0.0]])  # o x . = skew @ .
         for g in mesh.groups:
             cand = near[_sphere_candidates(o, d[near], g["centre"], g["radius"])]
             # Back-face culling: the camera is outside every (closed, outward-wound) primitive, so a
-            # first hit is always on a face whose front the camera sees: (o - v0) . n > 0.
-            front = np.nonzero(g["n"] @ o - g["v0_n"] > 0)[0]
+            # first hit is always on a face whose front the camera sees.
+            front = g["triangles"].facing(o)
             if cand.size == 0 or front.size == 0:
                 continue
-            t, f = _nearest_triangle(o, skew, d[cand], {key: g[key][front] for key in _GROUP_KEYS})
+            t_all, _, _ = intersect(o, d[cand], g["triangles"].subset(front))  # (C, F)
+            f = np.argmin(t_all, axis=1)                             # each ray's nearest face
+            t = t_all[np.arange(cand.size), f]
             closer = t < best[cand]
             rows = cand[closer]
             best[rows], surface[rows], face[rows] = t[closer], j, g["faces"][front[f[closer]]]
@@ -388,12 +356,6 @@ def make_pair(rng: np.random.Generator, npoints: int = 8192, scene: Scene | None
 # Files
 
 
-def save_npz(path, arrays: dict) -> None:
-    """`np.savez_compressed` with fixed zip timestamps (byte-identical files for identical arrays),
-    atomic (`fast._files.write_npz`)."""
-    write_npz(path, arrays)
-
-
 def _pair_rng(seed: int, split: str, index: int) -> np.random.Generator:
     return np.random.default_rng((seed, {"train": 0, "test": 1}[split], index))
 
@@ -426,7 +388,7 @@ def generate(out_dir, n_train: int, n_test: int, seed: int = 0, npoints: int = 8
                 for i in range(count):
                     pair = make_pair(_pair_rng(seed, split, i), npoints, crop=crop)
                     arrays = {k: (a if a.dtype == bool else a.astype(np.float32)) for k, a in pair.items()}
-                    save_npz(tmp / split / f"{i:06d}.npz", arrays)
+                    write_npz(tmp / split / f"{i:06d}.npz", arrays)
                     if bar is not None:
                         bar.update()
         finally:
