@@ -1,12 +1,18 @@
-"""The tutorials run top to bottom (small sizes) and compute the numbers their prose states.
+"""The tutorials run top to bottom as notebooks (small sizes) and compute the numbers their prose states.
 
-Each tutorial is run in-process with `runpy` under ``TUTORIAL_SMALL=1`` and ``TUTORIAL_FIGURES`` set
-to a temporary folder; the test then checks the variables it left behind (the worked examples'
-hand-computed values, the comparisons the prose draws) and that its figures are real PNG files.
+Each tutorial is converted by jupytext and executed as a notebook by nbclient in a fresh kernel (the
+``docs`` extra), under ``TUTORIAL_SMALL=1``, with ``TUTORIAL_FIGURES`` set to a temporary folder and
+the working directory another empty one (nothing may depend on where it is run from); a last cell
+added by the test pickles the variables the notebook left behind. The test then checks them (the
+worked examples' hand-computed values, the comparisons the prose draws) and that its figures are
+real PNG files. Without the ``docs`` extra (outside CI, where it is installed) the tutorials run as
+scripts with `runpy` instead, and the notebook check skips.
 """
 from __future__ import annotations
 
 import math
+import os
+import pickle
 import re
 import runpy
 import sys
@@ -16,14 +22,75 @@ import numpy as np
 import pytest
 import torch
 
-TUTORIALS = Path(__file__).resolve().parents[1] / "tutorials"
+ROOT = Path(__file__).resolve().parents[1]
+TUTORIALS = ROOT / "tutorials"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+CELL_TIMEOUT_S = 900
+
+# the notebook's last cell (added by the test): every picklable global, pickled one by one
+DUMP_CELL = """\
+import pickle as _pickle
+_kept = {}
+for _name, _value in list(globals().items()):
+    if _name.startswith("_") or _name in ("In", "Out", "exit", "quit", "get_ipython"):
+        continue
+    try:
+        _kept[_name] = _pickle.dumps(_value)
+    except Exception:
+        pass
+with open(DUMP_PATH, "wb") as _f:
+    _pickle.dump(_kept, _f)
+"""
+
+
+def _docs_extra() -> bool:
+    """Whether the ``docs`` extra (jupytext, nbclient, ipykernel) is installed; under CI=true it must be."""
+    try:
+        import ipykernel  # noqa: F401
+        import jupytext  # noqa: F401
+        import nbclient  # noqa: F401
+        import nbformat  # noqa: F401
+    except ImportError as e:
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(f"the docs extra is not installed ({e}), but CI=true: .ci/run installs it")
+        return False
+    return True
+
+
+def run_notebook(path: Path, tmp_path: Path, monkeypatch) -> dict:
+    """Convert `path` with jupytext, execute it with nbclient in a fresh kernel whose working directory
+    is an empty folder, and return the globals it left behind (those that pickle)."""
+    import jupytext
+    import nbformat
+    from nbclient import NotebookClient
+
+    nb = jupytext.read(path)
+    dump = tmp_path / "namespace.pickle"
+    nb.cells.append(nbformat.v4.new_code_cell(DUMP_CELL.replace("DUMP_PATH", repr(str(dump)))))
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(TUTORIALS), str(ROOT),
+                                                                    os.environ.get("PYTHONPATH")])))
+    NotebookClient(nb, timeout=CELL_TIMEOUT_S, kernel_name="python3",
+                   resources={"metadata": {"path": str(cwd)}}).execute()
+    assert not any(cwd.iterdir()), f"{path.name} wrote into the working directory: {sorted(cwd.iterdir())}"
+    ns = {}
+    for name, blob in pickle.loads(dump.read_bytes()).items():
+        try:
+            ns[name] = pickle.loads(blob)
+        except Exception:      # a value of a class the notebook defined: not needed by the checks
+            pass
+    return ns
 
 
 def run_tutorial(name: str, tmp_path: Path, monkeypatch) -> dict:
-    """Run ``tutorials/<name>`` as ``__main__`` with the small sizes; return its namespace."""
+    """Run ``tutorials/<name>`` with the small sizes, as a notebook (as a script without the docs
+    extra); return its namespace."""
     monkeypatch.setenv("TUTORIAL_SMALL", "1")
     monkeypatch.setenv("TUTORIAL_FIGURES", str(tmp_path))
+    if _docs_extra():
+        return run_notebook(TUTORIALS / name, tmp_path, monkeypatch)
     monkeypatch.syspath_prepend(str(TUTORIALS))
     monkeypatch.delitem(sys.modules, "_tutorial", raising=False)   # re-read TUTORIAL_SMALL
     threads = torch.get_num_threads()             # fast.train sets its own; keep the suite's
@@ -54,13 +121,25 @@ def test_every_tutorial_is_jupytext_percent_with_prose():
         assert text.count("# %% [markdown]") >= 3, f"{f.name}: too little prose"
         assert re.search(r"\$\$.+\$\$", text, re.S), f"{f.name}: no displayed equation"
         assert "from reference" in text, f"{f.name}: does not use reference/"
-    try:
-        import jupytext
-    except ImportError:                        # a docs extra, not a test dependency
-        return
+    if not _docs_extra():
+        pytest.skip("the docs extra (jupytext) is not installed: pip install -e '.[docs]'")
+    import jupytext
+
     for f in files:
         nb = jupytext.read(f)
         assert sum(c.cell_type == "markdown" for c in nb.cells) >= 3, f.name
+        assert nb.metadata["kernelspec"]["name"] == "python3", f.name
+
+
+def test_small_runs_never_write_the_committed_figures(monkeypatch):
+    monkeypatch.delenv("TUTORIAL_FIGURES", raising=False)
+    monkeypatch.syspath_prepend(str(TUTORIALS))
+    for small, committed in (("1", False), ("", True)):
+        monkeypatch.setenv("TUTORIAL_SMALL", small)
+        monkeypatch.delitem(sys.modules, "_tutorial", raising=False)   # re-read TUTORIAL_SMALL
+        import _tutorial
+        assert (_tutorial.figures_dir().resolve() == (TUTORIALS / "figures").resolve()) is committed, small
+    monkeypatch.delitem(sys.modules, "_tutorial", raising=False)
 
 
 def test_01_neighbourhoods(tmp_path, monkeypatch):

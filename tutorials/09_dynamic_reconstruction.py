@@ -42,6 +42,7 @@ import trimesh
 
 from _tutorial import pick, save, table
 from fast.data.sequences import SequenceSpec, intrinsics, render_frame, rest_shape
+from fast.reconstruct import error_colorbar, error_image, grey_image, object_camera
 from reference import depth_to_points, extract_mesh, mesh_error
 from reference.pipeline import PipelineConfig, Reconstruction, downsample, oracle_flow
 
@@ -118,18 +119,20 @@ energy = {name: [(r["energy_before"], r["energy_after"]) for r in log] for name,
 # local minima the paper points at).
 
 # %%
-fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), sharex=True, sharey=True)
-vmax = 5.0                                                              # mm
-for ax, (name, (verts, faces)) in zip(axes, meshes.items()):
+# The pictures are `fast.reconstruct`'s (its `error.png`): each mesh rendered from the first camera
+# with a z-buffer, shaded by normal . light and coloured by each vertex's distance to the true surface.
+everything = np.concatenate([gt_mesh.vertices] + [verts for verts, _ in meshes.values()])
+K_view, h, w = object_camera(K, everything, 480)                      # the first camera, cropped to the arm
+fig, axes = plt.subplots(2, 2, figsize=(11, 2 * 5.2 * h / w + 1.0))
+axes[0, 0].imshow(grey_image(gt_mesh.vertices, gt_mesh.faces, K_view, h, w), cmap="gray", vmin=0, vmax=1)
+axes[0, 0].set_title("ground truth (canonical frame)")
+for ax, (name, (verts, faces)) in zip(axes.flat[1:], meshes.items()):
     _, dist, _ = trimesh.proximity.closest_point(gt_mesh, verts)        # per-vertex error (what mesh_error averages)
-    uvw = verts @ K.T
-    u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
-    tpc = ax.tripcolor(u, v, faces, facecolors=1000 * dist[faces].mean(axis=1), cmap="inferno", vmin=0, vmax=vmax)
+    ax.imshow(error_image(verts, faces, 1000 * dist, K_view, h, w))
     ax.set_title(f"{name}: mean error {1000 * errors[name]['mean']:.1f} mm")
-    ax.set_aspect("equal")
-    ax.invert_yaxis()
+for ax in axes.flat:
     ax.axis("off")
-fig.colorbar(tpc, ax=axes, fraction=0.02, label="distance to the true surface (mm)")
+error_colorbar(fig, list(axes.flat))
 fig.suptitle(f"canonical model after {n_frames - 1} live frames, coloured by error", y=1.0)
 save(fig, "09_error_meshes")
 

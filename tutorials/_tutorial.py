@@ -4,12 +4,18 @@ Each tutorial runs as a plain script (``python tutorials/01_neighbourhoods.py``)
 (``jupytext --to notebook``), or from the tests (``runpy``). Environment:
 
 - ``TUTORIAL_SMALL=1``: the small sizes CI runs (seconds instead of a minute);
-- ``TUTORIAL_FIGURES=dir``: where the PNG figures go (default ``tutorials/figures``).
+- ``TUTORIAL_FIGURES=dir``: where the PNG figures go (default ``tutorials/figures``, the committed
+  figures; under ``TUTORIAL_SMALL=1`` a folder in the system's temporary directory instead, so a
+  quick run never replaces them: ``TUTORIAL_FIGURES=tutorials/figures`` to write them there anyway).
+
+As a notebook, ``_tutorial`` is found beside the notebook (Jupyter starts the kernel in the
+notebook's folder) or through ``PYTHONPATH=tutorials`` from anywhere else.
 """
 from __future__ import annotations
 
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 import matplotlib
@@ -29,8 +35,14 @@ def pick(full, small):
 
 
 def figures_dir() -> Path:
-    """The folder the figures are written to (created if missing)."""
-    out = Path(os.environ.get("TUTORIAL_FIGURES", HERE / "figures"))
+    """The folder the figures are written to (created if missing): ``$TUTORIAL_FIGURES``, else
+    ``tutorials/figures`` (full sizes) or ``<tmp>/flownet3dpp-tutorial-figures`` (``TUTORIAL_SMALL=1``)."""
+    if os.environ.get("TUTORIAL_FIGURES"):
+        out = Path(os.environ["TUTORIAL_FIGURES"])
+    elif SMALL:
+        out = Path(tempfile.gettempdir()) / "flownet3dpp-tutorial-figures"
+    else:
+        out = HERE / "figures"
     out.mkdir(parents=True, exist_ok=True)
     return out
 
