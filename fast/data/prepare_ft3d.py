@@ -111,6 +111,18 @@ def _pop_up(y, x, z, w, h, focal):
     return np.stack([(x - w / 2.0) * z / focal, (y - h / 2.0) * z / focal, z], axis=-1)
 
 
+def _sample_frame(depth: np.ndarray, rgb, n: int, max_depth: float, focal: float, rng: np.random.RandomState):
+    """`n` pixels of one frame closer than `max_depth`, drawn as FlowNet3D draws them (``rng.choice``
+    without replacement from the row-major list): rows, columns, points and colours, or None if fewer."""
+    pix = np.column_stack(np.where(depth < max_depth))
+    if pix.shape[0] < n:
+        return None
+    pick = pix[rng.choice(pix.shape[0], size=n, replace=False)]
+    y, x = pick[:, 0], pick[:, 1]
+    h, w = depth.shape
+    return y, x, _pop_up(y, x, depth[y, x], w, h, focal), np.asarray(rgb)[h - 1 - y, x, :3] / 255.0
+
+
 def gen_datapoint(disparity1, disparity2, disparity_change, optical_flow, rgb1, rgb2, n: int = NPOINTS,
                   max_depth: float = MAX_DEPTH, focal: float = FOCAL) -> dict | None:
     """FlowNet3D's arrays of one pair (module docstring, steps 1-5), or None where FlowNet3D has none.
@@ -126,23 +138,17 @@ def gen_datapoint(disparity1, disparity2, disparity_change, optical_flow, rgb1, 
     h, w = d1.shape
     depth1, depth2, future_depth = focal / d1, focal / d2, focal / (d1 + dc)
     rng = np.random.RandomState(0)                   # np.random.seed(0), then np.random.choice
-    pix1 = np.column_stack(np.where(depth1 < max_depth))
-    if pix1.shape[0] < n:
+    frame1 = _sample_frame(depth1, rgb1, n, max_depth, focal, rng)
+    if frame1 is None:
         return None
-    pick1 = pix1[rng.choice(pix1.shape[0], size=n, replace=False)]
-    y1, x1 = pick1[:, 0], pick1[:, 1]
-    pos1 = _pop_up(y1, x1, depth1[y1, x1], w, h, focal)
-    col1 = np.asarray(rgb1)[h - 1 - y1, x1, :3] / 255.0
+    y1, x1, pos1, col1 = frame1
     fy, fx = y1 - of[y1, x1, 1], x1 + of[y1, x1, 0]
     moved_depth = future_depth[y1, x1]
     flow = _pop_up(fy, fx, moved_depth, w, h, focal) - pos1
-    pix2 = np.column_stack(np.where(depth2 < max_depth))
-    if pix2.shape[0] < n:
+    frame2 = _sample_frame(depth2, rgb2, n, max_depth, focal, rng)  # the same generator, after frame 1
+    if frame2 is None:
         return None
-    pick2 = pix2[rng.choice(pix2.shape[0], size=n, replace=False)]
-    y2, x2 = pick2[:, 0], pick2[:, 1]
-    pos2 = _pop_up(y2, x2, depth2[y2, x2], w, h, focal)
-    col2 = np.asarray(rgb2)[h - 1 - y2, x2, :3] / 255.0
+    _, _, pos2, col2 = frame2
     fov = (fy > 0) & (fy < h) & (fx > 0) & (fx < w)
     front = np.zeros(n)
     front[fov] = _bilinear(depth2, fy[fov], fx[fov])
