@@ -318,11 +318,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def resolve_device(name: str) -> torch.device:
-    """`fast._checks.as_device` (a device this machine has, else a `ValueError` naming --device)."""
-    return as_device(name, "--device")
-
-
 def write_csv(path: Path, rows: list[tuple[str, dict[str, float]]]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     buf = io.StringIO()
@@ -396,7 +391,7 @@ def main(argv: list[str] | None = None) -> dict:
         for folder, option in ((args.figures, "--figures"), (args.save_flow, "--save-flow")):
             if folder is not None:
                 check_output_folder(folder, args.overwrite, option)
-        device = resolve_device(args.device)
+        device = as_device(args.device)
         model = load_model(args.checkpoint, device)    # a shipped name, a .npz or a checkpoint, strictly
         npoints = args.npoints or default_npoints(model)
         dataset = open_dataset(args.data, args.format, npoints=npoints, seed=args.seed, train=False)
