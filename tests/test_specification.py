@@ -11,9 +11,6 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = ROOT / "docs" / "SPECIFICATION.md"
 OUTSIDE = re.compile(r"\b(SPEC|NOTES|STYLE)\.md\b")
-# reference/baselines.py is being rewritten by the solvers' owner (issue 17 item 2, units and SobolevFusion);
-# its two citations of the outside notes go with that change. Remove the entry then.
-PENDING: set = set()
 CITATION = re.compile(r"docs/SPECIFICATION\.md,\s+[\"*]?([A-Z][A-Za-z0-9 ]*[A-Za-z0-9])[\"*]?[).,:;\s]")
 
 
@@ -29,8 +26,6 @@ def _tracked_text_files() -> list[Path]:
 def test_no_file_cites_a_document_outside_the_repository():
     bad = []
     for f in _tracked_text_files():
-        if str(f.relative_to(ROOT)) in PENDING:
-            continue
         for n, line in enumerate(f.read_text(errors="replace").splitlines(), 1):
             if OUTSIDE.search(line):
                 bad.append(f"{f.relative_to(ROOT)}:{n}: {line.strip()}")
