@@ -70,7 +70,11 @@ def _generic(arg: str, a: np.ndarray) -> list[tuple[str, object]]:
     if kind == "mask":
         return [("int dtype", a.astype(np.int64)), ("wrong length", a[:-1])]
     if kind == "faces":
-        return [("index out of range", a + a.max() + 1), ("float dtype", a.astype(np.float64)), ("2 columns", a[:, :2])]
+        one_past, negative = a.copy(), a.copy()
+        one_past[0, 0], negative[0, 0] = a.max() + 1, -1      # the golden faces use every vertex: max + 1 == V
+        return [("index out of range", a + a.max() + 1), ("index one past the last vertex", one_past),
+                ("index -1", negative), ("float dtype", a.astype(np.float64)), ("2 columns", a[:, :2]),
+                ("no faces", a[:0])]
     out = [("NaN", _with_nan(a, np.nan)), ("inf", _with_nan(a, np.inf))]
     if kind == "xyz":
         out += [("integer dtype", np.round(a).astype(np.int64)), ("2 columns", a[:, :2]), ("1-D", a.ravel()),
@@ -82,7 +86,9 @@ def _generic(arg: str, a: np.ndarray) -> list[tuple[str, object]]:
     elif kind == "image":
         out = [("negative", _with_nan(a, -0.5)), ("1-D", a.ravel()), ("integer dtype", (a * 1000).astype(np.int64))]
     elif kind == "intrinsics":
-        out += [("2x3", a[:2]), ("negative focal length", a * [[-1], [1], [1]]), ("last row not 0 0 1", a + 0.5)]
+        out += [("2x3", a[:2]), ("negative focal length", a * [[-1], [1], [1]]), ("last row not 0 0 1", a + 0.5),
+                ("fx 0", a * [[0], [1], [1]]), ("fy 0", a * [[1], [0], [1]]), ("fy -0.5", np.where(
+                    np.arange(9).reshape(3, 3) == 4, -0.5, a))]
     elif kind == "pose":
         out += [("3x4", a[:3]), ("scaled rotation", a * [[2], [2], [2], [1]]), ("mirror", a * [[1], [1], [-1], [1]])]
     elif kind == "volume":
@@ -113,17 +119,21 @@ def _specific(fn: str, kw: dict) -> list[tuple[str, str, object]]:
         "project_to_depth": lambda: [("height 0", "height", 0), ("width < 0", "width", -3)],
         "integrate_tsdf": lambda: [("tsdf beyond 1", "tsdf", kw["tsdf"] * 1.5),
                                    ("negative weight", "weight", -kw["weight"] - 1),
-                                   ("voxel_size 0", "voxel_size", 0.0), ("trunc_voxels 0", "trunc_voxels", 0.0)],
-        "raycast": lambda: [("height 0", "height", 0), ("voxel_size < 0", "voxel_size", -1.0)],
+                                   ("voxel_size 0", "voxel_size", 0.0), ("trunc_voxels 0", "trunc_voxels", 0.0),
+                                   ("max_weight below 1", "max_weight", 0.5)],
+        "raycast": lambda: [("height 0", "height", 0), ("width 0", "width", 0), ("voxel_size < 0", "voxel_size", -1.0)],
         "extract_mesh": lambda: [("tsdf beyond 1", "tsdf", kw["tsdf"] * 1.5), ("voxel_size 0", "voxel_size", 0.0)],
         "point_to_plane_icp": lambda: [("iterations 0", "iterations", 0), ("max_distance 0", "max_distance", 0.0),
                                        ("no match within max_distance", "max_distance", 1e-9),
+                                       ("five matches", "src", np.r_[kw["src"][:5], kw["src"][5:] + 1.0]),
                                        ("dst_normals one row short", "dst_normals", kw["dst_normals"][:-1])],
         "refine_field": lambda: [("iterations < 0", "iterations", -1), ("step 0", "step", 0.0),
                                  ("phi_global another shape", "phi_global", kw["phi_global"][:-1])],
-        "fuse": lambda: [("phi_l another shape", "phi_l", kw["phi_l"][:-1])],
+        "fuse": lambda: [("phi_l another shape", "phi_l", kw["phi_l"][:-1]),
+                         ("negative weight", "w_g", kw["w_g"] - 0.5)],
         "killing_fusion": lambda: [("iterations < 0", "iterations", -1), ("step 0", "step", 0.0)],
-        "sobolev_fusion": lambda: [("iterations < 0", "iterations", -1), ("step 0", "step", 0.0)],
+        "sobolev_fusion": lambda: [("iterations < 0", "iterations", -1), ("step 0", "step", 0.0),
+                                   ("kernel_size even", "kernel_size", 4)],
         "flownet3d_forward": lambda: [
             ("fewer points than sa1 samples", "pc1", kw["pc1"][:100]),
             ("rgb variant without feat1", "feat1", None),
@@ -146,5 +156,7 @@ def bad_inputs() -> list[tuple[str, str, dict, str]]:
                 out += [(fn, f"{arg} {label}", {**kw, arg: bad}, arg) for label, bad in _generic(arg, value)]
         for label, arg, value in _specific(fn, kw):
             extra = {"anchor": "gt"} if label == "anchor gt without gt" else {}
-            out.append((fn, label, {**kw, **extra, arg: value}, arg))
+            # the reference's sobolev_kernel names its argument "size" (sobolev_fusion's kernel_size)
+            named = "size" if (fn, arg) == ("sobolev_fusion", "kernel_size") else arg
+            out.append((fn, label, {**kw, **extra, arg: value}, named))
     return out

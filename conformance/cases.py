@@ -13,6 +13,7 @@ import zlib
 import numpy as np
 
 SEED = 20200301  # the paper's WACV 2020, March
+FLOAT32_BOUND = float(np.sqrt(np.finfo(np.float32).max) / 4)   # reference._checks.coordinate_bound(float32)
 GRID = 2.0 ** -10
 #: loss name -> its gradient's name; every loss case is also a gradient case
 GRADIENTS = {f: f + "_grad" for f in ("l2_loss", "squared_l2_loss", "cosine_loss", "point_to_plane_loss",
@@ -118,6 +119,14 @@ def knn_cases():
         ("distance_ties", dict(points=axes, queries=np.zeros((1, 3)), k=4)),   # the tie cut: lower indices
         ("duplicate_points", dict(points=dup, queries=np.array([[0.5, 0.5, 0.5], [0.25, 0, 0]]), k=4)),
         ("query_on_a_point", dict(points=pts, queries=pts[[3, 17, 29]], k=5)),
+        ("k_1_queries_on_points", dict(points=pts, queries=pts[[0, 8, 39]], k=1)),   # the k-th distance is 0
+        # the k-th neighbour one grid step (2^-10 < 1e-3) away: the candidate radius' relative slack
+        # is smaller than its absolute one here
+        ("neighbour_one_grid_step_away", dict(points=np.r_[pts, pts[[5]] + [GRID, 0, 0]], queries=pts[[5]], k=2)),
+        # float32 coordinates near the largest whose squared distances float32 holds (sqrt(max) / 4)
+        ("float32_near_the_coordinate_bound", dict(points=(np.array(
+            [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0.5, 0.5, -1], [-1, -1, 1]]) * 0.9 * FLOAT32_BOUND).astype(
+            np.float32), queries=(np.array([[0.75, 0, 0], [0, -0.5, 0.5]]) * FLOAT32_BOUND).astype(np.float32), k=3)),
     ]
 
 
@@ -133,6 +142,7 @@ def interpolate_cases():
         ("unknown_on_known", dict(known=k, known_feats=r.normal(size=(64, 2)), unknown=k[[0, 5, 63]], power=2.0)),
         ("third_neighbour_tie", dict(known=known, known_feats=feats, unknown=np.zeros((1, 3)), power=2.0)),
         ("exactly_three_known", dict(known=known[:3], known_feats=feats[:3], unknown=lattice(r, 6), power=2.0)),
+        ("default_power", dict(known=k, known_feats=r.normal(size=(64, 2)), unknown=lattice(r, 8))),
     ]
 
 
@@ -149,6 +159,7 @@ def normals_cases():
         ("k_equals_n", dict(points=sheet(r, 6, bump=0.0), k=6, viewpoint=np.zeros(3))),
         ("collinear", dict(points=line, k=4, viewpoint=np.array([0.0, 0.0, 1.0]))),
         ("duplicate_points", dict(points=dup, k=3, viewpoint=np.zeros(3))),
+        ("defaults", dict(points=sphere)),                        # k = 16, viewpoint at the origin (inside)
     ]
 
 
@@ -178,6 +189,9 @@ def loss_cases():
     gt_zero[::4] = 0.0                                                   # no direction: left out of cos
     pred_zero = pred.copy()
     pred_zero[1::5] = 0.0                                                # |pred||gt| clamped at eps
+    # |gt| exactly eps = 1e-8, in float32 as in float64: left out (|gt| > eps is strict)
+    gt_at_eps, pred_at_eps = gt.copy(), pred.copy()
+    gt_at_eps[2] = [1e-8, 0, 0]
     one = np.zeros(64, bool)
     one[7] = True
     for fn in ("l2_loss", "squared_l2_loss", "cosine_loss"):
@@ -194,6 +208,7 @@ def loss_cases():
         ("cosine_loss", "zero_pred_rows", dict(pred=pred_zero, gt=gt, mask=mask)),
         ("cosine_loss", "opposite", dict(pred=-2.0 * gt, gt=gt, mask=None)),                # 2
         ("cosine_loss", "eps_1e-2", dict(pred=0.05 * pred, gt=0.05 * gt_zero, mask=mask, eps=1e-2)),
+        ("cosine_loss", "norms_at_eps", dict(pred=pred_at_eps, gt=gt_at_eps, mask=None)),
     ]
     r = rng_for("point_to_plane")
     pc1, pred, gt, pc2, mask = _well_matched(r, 48, 64)
@@ -239,6 +254,28 @@ def metrics_cases():
         ("static_scene", dict(pred=noisy * 0.01, gt=np.zeros_like(gt), mask=mask, protocol="flownet3d")),
         ("large_errors", dict(pred=gt + r.normal(scale=0.6, size=(n, 3)), gt=gt, mask=None, protocol="hpl")),
     ]
+    # motions of ~1e-4 with errors of ~15 %: relative errors the protocols' formulas disagree on
+    # (|gt| against |gt| + 1e-4); a static point predicted to move 1e-6 (relative error inf or 0.01)
+    tiny = r.normal(scale=1e-4, size=(n, 3))
+    tiny_pred = tiny * (1 + 0.15 * r.choice([-1.0, 1.0], size=(n, 1)))
+    tiny[::8], tiny_pred[::8] = 0.0, 1e-6 / np.sqrt(3)
+    # large motions (|gt| ~ 4) with ~5 % error: outliers by the absolute error alone (> 0.3, rel < 0.1)
+    big = r.normal(scale=4.0, size=(n, 3))
+    big_pred = big * (1 + 0.05 * r.uniform(-1, 1, size=(n, 1)))
+    # predictions equal to the ground truth whose cosines round above 1: the clip keeps arccos defined
+    g = r.normal(scale=0.4, size=(4 * n, 3))
+    above = g[np.einsum("ij,ij->i", g, g) / np.linalg.norm(g, axis=1) ** 2 > 1][:24]
+    for protocol in ("flownet3d", "hpl"):
+        out.append((f"{protocol}_tiny_motions", dict(pred=tiny_pred, gt=tiny, mask=None, protocol=protocol)))
+    out += [
+        ("large_motions", dict(pred=big_pred, gt=big, mask=None, protocol="flownet3d")),
+        ("opposite", dict(pred=-noisy, gt=gt, mask=mask, protocol="flownet3d")),         # mean cosine < 0
+        ("perfect_cosine_above_1", dict(pred=above, gt=above.copy(), mask=None, protocol="flownet3d")),
+    ]
+    # a ground-truth vector of norm exactly EPS = 1e-8 (in float32 as in float64): static, not moving
+    at_eps = gt.copy()
+    at_eps[5] = [1e-8, 0.0, 0.0]
+    out.append(("gt_norm_at_eps", dict(pred=noisy, gt=at_eps, mask=None, protocol="flownet3d")))
     return [("scene_flow_metrics", name, kw) for name, kw in out]
 
 

@@ -227,10 +227,14 @@ def stable_elements(fn: str, kwargs: dict, want, tol: Tol, draws: int = 2) -> np
     return stable
 
 
-def compare_rounded(fn, case, got, want, kwargs, tol):
+def compare_rounded(fn, case, got, want, kwargs, tol, stable=None):
     """Element-wise on the stable elements (the others are set to the reference's value); the
-    message says how many were left out."""
-    stable = stable_elements(fn, kwargs, want, tol)
+    message says how many were left out. A golden case brings its `stable` mask, computed when the
+    case was generated (`conformance.generate`): computed here, it would come from the reference
+    under test, and a changed reference would hide its own changes as "unstable"."""
+    if stable is None:
+        stable = stable_elements(fn, kwargs, want, tol)
+    stable = np.asarray(stable, dtype=bool)
     note = f"{int((~stable).sum())} of {stable.size} elements unstable under float32-sized perturbation, not compared"
     if isinstance(want, tuple):
         if not isinstance(got, (tuple, list)) or len(got) != len(want):
@@ -288,11 +292,15 @@ COMPARATORS = {
 }
 
 
-def compare(fn: str, case: str, got, want, kwargs: dict, tol: Tol) -> None:
+def compare(fn: str, case: str, got, want, kwargs: dict, tol: Tol, stable=None) -> None:
     """The function's comparator; a failure gets the diagnosis of `conformance.diagnose` appended
-    (``...; a tie: points 4 and 3 are equally far ...``) where the output follows a known convention."""
+    (``...; a tie: points 4 and 3 are equally far ...``) where the output follows a known convention.
+    `stable`: a golden case's stored mask of the elements its input determines (`PERTURB` functions)."""
     try:
-        COMPARATORS.get(fn, compare_any)(fn, case, got, want, kwargs, tol)
+        if stable is not None and fn in PERTURB:
+            compare_rounded(fn, case, got, want, kwargs, tol, stable=stable)
+        else:
+            COMPARATORS.get(fn, compare_any)(fn, case, got, want, kwargs, tol)
     except pytest.fail.Exception as exc:
         from .diagnose import diagnose
 

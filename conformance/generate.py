@@ -18,14 +18,21 @@ import numpy as np
 import reference
 
 from .cases import golden_inputs, model_weights
+from .compare import PERTURB, stable_elements
 from .store import CASES_DIR, Case, load, load_weights, save, save_weights
+from .tables import TABLES_FILE, differences, load_tables, save_tables, tables
+from .tolerances import tolerance
 
 
 def build(weights: dict) -> dict[str, list[Case]]:
-    """function -> its golden cases with the reference's outputs."""
+    """function -> its golden cases with the reference's outputs. The functions that round to
+    pixels or voxels (`compare.PERTURB`) also store ``meta/stable``, the elements their input
+    determines, so that the golden comparison does not depend on the reference under test."""
     by_fn: dict[str, list[Case]] = defaultdict(list)
     for fn, name, kwargs, meta in golden_inputs(weights):
         output = getattr(reference, fn)(**kwargs)
+        if fn in PERTURB:
+            meta = {**meta, "stable": stable_elements(fn, kwargs, output, tolerance(fn))}
         by_fn[fn].append(Case(fn, name, kwargs, output, meta))
     return by_fn
 
@@ -39,6 +46,38 @@ def _same(a, b) -> bool:
         return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
     a, b = np.asarray(a), np.asarray(b)
     return a.shape == b.shape and a.dtype.kind == b.dtype.kind and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+
+
+def _close(a, b) -> bool:
+    """`_same` up to platform rounding (BLAS and libm differ by ~1e-15 relative between machines)."""
+    if isinstance(a, (tuple, list)) and isinstance(b, (tuple, list)):
+        return len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k]) for k in a)
+    if isinstance(a, (np.ndarray, float, np.floating)) and isinstance(b, (np.ndarray, float, np.floating)):
+        a, b = np.asarray(a), np.asarray(b)
+        if a.dtype.kind == "f" and b.dtype.kind == "f":
+            return a.shape == b.shape and bool(np.allclose(a, b, rtol=1e-12, atol=1e-15, equal_nan=True))
+    return _same(a, b)
+
+
+def keep_stored(fn: str, fresh: list[Case], directory: Path) -> list[Case]:
+    """`fresh`, except that a case whose stored inputs and output agree with the fresh ones up to
+    platform rounding keeps its stored values (so regenerating on another machine rewrites what
+    changed, not the last bits of everything)."""
+    path = directory / f"{fn}.npz"
+    stored = {c.name: c for c in load(path)} if path.exists() else {}
+    out = []
+    for c in fresh:
+        s = stored.get(c.name)
+        if s is not None and s.kwargs.keys() == c.kwargs.keys() and all(
+                _close(s.kwargs[k], c.kwargs[k]) for k in c.kwargs) and _close(s.output, c.output):
+            meta = dict(c.meta)
+            if "stable" in meta:
+                meta["stable"] = stable_elements(fn, s.kwargs, s.output, tolerance(fn))
+            c = Case(fn, c.name, s.kwargs, s.output, meta)
+        out.append(c)
+    return out
 
 
 def check(by_fn: dict[str, list[Case]], directory: Path) -> list[str]:
@@ -62,6 +101,9 @@ def check(by_fn: dict[str, list[Case]], directory: Path) -> list[str]:
                 problems.append(f"{fn}({name}): the stored inputs differ from cases.py")
             elif not _same(s.output, f.output):
                 problems.append(f"{fn}({name}): the reference's output differs from the stored one")
+            elif ("stable" in s.meta) != ("stable" in f.meta) or (
+                    "stable" in f.meta and not _same(s.meta["stable"], f.meta["stable"])):
+                problems.append(f"{fn}({name}): the stored mask of stable elements differs")
     return problems
 
 
@@ -69,6 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m conformance.generate", description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="compare with the stored cases instead of writing them")
     parser.add_argument("--out", type=Path, default=CASES_DIR, help="directory of the case files (default: %(default)s)")
+    parser.add_argument("--only", help="comma-separated functions (and/or 'tables'): rewrite only their files; "
+                                       "their unchanged cases keep the stored values (up to platform rounding)")
     args = parser.parse_args(argv)
     weights = model_weights()
     if args.check:
@@ -78,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
                     or not _same((params, config), load_weights(name, args.out))]
         by_fn = build(weights)
         problems += check(by_fn, args.out)
+        problems += ([f"tables: {line}" for line in differences(tables(), load_tables(args.out))]
+                     if (args.out / TABLES_FILE).exists() else [f"tables: {args.out / TABLES_FILE} is missing"])
         for line in problems:
             print(line)
         n = sum(len(v) for v in by_fn.values())
@@ -86,10 +132,24 @@ def main(argv: list[str] | None = None) -> int:
         return 1 if problems else 0
     by_fn = build(weights)
     total = 0
+    if args.only:
+        only = set(args.only.split(","))
+        unknown = only - set(by_fn) - {"tables"}
+        if unknown:
+            parser.error(f"--only: no golden cases of {sorted(unknown)}")
+        if "tables" in only:
+            print(f"{save_tables(args.out)}: the FlowNet3D and pipeline tables")
+        for fn in sorted(only - {"tables"}):
+            cases = keep_stored(fn, by_fn[fn], args.out)
+            print(f"{save(fn, cases, args.out)}: {len(cases)} cases")
+        return 0
     for name, (params, config) in weights.items():
         path = save_weights(name, params, config, args.out)
         total += path.stat().st_size
         print(f"{path}: FlowNet3D weights ({config.features} variant)")
+    path = save_tables(args.out)
+    total += path.stat().st_size
+    print(f"{path}: the FlowNet3D and pipeline tables")
     for fn, cases in sorted(by_fn.items()):
         path = save(fn, cases, args.out)
         total += path.stat().st_size

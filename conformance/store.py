@@ -115,5 +115,7 @@ def load(path: Path) -> list[Case]:
     return cases
 
 
-def load_all(directory: Path = CASES_DIR) -> list[Case]:
-    return [case for path in sorted(directory.glob("*.npz")) for case in load(path)]
+def load_all(directory: Path = CASES_DIR, functions=None) -> list[Case]:
+    """Every stored case, or those of `functions` (names) only."""
+    return [case for path in sorted(directory.glob("*.npz")) if functions is None or path.stem in functions
+            for case in load(path)]

@@ -6,6 +6,8 @@ them); the comparison and its tolerance are the function's entries in `compare.C
 """
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from . import port
@@ -13,18 +15,24 @@ from .compare import compare
 from .store import load_all
 from .tolerances import tolerance
 
-CASES = load_all()
+#: ``CONFORMANCE_GOLDEN=knn,ball_query``: load (and test) only these functions' cases; the mutation
+#: run sets it to the functions of a mutant's tests (conformance/mutation/select.py). Default: all.
+ONLY = {f for f in os.environ.get("CONFORMANCE_GOLDEN", "").split(",") if f} or None
+CASES = load_all(functions=ONLY)
 
 
 @pytest.mark.parametrize("case", [pytest.param(c, id=f"{c.function}-{c.name}", marks=pytest.mark.port_function(c.function))
                                   for c in CASES])
 def test_golden(case):
     got = port.call(case.function, case.name, case.kwargs)
-    compare(case.function, case.name, got, case.output, case.kwargs, tolerance(case.function))
+    compare(case.function, case.name, got, case.output, case.kwargs, tolerance(case.function),
+            stable=case.meta.get("stable"))
 
 
 def test_cases_exist():
     """The suite is not vacuous: the stored cases are there (a broken checkout would pass nothing)."""
+    if ONLY is not None:
+        pytest.skip(f"CONFORMANCE_GOLDEN={','.join(sorted(ONLY))}: a part of the cases only")
     assert len(CASES) >= 100, f"only {len(CASES)} golden cases found; run python -m conformance.generate"
 
 
