@@ -4,7 +4,12 @@ Runs the reference on every input of `conformance.cases.golden_inputs` (fixed se
 ``conformance/cases/<function>.npz`` per function. ``--check`` regenerates in memory and compares
 with the stored files instead, exiting non-zero if the reference or the inputs have drifted from
 them (run it after changing the reference: a changed golden output is a change of the contract and
-belongs in PROTOCOL.md).
+belongs in PROTOCOL.md). ``--only FUNCTION`` (repeatable) builds, checks or writes only that function's
+cases, and writes no weights: a change of one function rewrites one file, whatever the last bits of
+the others do on this machine's BLAS; in that file, the cases whose stored inputs and output agree
+with the fresh ones up to platform rounding keep their stored values (`keep_stored`).
+``--only tables`` (re)writes or checks ``cases/tables.json`` (`conformance.tables`), which a full run
+writes too.
 """
 from __future__ import annotations
 
@@ -24,12 +29,15 @@ from .tables import TABLES_FILE, differences, load_tables, save_tables, tables
 from .tolerances import tolerance
 
 
-def build(weights: dict) -> dict[str, list[Case]]:
-    """function -> its golden cases with the reference's outputs. The functions that round to
-    pixels or voxels (`compare.PERTURB`) also store ``meta/stable``, the elements their input
-    determines, so that the golden comparison does not depend on the reference under test."""
+def build(weights: dict, only: set[str] | None = None) -> dict[str, list[Case]]:
+    """function -> its golden cases with the reference's outputs (of the functions in `only`, if given).
+    The functions that round to pixels or voxels (`compare.PERTURB`) also store ``meta/stable``, the
+    elements their input determines, so that the golden comparison does not depend on the reference
+    under test."""
     by_fn: dict[str, list[Case]] = defaultdict(list)
     for fn, name, kwargs, meta in golden_inputs(weights):
+        if only is not None and fn not in only:
+            continue
         output = getattr(reference, fn)(**kwargs)
         if fn in PERTURB:
             meta = {**meta, "stable": stable_elements(fn, kwargs, output, tolerance(fn))}
@@ -80,10 +88,10 @@ def keep_stored(fn: str, fresh: list[Case], directory: Path) -> list[Case]:
     return out
 
 
-def check(by_fn: dict[str, list[Case]], directory: Path) -> list[str]:
+def check(by_fn: dict[str, list[Case]], directory: Path, only: set[str] | None = None) -> list[str]:
     """Differences between freshly built cases and the stored ones, as readable lines."""
     problems = []
-    stored_files = {p.stem for p in directory.glob("*.npz")}
+    stored_files = {p.stem for p in directory.glob("*.npz") if only is None or p.stem in only}
     for fn in sorted(set(by_fn) | stored_files):
         if fn not in stored_files:
             problems.append(f"{fn}: no stored cases ({directory / (fn + '.npz')} is missing)")
@@ -111,46 +119,44 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m conformance.generate", description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="compare with the stored cases instead of writing them")
     parser.add_argument("--out", type=Path, default=CASES_DIR, help="directory of the case files (default: %(default)s)")
-    parser.add_argument("--only", help="comma-separated functions (and/or 'tables'): rewrite only their files; "
-                                       "their unchanged cases keep the stored values (up to platform rounding)")
+    parser.add_argument("--only", action="append", metavar="FUNCTION",
+                        help="only this function's cases, and no weights (repeatable)")
     args = parser.parse_args(argv)
+    only = set(args.only) if args.only else None
+    with_tables = only is None or "tables" in only
+    if only is not None:
+        only.discard("tables")
     weights = model_weights()
+    by_fn = build(weights, only)
+    if only is not None and only - set(by_fn):
+        parser.error(f"no golden cases of {', '.join(sorted(only - set(by_fn)))}")
     if args.check:
         problems = [f"weights {name}: the stored weights differ from cases.py"
                     for name, (params, config) in weights.items()
-                    if not (args.out / "weights" / f"{name}.npz").exists()
-                    or not _same((params, config), load_weights(name, args.out))]
-        by_fn = build(weights)
-        problems += check(by_fn, args.out)
-        problems += ([f"tables: {line}" for line in differences(tables(), load_tables(args.out))]
-                     if (args.out / TABLES_FILE).exists() else [f"tables: {args.out / TABLES_FILE} is missing"])
+                    if only is None and (not (args.out / "weights" / f"{name}.npz").exists()
+                                         or not _same((params, config), load_weights(name, args.out)))]
+        problems += check(by_fn, args.out, only)
+        if with_tables:
+            problems += ([f"tables: {line}" for line in differences(tables(), load_tables(args.out))]
+                         if (args.out / TABLES_FILE).exists() else [f"tables: {args.out / TABLES_FILE} is missing"])
         for line in problems:
             print(line)
         n = sum(len(v) for v in by_fn.values())
         print(f"{n} golden cases of {len(by_fn)} functions: "
               + ("up to date" if not problems else f"{len(problems)} difference(s)"))
         return 1 if problems else 0
-    by_fn = build(weights)
     total = 0
-    if args.only:
-        only = set(args.only.split(","))
-        unknown = only - set(by_fn) - {"tables"}
-        if unknown:
-            parser.error(f"--only: no golden cases of {sorted(unknown)}")
-        if "tables" in only:
-            print(f"{save_tables(args.out)}: the FlowNet3D and pipeline tables")
-        for fn in sorted(only - {"tables"}):
-            cases = keep_stored(fn, by_fn[fn], args.out)
-            print(f"{save(fn, cases, args.out)}: {len(cases)} cases")
-        return 0
-    for name, (params, config) in weights.items():
+    for name, (params, config) in weights.items() if only is None else ():
         path = save_weights(name, params, config, args.out)
         total += path.stat().st_size
         print(f"{path}: FlowNet3D weights ({config.features} variant)")
-    path = save_tables(args.out)
-    total += path.stat().st_size
-    print(f"{path}: the FlowNet3D and pipeline tables")
+    if with_tables:
+        path = save_tables(args.out)
+        total += path.stat().st_size
+        print(f"{path}: the FlowNet3D and pipeline tables")
     for fn, cases in sorted(by_fn.items()):
+        if only is not None:
+            cases = keep_stored(fn, cases, args.out)
         path = save(fn, cases, args.out)
         total += path.stat().st_size
         print(f"{path}: {len(cases)} cases")

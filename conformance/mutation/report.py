@@ -1,6 +1,6 @@
 """Summarise the mutation sessions: ``python -m conformance.mutation.report [mutants]``.
 
-Reads every ``mutants/w*/<module>.sqlite`` and prints, per module and in total: the mutants
+Reads every ``mutants/**/w*/<module>.sqlite`` and prints, per module and in total: the mutants
 cosmic-ray generated, those `restrict` skipped, those run, killed (timeouts counted apart),
 survived and incompetent; then each survivor (module:line, operator, the mutated line, what `select`
 ran), as Markdown for ``conformance/results/mutation.md``. ``--equivalent FILE`` names survivors
@@ -19,7 +19,7 @@ from pathlib import Path
 def rows(db: Path):
     con = sqlite3.connect(db)
     q = ("select m.module_path, m.operator_name, m.start_pos_row, m.start_pos_col, r.worker_outcome, r.test_outcome, "
-         "r.output, r.diff from mutation_specs m left join work_results r on r.job_id = m.job_id")
+         "r.output, r.diff, m.occurrence from mutation_specs m left join work_results r on r.job_id = m.job_id")
     yield from con.execute(q)
 
 
@@ -37,12 +37,18 @@ def main(argv=None) -> int:
     per: dict[str, Counter] = {}
     survivors = []
     seconds = 0
-    for db in sorted(args.dir.glob("w*/*.sqlite")):
+    seen: set = set()
+    for db in sorted(args.dir.glob("**/w*/*.sqlite")):
         sec = db.with_suffix(".seconds")
         seconds += int(sec.read_text()) if sec.exists() else 0
-        for path, op, line, col, worker, test, output, diff in rows(db):
+        for path, op, line, col, worker, test, output, diff, occurrence in rows(db):
             worker, test = (worker or "").lower() or None, (test or "").lower()
             name = Path(path).name
+            if worker == "skipped" and (output or "").startswith("shard:"):
+                continue                       # run in the other shard's session (run.py --shards)
+            if (name, op, occurrence) in seen:
+                continue                       # a mutant skipped alike in every shard's session
+            seen.add((name, op, occurrence))
             c = per.setdefault(name, Counter())
             c["generated"] += 1
             if worker == "skipped":

@@ -52,9 +52,7 @@ NOT_IN_PROTOCOL = {
     "baselines.py": {"data_energy", "killing_energy", "smoothness_energy", "level_set_energy"},
 }
 #: file -> source text of statements whose mutants are pending (a known bug, fixed elsewhere)
-PENDING = {
-    "tsdf.py": ["cube[:-1, :-1, :-1] = np.logical_and.reduce(["],   # extract_mesh's observed-cube mask (issue 17)
-}
+PENDING: dict[str, list[str]] = {}   # none now: extract_mesh's observed-cube mask (issue 17) is fixed
 AXIS_KEYWORDS = {"axis", "axes", "keepdims", "shape"}
 #: calls whose literal arguments are shapes, axes or counts of dimensions, not constants of the contract
 SHAPE_CALLS = {"reshape", "moveaxis", "range", "eye", "zeros", "ones", "empty", "full", "transpose", "swapaxes"}

@@ -56,7 +56,9 @@ def trace(work: Path) -> None:
                    env=dict(env(), CONFORMANCE_PORT="reference", MUTATION_TRACE=str(work / ".trace.json")))
 
 
-def session(work: Path, module: str, log) -> None:
+def session(work: Path, module: str, log, shard: tuple[int, int] | None = None) -> None:
+    """One module's session in `work`; with ``shard = (k, n)``, only every n-th of its kept mutants
+    (from the k-th on), the others marked skipped as run in another shard's session."""
     stem = Path(module).stem
     cfg = toml.load(CONFIG)
     cfg["cosmic-ray"]["module-path"] = [module]
@@ -65,9 +67,12 @@ def session(work: Path, module: str, log) -> None:
     db.unlink(missing_ok=True)
     t0 = time.time()
     for cmd in (["cosmic-ray", "init", config.name, db.name],
-                [sys.executable, "-m", "conformance.mutation.restrict", db.name],
-                ["cosmic-ray", "exec", config.name, db.name]):
+                [sys.executable, "-m", "conformance.mutation.restrict", db.name]):
         subprocess.run(cmd, cwd=work, check=True, env=env(), stdout=log, stderr=subprocess.STDOUT)
+    if shard is not None:
+        _shard(work / db.name, *shard)
+    subprocess.run(["cosmic-ray", "exec", config.name, db.name], cwd=work, check=True, env=env(), stdout=log,
+                   stderr=subprocess.STDOUT)
     (work / f"{stem}.seconds").write_text(f"{time.time() - t0:.0f}\n")
     print(f"{work.name}: {module} done in {time.time() - t0:.0f} s", flush=True)
 
@@ -114,14 +119,29 @@ def recheck(out: Path) -> int:
     return 0
 
 
+def _shard(db: Path, k: int, n: int) -> None:
+    from cosmic_ray.work_db import use_db
+    from cosmic_ray.work_item import WorkerOutcome, WorkResult
+
+    with use_db(str(db)) as wdb:
+        items = sorted(wdb.pending_work_items, key=lambda i: (i.mutations[0].start_pos, i.mutations[0].operator_name))
+        for i, item in enumerate(items):
+            if i % n != k:
+                wdb.set_result(item.job_id, WorkResult(output=f"shard: run in shard {i % n} of {n}",
+                                                       worker_outcome=WorkerOutcome.SKIPPED))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("modules", nargs="*", help="modules to mutate (default: cosmic-ray.toml's module-path)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=ROOT / "mutants")
+    parser.add_argument("--shards", action="store_true",
+                        help="split each module's mutants over the workers (one module at a time)")
     parser.add_argument("--recheck", action="store_true",
                         help="run the survivors of the sessions in --out again (after adding golden cases)")
     args = parser.parse_args(argv)
+    args.out = args.out.resolve()
     if args.recheck:
         return recheck(args.out)
     modules = args.modules or toml.load(CONFIG)["cosmic-ray"]["module-path"]
@@ -136,6 +156,18 @@ def main(argv=None) -> int:
     for m in modules:
         todo.put(m)
     errors = []
+    if args.shards:                                # each module split over the workers, one module at a time
+        for module in modules:
+            def one(k, work, module=module):
+                with open(work / "run.log", "a") as log:
+                    session(work, module, log, shard=(k, len(works)))
+            threads = [threading.Thread(target=one, args=(k, w)) for k, w in enumerate(works)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+        print(f"mutation run: {len(modules)} modules in {time.time() - t0:.0f} s wall, {args.workers} shards each")
+        return 0
 
     def worker(work: Path):
         with open(work / "run.log", "a") as log:
