@@ -83,7 +83,8 @@ def main(argv=None) -> int:
     print(f"\nsession time (sum of the modules' init + restrict + exec): {seconds} s")
     print("\n| mutant | operator | line | mutated to | select | equivalent |\n| --- | --- | --- | --- | --- | --- |")
     for (key, op), src, new, sel, eq in survivors:
-        print(f"| `{key}` | {op} | `{src}` | `{new}` | {sel.removeprefix('select: ')} | {eq or ''} |")
+        cell = lambda text: text.replace("|", "\\|")  # noqa: E731 (a pipe in code would split the table's cell)
+        print(f"| `{key}` | {op} | `{cell(src)}` | `{cell(new)}` | {sel.removeprefix('select: ')} | {cell(eq or '')} |")
     return 0
 
 
