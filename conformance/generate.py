@@ -6,7 +6,10 @@ with the stored files instead, exiting non-zero if the reference or the inputs h
 them (run it after changing the reference: a changed golden output is a change of the contract and
 belongs in PROTOCOL.md). ``--only FUNCTION`` (repeatable) builds, checks or writes only that function's
 cases, and writes no weights: a change of one function rewrites one file, whatever the last bits of
-the others do on this machine's BLAS.
+the others do on this machine's BLAS; in that file, the cases whose stored inputs and output agree
+with the fresh ones up to platform rounding keep their stored values (`keep_stored`).
+``--only tables`` (re)writes or checks ``cases/tables.json`` (`conformance.tables`), which a full run
+writes too.
 """
 from __future__ import annotations
 
@@ -20,16 +23,24 @@ import numpy as np
 import reference
 
 from .cases import golden_inputs, model_weights
+from .compare import PERTURB, stable_elements
 from .store import CASES_DIR, Case, load, load_weights, save, save_weights
+from .tables import TABLES_FILE, differences, load_tables, save_tables, tables
+from .tolerances import tolerance
 
 
 def build(weights: dict, only: set[str] | None = None) -> dict[str, list[Case]]:
-    """function -> its golden cases with the reference's outputs (of the functions in `only`, if given)."""
+    """function -> its golden cases with the reference's outputs (of the functions in `only`, if given).
+    The functions that round to pixels or voxels (`compare.PERTURB`) also store ``meta/stable``, the
+    elements their input determines, so that the golden comparison does not depend on the reference
+    under test."""
     by_fn: dict[str, list[Case]] = defaultdict(list)
     for fn, name, kwargs, meta in golden_inputs(weights):
         if only is not None and fn not in only:
             continue
         output = getattr(reference, fn)(**kwargs)
+        if fn in PERTURB:
+            meta = {**meta, "stable": stable_elements(fn, kwargs, output, tolerance(fn))}
         by_fn[fn].append(Case(fn, name, kwargs, output, meta))
     return by_fn
 
@@ -43,6 +54,38 @@ def _same(a, b) -> bool:
         return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
     a, b = np.asarray(a), np.asarray(b)
     return a.shape == b.shape and a.dtype.kind == b.dtype.kind and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+
+
+def _close(a, b) -> bool:
+    """`_same` up to platform rounding (BLAS and libm differ by ~1e-15 relative between machines)."""
+    if isinstance(a, (tuple, list)) and isinstance(b, (tuple, list)):
+        return len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k]) for k in a)
+    if isinstance(a, (np.ndarray, float, np.floating)) and isinstance(b, (np.ndarray, float, np.floating)):
+        a, b = np.asarray(a), np.asarray(b)
+        if a.dtype.kind == "f" and b.dtype.kind == "f":
+            return a.shape == b.shape and bool(np.allclose(a, b, rtol=1e-12, atol=1e-15, equal_nan=True))
+    return _same(a, b)
+
+
+def keep_stored(fn: str, fresh: list[Case], directory: Path) -> list[Case]:
+    """`fresh`, except that a case whose stored inputs and output agree with the fresh ones up to
+    platform rounding keeps its stored values (so regenerating on another machine rewrites what
+    changed, not the last bits of everything)."""
+    path = directory / f"{fn}.npz"
+    stored = {c.name: c for c in load(path)} if path.exists() else {}
+    out = []
+    for c in fresh:
+        s = stored.get(c.name)
+        if s is not None and s.kwargs.keys() == c.kwargs.keys() and all(
+                _close(s.kwargs[k], c.kwargs[k]) for k in c.kwargs) and _close(s.output, c.output):
+            meta = dict(c.meta)
+            if "stable" in meta:
+                meta["stable"] = stable_elements(fn, s.kwargs, s.output, tolerance(fn))
+            c = Case(fn, c.name, s.kwargs, s.output, meta)
+        out.append(c)
+    return out
 
 
 def check(by_fn: dict[str, list[Case]], directory: Path, only: set[str] | None = None) -> list[str]:
@@ -66,6 +109,9 @@ def check(by_fn: dict[str, list[Case]], directory: Path, only: set[str] | None =
                 problems.append(f"{fn}({name}): the stored inputs differ from cases.py")
             elif not _same(s.output, f.output):
                 problems.append(f"{fn}({name}): the reference's output differs from the stored one")
+            elif ("stable" in s.meta) != ("stable" in f.meta) or (
+                    "stable" in f.meta and not _same(s.meta["stable"], f.meta["stable"])):
+                problems.append(f"{fn}({name}): the stored mask of stable elements differs")
     return problems
 
 
@@ -77,6 +123,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="only this function's cases, and no weights (repeatable)")
     args = parser.parse_args(argv)
     only = set(args.only) if args.only else None
+    with_tables = only is None or "tables" in only
+    if only is not None:
+        only.discard("tables")
     weights = model_weights()
     by_fn = build(weights, only)
     if only is not None and only - set(by_fn):
@@ -87,6 +136,9 @@ def main(argv: list[str] | None = None) -> int:
                     if only is None and (not (args.out / "weights" / f"{name}.npz").exists()
                                          or not _same((params, config), load_weights(name, args.out)))]
         problems += check(by_fn, args.out, only)
+        if with_tables:
+            problems += ([f"tables: {line}" for line in differences(tables(), load_tables(args.out))]
+                         if (args.out / TABLES_FILE).exists() else [f"tables: {args.out / TABLES_FILE} is missing"])
         for line in problems:
             print(line)
         n = sum(len(v) for v in by_fn.values())
@@ -98,7 +150,13 @@ def main(argv: list[str] | None = None) -> int:
         path = save_weights(name, params, config, args.out)
         total += path.stat().st_size
         print(f"{path}: FlowNet3D weights ({config.features} variant)")
+    if with_tables:
+        path = save_tables(args.out)
+        total += path.stat().st_size
+        print(f"{path}: the FlowNet3D and pipeline tables")
     for fn, cases in sorted(by_fn.items()):
+        if only is not None:
+            cases = keep_stored(fn, cases, args.out)
         path = save(fn, cases, args.out)
         total += path.stat().st_size
         print(f"{path}: {len(cases)} cases")

@@ -86,6 +86,13 @@ CAUSES: dict[tuple[str, str], Cause] = {
         "do: Open3D passes every case); the suite's diagnosis reproduces pcu's normals from that rule to 1e-6. "
         "The protocol's PCA is the paper's side (the normals of the point-to-plane loss, as the reference "
         "pipeline computes them). Orientation towards the viewpoint agrees."),
+    ("open3d_port", "extract_mesh"): Cause(
+        "convention", "where the TSDF reaches 0 without turning negative (the golden `touching_zero`: values "
+        "0.75 and exactly 0), scikit-image's Lewiner marching cubes, the protocol's, counts a voxel at the level "
+        "as below it and puts the surface on the zero voxels; Open3D's marching cubes meshes only where the "
+        "values change sign, so it returns no surface there. The paper fixes no rule for a level that is "
+        "touched, not crossed; the protocol's is scikit-image's (PROTOCOL.md: marching cubes at level 0). Every "
+        "case where the TSDF crosses 0 agrees."),
     ("pymcubes_port", "extract_mesh"): Cause(
         "convention", "PyMCubes winds its triangles the other way round: their right-hand normals point towards "
         "negative TSDF (into the surface), the protocol's towards positive TSDF (outwards, scikit-image's default "
