@@ -110,13 +110,18 @@ def recheck(out: Path) -> int:
                                    env=env(), stdout=log, stderr=subprocess.STDOUT)
                     print(f"{work.name}: {db.stem}: {n} survivors run again", flush=True)
 
-    threads = [threading.Thread(target=worker, args=(w,)) for w in sorted(out.glob("w*"))]
+    _in_threads(worker, [(w,) for w in sorted(out.glob("w*"))])
+    print(f"recheck: {time.time() - t0:.0f} s wall")
+    return 0
+
+
+def _in_threads(target, arguments) -> None:
+    """`target(*args)` for each tuple of `arguments`, one thread each, and wait for all."""
+    threads = [threading.Thread(target=target, args=args) for args in arguments]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    print(f"recheck: {time.time() - t0:.0f} s wall")
-    return 0
 
 
 def _shard(db: Path, k: int, n: int) -> None:
@@ -161,11 +166,7 @@ def main(argv=None) -> int:
             def one(k, work, module=module):
                 with open(work / "run.log", "a") as log:
                     session(work, module, log, shard=(k, len(works)))
-            threads = [threading.Thread(target=one, args=(k, w)) for k, w in enumerate(works)]
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join()
+            _in_threads(one, list(enumerate(works)))
         print(f"mutation run: {len(modules)} modules in {time.time() - t0:.0f} s wall, {args.workers} shards each")
         return 0
 
