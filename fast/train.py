@@ -107,6 +107,15 @@ class TrainConfig:
                                        "(FlowNet3D's files: 8192)")
     synthetic_crop: float = _opt(1.0, "built-in data set only: keep this fraction of each image side, centred "
                                       "(a narrower view: the same points sample the scene 1/crop^2 times more densely)")
+    synthetic_motion: str = _opt("objects", "built-in data set only: objects = every object moves, the camera a "
+                                            "little; ego = a driving camera moving forward, half the objects static "
+                                            "(KITTI's kind of flow)", choices=("objects", "ego"))
+    augment_rotation: float = _opt(0.0, "training augmentation: rotation about the vertical axis, uniform in "
+                                        "+-this many degrees (FlowNet3D: none)")
+    augment_scale: float = _opt(0.0, "training augmentation: scale factor log-uniform in [1/(1+a), 1+a] "
+                                     "(FlowNet3D: none)")
+    augment_shift2: float = _opt(0.0, "training augmentation: frame 2 (and so the flow) shifted by a vector uniform "
+                                      "in [-s, s]^3 metres (FlowNet3D: none; HPLFlowNet: 0.3)")
     npoints: int = _opt(2048, "points per frame, drawn at random from each file (FlowNet3D: 2048 of 8192)")
     input: str = _opt("rgb", "network input: rgb = colours as point features (FlowNet3D's model_concat_upsa), "
                              "xyz = coordinates only", choices=("rgb", "xyz"))
@@ -164,14 +173,15 @@ class TrainConfig:
             setattr(self, name, as_int(getattr(self, name), flag(name), low=low))
         for name, allow_zero in (("lambda_pp", True), ("lambda_cos", True), ("lr", False), ("lr_min", True),
                                  ("lr_decay", False), ("bn_momentum", False), ("bn_momentum_decay", False),
-                                 ("bn_momentum_min", True), ("synthetic_crop", False), ("length_unit", False)):
+                                 ("bn_momentum_min", True), ("synthetic_crop", False), ("length_unit", False),
+                                 ("augment_rotation", True), ("augment_scale", True), ("augment_shift2", True)):
             setattr(self, name, as_positive(getattr(self, name), flag(name), allow_zero=allow_zero))
         for name in ("lr_decay", "bn_momentum", "bn_momentum_decay", "bn_momentum_min", "synthetic_crop"):
             if getattr(self, name) > 1:
                 raise ValueError(f"{flag(name)} must be <= 1, got {getattr(self, name)}")
         if self.lr_min > self.lr:
             raise ValueError(f"--lr-min ({self.lr_min}) must not exceed --lr ({self.lr})")
-        for name in ("input", "loss", "embedding_init"):
+        for name in ("input", "loss", "embedding_init", "synthetic_motion"):
             choices = TrainConfig.__dataclass_fields__[name].metadata["choices"]
             if getattr(self, name) not in choices:
                 raise ValueError(f"{flag(name)} must be one of {', '.join(choices)}; got {getattr(self, name)!r}")
@@ -225,6 +235,8 @@ class TrainConfig:
         data = Path(self.data).name if self.data else f"synthetic{self.synthetic_train}"
         if not self.data and self.synthetic_crop != 1.0:
             data += f"-crop{self.synthetic_crop:g}"
+        if not self.data and self.synthetic_motion != "objects":
+            data += f"-{self.synthetic_motion}"
         return f"{data}-{self.input}-{self.loss}-n{self.npoints}-b{self.batch_size}-e{self.epochs}-s{self.seed}"
 
 
@@ -408,7 +420,8 @@ def data_root(cfg: TrainConfig, ctx: Dist) -> Path:
 
     def make():
         return builtin_dataset(n_train=cfg.synthetic_train, n_test=cfg.synthetic_test, seed=0,
-                               npoints=cfg.synthetic_points, progress=ctx.main, crop=cfg.synthetic_crop)
+                               npoints=cfg.synthetic_points, progress=ctx.main, crop=cfg.synthetic_crop,
+                               motion=cfg.synthetic_motion)
 
     root = make() if ctx.main else None  # rank 0 generates, the others then find it cached
     if ctx.world > 1:
@@ -425,7 +438,9 @@ def build_datasets(cfg: TrainConfig, ctx: Dist):
         train_set = HPLFlowNet(root, npoints=cfg.npoints, train=True, seed=cfg.seed)
         val_set = HPLFlowNet(root, npoints=cfg.npoints, train=False, seed=cfg.seed)
     else:
-        train_set = FlyingThings3D(root, npoints=cfg.npoints, train=True, seed=cfg.seed)
+        train_set = FlyingThings3D(root, npoints=cfg.npoints, train=True, seed=cfg.seed,
+                                   augment_rotation=cfg.augment_rotation, augment_scale=cfg.augment_scale,
+                                   augment_shift2=cfg.augment_shift2)
         val_set = FlyingThings3D(root, npoints=cfg.npoints, train=False, seed=cfg.seed)
     for dataset in (train_set, val_set):
         dataset.check()  # a bad file is found now, not when first drawn epochs later

@@ -342,13 +342,35 @@ class _PairDataset(Dataset):
         i1, i2 = self._indices(index, d["pc1"].shape[0], d["pc2"].shape[0])
         pc1, pc2 = d["pc1"][i1], d["pc2"][i2]                                         # (N, 3) each
         offset = pc1.mean(axis=0)                                                     # (3,)
+        pc1, pc2, flow, normals2 = self._augment(index, pc1 - offset, pc2 - offset, d["flow"][i1], normals[i2])
         t = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))    # noqa: E731
         return {
-            "pc1": t(pc1 - offset), "pc2": t(pc2 - offset),
+            "pc1": t(pc1), "pc2": t(pc2),
             "feat1": t(d["feat1"][i1] * self.color_scale), "feat2": t(d["feat2"][i2] * self.color_scale),
-            "flow": t(d["flow"][i1]), "mask": torch.from_numpy(d["mask"][i1].copy()),
-            "normals2": t(normals[i2]), "offset": t(offset), "index": index,
+            "flow": t(flow), "mask": torch.from_numpy(d["mask"][i1].copy()),
+            "normals2": t(normals2), "offset": t(offset), "index": index,
         }
+
+    def _augment(self, index, pc1, pc2, flow, normals2):
+        """Training augmentation, as scene-flow training scripts do: one rotation about the vertical
+        (y) axis through frame 1's centroid by an angle uniform in +-`augment_rotation` degrees, then
+        one scale factor log-uniform in [1 / (1 + a), 1 + a], `a` = `augment_scale`, on both frames
+        and the flow (normals rotate, do not scale), then frame 2 alone shifted by a vector uniform in
+        ``[-s, s]^3``, `s` = `augment_shift2`, which the flow gains too (HPLFlowNet's training
+        augmentation: 10 degrees, 0.95-1.05, a 0.3 m shift of frame 2). Drawn from ``(seed, epoch,
+        index)`` on a stream of its own, so the points drawn are the same with and without it.
+        Identity when all three are 0."""
+        rot, a = getattr(self, "augment_rotation", 0.0), getattr(self, "augment_scale", 0.0)
+        shift = getattr(self, "augment_shift2", 0.0)
+        if not (rot or a or shift):
+            return pc1, pc2, flow, normals2
+        rng = np.random.default_rng((self.seed, self.epoch, index, 1))
+        theta = np.radians(rng.uniform(-rot, rot))
+        c, s = np.cos(theta), np.sin(theta)
+        r = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])                   # about y
+        k = float(np.exp(rng.uniform(-np.log1p(a), np.log1p(a))))
+        d = rng.uniform(-shift, shift, 3)                                              # frame 2's shift
+        return (pc1 @ r.T) * k, (pc2 @ r.T) * k + d, (flow @ r.T) * k + d, normals2 @ r.T
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({len(self)} files, npoints={self.npoints}, seed={self.seed})"
@@ -364,16 +386,25 @@ class FlyingThings3D(_PairDataset):
     npoints: points per frame (2048 in FlowNet3D). train: random subsets per epoch (see `set_epoch`),
     else the fixed first `npoints`. normals_k: neighbours for the frame-2 normals. cache_dir: where
     the normals are cached. color_scale: factor on the stored [0, 1] colours (1/255 = FlowNet3D's
-    loader). check_files: validate every file now and leave out the bad ones. Samples: module docs.
+    loader). check_files: validate every file now and leave out the bad ones. augment_rotation
+    (degrees), augment_scale, augment_shift2 (metres): training augmentation (`_augment`), none by
+    default, as FlowNet3D. Samples: module docs.
     """
 
     fmt = "ft3d"
 
     def __init__(self, root, npoints: int = 2048, train: bool = True, seed: int = 0, normals_k: int = 16,
-                 cache_dir=None, color_scale: float = 1.0, check_files: bool = False, split: str | None = None):
+                 cache_dir=None, color_scale: float = 1.0, check_files: bool = False, split: str | None = None,
+                 augment_rotation: float = 0.0, augment_scale: float = 0.0, augment_shift2: float = 0.0):
         if split not in (None, "train", "test", "all"):
             raise ValueError(f"split must be 'train', 'test', 'all' or None, got {split!r}")
         self.train = bool(train)
+        self.augment_rotation = as_positive(augment_rotation, "augment_rotation", allow_zero=True)
+        self.augment_scale = as_positive(augment_scale, "augment_scale", allow_zero=True)
+        self.augment_shift2 = as_positive(augment_shift2, "augment_shift2", allow_zero=True)
+        if (self.augment_rotation or self.augment_scale or self.augment_shift2) and not self.train:
+            raise ValueError("augment_rotation / augment_scale / augment_shift2: augmentation is for training "
+                             "sets (train=True)")
         super().__init__(root, npoints, seed, normals_k, cache_dir, color_scale, check_files,
                          split or ("train" if self.train else "test"))
 

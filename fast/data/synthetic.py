@@ -149,12 +149,22 @@ def _unit(rng: np.random.Generator) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def random_scene(rng: np.random.Generator, crop: float = 1.0) -> Scene:
+MOTIONS = ("objects", "ego")
+
+
+def random_scene(rng: np.random.Generator, crop: float = 1.0, motion: str = "objects") -> Scene:
     """Draw one scene with its motion between the two frames (module docstring: the ranges).
 
     Objects are placed in front of the camera's view: the whole image, or with `crop` < 1 the
     central window (`crop_window`), so a narrower view is composed like the full one.
+    `motion="objects"` (the default): every object moves, and the camera a little (up to 2 degrees
+    and 0.3 m in any direction). `motion="ego"`, a driving camera's frame pair as in KITTI: the
+    camera moves forward 0.1-1.5 m (with up to 0.1 m sideways and vertical, up to 3 degrees of yaw
+    and 0.5 of pitch and roll) and each object moves with probability 1/2, so most of a scene is
+    static and its flow is the camera's.
     """
+    if motion not in MOTIONS:
+        raise ValueError(f"motion must be one of {MOTIONS}, got {motion!r}")
     u0, v0, width, height = crop_window(crop)
     meshes = []
     for _ in range(int(rng.integers(4, 10))):
@@ -168,6 +178,8 @@ def random_scene(rng: np.random.Generator, crop: float = 1.0) -> Scene:
         r1 = Rotation.random(random_state=rng).as_matrix()
         r2 = _small_rotation(rng, 12.0) @ r1                             # rotation about the centre
         t2 = t1 + _unit(rng) * rng.uniform(0.05, 0.6)
+        if motion == "ego" and rng.uniform() < 0.5:                      # a static object
+            r2, t2 = r1, t1
         meshes.append(Mesh(
             vertices=np.asarray(mesh.vertices, dtype=np.float64), faces=np.asarray(mesh.faces),
             poses=((r1, t1), (r2, t2)), colours=rng.uniform(0.05, 1.0, (2, 3)),
@@ -179,7 +191,12 @@ def random_scene(rng: np.random.Generator, crop: float = 1.0) -> Scene:
     wall_n = np.array([np.sin(yaw), 0.0, -np.cos(yaw)])                   # faces the camera
     wall = Plane(wall_n, -float(rng.uniform(16.0, 30.0)), rng.uniform(0.05, 1.0, (2, 3)),
                   float(rng.uniform(0.5, 2.0)))
-    camera2 = (_small_rotation(rng, 2.0), _unit(rng) * rng.uniform(0.0, 0.3))
+    if motion == "ego":
+        ypr = np.radians([rng.uniform(-3, 3), rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5)])
+        camera2 = (Rotation.from_euler("yxz", ypr).as_matrix(),
+                   np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.1, 1.5)]))
+    else:
+        camera2 = (_small_rotation(rng, 2.0), _unit(rng) * rng.uniform(0.0, 0.3))
     light = _unit(rng) * np.array([1.0, 1.0, -1.0]) - np.array([0.0, 0.0, 0.5])  # from the camera side
     return Scene(meshes, [floor, wall], camera2, light / np.linalg.norm(light))
 
@@ -317,7 +334,8 @@ def _render(scene: Scene, frame: int, n: int, rng: np.random.Generator,
     return hits, _albedo_and_shade(scene, hits)
 
 
-def make_pair(rng: np.random.Generator, npoints: int = 8192, scene: Scene | None = None, crop: float = 1.0) -> dict:
+def make_pair(rng: np.random.Generator, npoints: int = 8192, scene: Scene | None = None, crop: float = 1.0,
+              motion: str = "objects") -> dict:
     """One frame pair in FlyingThings3D's processed format (float64 arrays, see the module docstring).
 
     `scene` defaults to ``random_scene(rng)``; `rng` then also draws the pixels of both frames.
@@ -327,7 +345,7 @@ def make_pair(rng: np.random.Generator, npoints: int = 8192, scene: Scene | None
     """
     u0, v0, width, height = crop_window(crop)
     npoints = as_int(npoints, "npoints", low=1, high=width * height)
-    scene = random_scene(rng, crop) if scene is None else scene
+    scene = random_scene(rng, crop, motion) if scene is None else scene
     hits1, color1 = _render(scene, 1, npoints, rng, crop)
     hits2, color2 = _render(scene, 2, npoints, rng, crop)
     # Where each frame-1 surface point is at frame 2, in camera 2's coordinates.
@@ -361,7 +379,7 @@ def _pair_rng(seed: int, split: str, index: int) -> np.random.Generator:
 
 
 def generate(out_dir, n_train: int, n_test: int, seed: int = 0, npoints: int = 8192, progress: bool = False,
-             crop: float = 1.0, overwrite: bool = False) -> Path:
+             crop: float = 1.0, overwrite: bool = False, motion: str = "objects") -> Path:
     """Write `n_train` pairs to ``out_dir/train/`` and `n_test` to ``out_dir/test/`` (``000000.npz`` ...).
 
     Deterministic: pair `i` of a split is drawn from ``default_rng((seed, split, i))``; the files
@@ -386,7 +404,7 @@ def generate(out_dir, n_train: int, n_test: int, seed: int = 0, npoints: int = 8
             for split, count in (("train", n_train), ("test", n_test)):
                 (tmp / split).mkdir()
                 for i in range(count):
-                    pair = make_pair(_pair_rng(seed, split, i), npoints, crop=crop)
+                    pair = make_pair(_pair_rng(seed, split, i), npoints, crop=crop, motion=motion)
                     arrays = {k: (a if a.dtype == bool else a.astype(np.float32)) for k, a in pair.items()}
                     write_npz(tmp / split / f"{i:06d}.npz", arrays)
                     if bar is not None:
@@ -398,7 +416,7 @@ def generate(out_dir, n_train: int, n_test: int, seed: int = 0, npoints: int = 8
 
 
 def builtin_dataset(cache_dir=None, n_train: int = 256, n_test: int = 64, seed: int = 0, npoints: int = 8192,
-                    progress: bool = True, crop: float = 1.0) -> Path:
+                    progress: bool = True, crop: float = 1.0, motion: str = "objects") -> Path:
     """The default data set of ``python -m fast.train``: generated once, then reused.
 
     It lives in ``<cache_dir>/synthetic-<hash>`` (cache_dir defaults to ``~/.cache/flownet3dpp``,
@@ -417,6 +435,10 @@ def builtin_dataset(cache_dir=None, n_train: int = 256, n_test: int = 64, seed: 
               "npoints": as_int(npoints, "npoints", low=1, high=width * height)}
     if crop != 1.0:  # the whole image keeps its earlier hash (and cached folders)
         params["crop"] = float(crop)
+    if motion != "objects":  # likewise the default motion
+        if motion not in MOTIONS:
+            raise ValueError(f"motion must be one of {MOTIONS}, got {motion!r}")
+        params["motion"] = motion
     key = hashlib.sha1(json.dumps(params, sort_keys=True).encode()).hexdigest()[:12]
     base = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     final = base / f"synthetic-{key}"
@@ -428,7 +450,7 @@ def builtin_dataset(cache_dir=None, n_train: int = 256, n_test: int = 64, seed: 
     tmp.mkdir()
     try:
         generate(tmp, params["n_train"], params["n_test"], params["seed"], params["npoints"], progress=progress,
-                 crop=crop)
+                 crop=crop, motion=motion)
         (tmp / "params.json").write_text(json.dumps(params, indent=2, sort_keys=True) + "\n")
         try:
             os.replace(tmp, final)
@@ -455,11 +477,14 @@ def main(argv=None) -> int:
     parser.add_argument("--crop", type=float, default=1.0,
                         help="keep this fraction of each image side, centred: a narrower field of view, "
                              "denser points (default 1: FlyingThings3D's whole image)")
+    parser.add_argument("--motion", choices=MOTIONS, default="objects",
+                        help="objects: every object moves, the camera a little (default); ego: a driving camera "
+                             "moving forward 0.1-1.5 m, half the objects static (KITTI's kind of flow)")
     args = parser.parse_args(argv)
     start = time.perf_counter()
     try:
         generate(args.out, args.train, args.test, args.seed, args.npoints, progress=True, crop=args.crop,
-                 overwrite=args.overwrite)
+                 overwrite=args.overwrite, motion=args.motion)
     except USER_ERRORS as exc:
         parser.error(str(exc))
     n = args.train + args.test

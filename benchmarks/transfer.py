@@ -1,0 +1,269 @@
+"""What keeps a FlowNet3D trained on the built-in data from transferring: measurements for `transfer.md`.
+
+    python benchmarks/transfer.py stats  --kitti KITTI_NPZ_DIR     # data statistics, what the layers see
+    python benchmarks/transfer.py models --kitti KITTI_NPZ_DIR     # shipped models at 256 / 1024 / 2048 points
+    python benchmarks/transfer.py probe  --kitti KITTI_NPZ_DIR --runs RUNS   # evaluate probe runs' weights
+
+Each subcommand writes its section to `benchmarks/results/transfer.json` (merged with the others) and
+`benchmarks/results/transfer.md` is regenerated from that file, keeping its hand-written
+`## Findings`. KITTI_NPZ_DIR holds FlowNet3D-format KITTI files
+(`python -m fast.data.prepare_kitti KITTI_SF2015/training KITTI_NPZ_DIR`). The evaluation sets are
+`benchmarks/transfer_sets.py`'s, none of them used to choose anything that was trained.
+
+**What the flow embedding sees.** FlowNet3D's flow embedding pairs each level-2 point of frame 1
+with its k nearest level-2 points of frame 2 (farthest point sampling to ``sa_npoints[0]``, then to
+``sa_npoints[1]``). A point's true position in frame 2, ``x + v``, is *in view* when the nearest
+level-2 frame-2 point to ``x + v`` is among those k: otherwise no entry of the max-pool can hold
+the match. We report that fraction, ``|v|`` against the level-2 spacing (mean nearest-neighbour
+distance) and the k-th neighbour's distance, and how many of sa1's ``nsample`` ball-query slots hold
+distinct points (the rest repeat the first: a sparse cloud leaves the first layer a single point).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import fast
+from benchmarks._results import machine, write_keeping_findings
+from benchmarks.transfer_sets import DEFORMING_SCALE, deforming_pairs, kitti_pairs, synthetic_pairs
+from fast.metrics import scene_flow_metrics
+from fast.neighbours import ball_query, farthest_point_sample, knn
+
+RESULTS = Path(__file__).resolve().parent / "results"
+JSON = RESULTS / "transfer.json"
+MD = RESULTS / "transfer.md"
+
+#: (name, points a frame, sa_npoints, sa radii (m), embedding k): the hierarchies compared
+HIERARCHIES = (
+    ("quick (shipped)", 256, (128, 64, 16, 8), (0.5, 1.0, 2.0, 4.0), 16),
+    ("mid", 1024, (512, 128, 32, 8), (0.5, 1.0, 2.0, 4.0), 32),
+    ("paper", 2048, (1024, 256, 64, 16), (0.5, 1.0, 2.0, 4.0), 64),
+)
+
+
+#: The probe runs: the no-argument run's recipe (`python -m fast.train`: quick preset, xyz, l2+pp+cos,
+#: 640 pairs, 20 epochs) with one change each. `python benchmarks/transfer.py train NAME` runs one.
+PROBES = {
+    "base": [],
+    "augment": ["--augment-rotation", "10", "--augment-scale", "0.05", "--augment-shift2", "0.3"],
+    "ego": ["--synthetic-motion", "ego"],
+    "whole-view": ["--synthetic-crop", "1.0"],
+    "density-1024": ["--npoints", "1024", "--synthetic-points", "2048", "--sa-npoints", "512", "128", "32", "8",
+                     "--embedding-k", "32"],
+    "scenes-160": ["--synthetic-train", "160", "--epochs", "80", "--lr-decay-epochs", "32"],
+}
+
+
+def sets(kitti: str | None, n_synthetic: int = 16) -> dict[str, tuple[list[dict], float]]:
+    """The evaluation sets, each with the scale factor a model sees it at."""
+    out = {
+        "synthetic held-out, crop 0.5 (as trained)": (synthetic_pairs(n_synthetic, crop=0.5, npoints=2048), 1.0),
+        "synthetic held-out, whole view": (synthetic_pairs(n_synthetic, crop=1.0, npoints=8192), 1.0),
+        "synthetic held-out, ego motion": (synthetic_pairs(n_synthetic, crop=1.0, npoints=8192, motion="ego"), 1.0),
+    }
+    if kitti:
+        out["KITTI (FlowNet3D's conversion)"] = (kitti_pairs(kitti), 1.0)
+    out[f"deforming objects (x{DEFORMING_SCALE:g})"] = (deforming_pairs(), DEFORMING_SCALE)
+    return out
+
+
+def _sample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    idx = rng.choice(len(points), n, replace=len(points) < n)
+    return idx
+
+
+def data_statistics(pairs: list[dict], scale: float) -> dict:
+    """Flow magnitudes, the mean (ego-like) motion, depth range and point spacing, in the model's metres."""
+    flows = np.concatenate([p["flow"][p["mask"]] for p in pairs]) * scale
+    mag = np.linalg.norm(flows, axis=1)
+    means = np.array([np.linalg.norm(p["flow"][p["mask"]].mean(0)) * scale for p in pairs])
+    spread = np.array([np.linalg.norm(p["flow"][p["mask"]] - p["flow"][p["mask"]].mean(0), axis=1).mean() * scale
+                       for p in pairs])
+    z = np.concatenate([p["points1"][:, 2] for p in pairs]) * scale
+    width = np.array([np.ptp(p["points1"][:, 0]) * scale for p in pairs])
+    rng = np.random.default_rng(0)
+    spacing = {}
+    for n in (256, 1024, 2048):
+        d = []
+        for p in pairs:
+            pts = torch.as_tensor(p["points1"][_sample(p["points1"], n, rng)] * scale)
+            dist, _ = knn(pts, pts, 2)
+            d.append(float(dist[:, 1].mean()))
+        spacing[n] = float(np.mean(d))
+    return {"pairs": len(pairs), "points": int(np.mean([len(p["points1"]) for p in pairs])),
+            "flow_mean": float(mag.mean()), "flow_median": float(np.median(mag)), "flow_p90": float(np.percentile(mag, 90)),
+            "mean_motion": float(means.mean()), "spread": float(spread.mean()),
+            "depth_p5": float(np.percentile(z, 5)), "depth_p95": float(np.percentile(z, 95)),
+            "width": float(width.mean()), "spacing": spacing}
+
+
+def embedding_view(pairs: list[dict], scale: float, npoints: int, sa_npoints, radii, k: int) -> dict:
+    """What FlowNet3D's sa1 and flow embedding see at this density (module docstring)."""
+    rng = np.random.default_rng(1)
+    seen, ratio_spacing, ratio_k, fill = [], [], [], []
+    for p in pairs:
+        i1, i2 = _sample(p["points1"], npoints, rng), _sample(p["points2"], npoints, rng)
+        x1 = torch.as_tensor(p["points1"][i1] * scale)
+        x2 = torch.as_tensor(p["points2"][i2] * scale)
+        v1 = torch.as_tensor(p["flow"][i1] * scale)
+        m1 = torch.as_tensor(p["mask"][i1])
+        c1 = farthest_point_sample(x1, sa_npoints[0])
+        ball = ball_query(x1, x1[c1], radii[0], 16)                         # (M, 16)
+        fill.append(float(np.mean([len(set(r.tolist())) for r in ball])))
+        l2a = c1[farthest_point_sample(x1[c1], sa_npoints[1])]
+        c2 = farthest_point_sample(x2, sa_npoints[0])
+        l2b = c2[farthest_point_sample(x2[c2], sa_npoints[1])]
+        y1, y2, v, m = x1[l2a], x2[l2b], v1[l2a], m1[l2a]
+        dist, nbr = knn(y2, y1, k)                                           # (M, k) frame-2 around frame 1
+        _, match = knn(y2, y1 + v, 1)                                        # nearest frame-2 point to x + v
+        inside = (nbr == match).any(dim=1)
+        sp, _ = knn(y2, y2, 2)
+        spacing = float(sp[:, 1].mean())
+        mag = torch.linalg.vector_norm(v, dim=1)
+        seen.append(float(inside[m].double().mean()))
+        ratio_spacing.append(float(mag[m].mean()) / spacing)
+        ratio_k.append(float((mag[m] / dist[m][:, -1]).mean()))
+    return {"in_view": float(np.mean(seen)), "flow_over_spacing": float(np.mean(ratio_spacing)),
+            "flow_over_kth": float(np.mean(ratio_k)), "sa1_distinct": float(np.mean(fill))}
+
+
+def evaluate(model, pairs: list[dict], scale: float, npoints: int | None) -> dict:
+    """Mean metrics over the pairs, every point of frame 1 given a flow (`fast.predict_flow`)."""
+    rows, zero = [], []
+    for p in pairs:
+        pred = fast.predict_flow(model, p["points1"], p["points2"], scale=scale, npoints=npoints)
+        m = torch.as_tensor(p["mask"])
+        gt = torch.as_tensor(p["flow"]) * scale                              # metrics in the model's metres
+        rows.append(scene_flow_metrics(torch.as_tensor(pred) * scale, gt, m))
+        zero.append(scene_flow_metrics(torch.zeros_like(gt), gt, m))
+    mean = lambda rs, k: float(np.mean([r[k] for r in rs]))
+    return {"epe": mean(rows, "epe"), "acc10": mean(rows, "acc10"), "acc05": mean(rows, "acc05"),
+            "zero_epe": mean(zero, "epe"), "ratio": mean(rows, "epe") / mean(zero, "epe")}
+
+
+def _update(section: str, value) -> None:
+    data = json.loads(JSON.read_text()) if JSON.exists() else {}
+    data[section] = value
+    JSON.write_text(json.dumps(data, indent=1) + "\n")
+    render(data)
+
+
+def render(data: dict) -> None:
+    lines = ["# Transfer: what keeps the model trained on the built-in data from working on real scenes", "",
+             f"Written by `python benchmarks/transfer.py {{stats,models,probe}}` ({JSON.name} holds the numbers); "
+             f"machine: {data.get('machine', '?')}.", ""]
+    if "stats" in data:
+        lines += ["## The data: flows, motion, depth, density", "",
+                  "Per set, in the metres the model sees (the deforming set scaled by 10). *mean motion*: the "
+                  "norm of a pair's mean flow (ego-motion and a dominant object), *spread*: the mean distance "
+                  "of the flows from it (how far from one translation); *spacing*: mean nearest-neighbour "
+                  "distance of frame 1 at N points.", "",
+                  "| set | pairs | |v| mean / median / p90 (m) | mean motion | spread | depth p5-p95 (m) | width (m) "
+                  "| spacing at 256 / 1024 / 2048 (m) |", "| --- | ---: | --- | ---: | ---: | --- | ---: | --- |"]
+        for name, s in data["stats"]["sets"].items():
+            sp = s["spacing"]
+            lines.append(f"| {name} | {s['pairs']} | {s['flow_mean']:.3f} / {s['flow_median']:.3f} / {s['flow_p90']:.3f} "
+                         f"| {s['mean_motion']:.3f} | {s['spread']:.3f} | {s['depth_p5']:.1f}-{s['depth_p95']:.1f} "
+                         f"| {s['width']:.1f} | {sp['256']:.3f} / {sp['1024']:.3f} / {sp['2048']:.3f} |")
+        lines += ["", "## What the flow embedding sees at each density", "",
+                  "*in view*: fraction of level-2 frame-1 points whose true frame-2 position's nearest level-2 point "
+                  "is among the k the flow embedding pools (module docstring); |v| / spacing: flow against the "
+                  "level-2 spacing; |v| / r_k: against the k-th neighbour's distance; sa1 distinct: distinct points "
+                  "among sa1's 16 ball-query slots (radius 0.5 m).", "",
+                  "| set | hierarchy | points | sa_npoints | k | in view | |v| / spacing | |v| / r_k | sa1 distinct |",
+                  "| --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |"]
+        for row in data["stats"]["views"]:
+            lines.append(f"| {row['set']} | {row['hierarchy']} | {row['npoints']} | {' '.join(map(str, row['sa_npoints']))} "
+                         f"| {row['k']} | {100 * row['in_view']:.1f} % | {row['flow_over_spacing']:.2f} "
+                         f"| {row['flow_over_kth']:.2f} | {row['sa1_distinct']:.1f} |")
+        lines.append("")
+    for section, title in (("models", "Shipped models at each density"), ("probe", "Probe runs")):
+        if section not in data:
+            continue
+        lines += [f"## {title}", "", data[section].get("note", ""), "",
+                  "| model | set | points | EPE (m) | zero flow | EPE / zero | ACC(0.10) % | ACC(0.05) % |",
+                  "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+        for r in data[section]["rows"]:
+            lines.append(f"| {r['model']} | {r['set']} | {r['npoints']} | {r['epe']:.4f} | {r['zero_epe']:.4f} "
+                         f"| {r['ratio']:.3f} | {100 * r['acc10']:.1f} | {100 * r['acc05']:.1f} |")
+        lines.append("")
+    write_keeping_findings(MD, lines)
+
+
+def cmd_stats(args) -> None:
+    all_sets = sets(args.kitti)
+    out = {"sets": {}, "views": []}
+    for name, (pairs, scale) in all_sets.items():
+        out["sets"][name] = data_statistics(pairs, scale)
+        for hname, n, sa, radii, k in HIERARCHIES:
+            out["views"].append({"set": name, "hierarchy": hname, "npoints": n, "sa_npoints": sa, "k": k,
+                                 **embedding_view(pairs, scale, n, sa, radii, k)})
+        print(name, json.dumps(out["sets"][name]))
+    _update("machine", machine())
+    _update("stats", json.loads(json.dumps(out)))
+
+
+def _eval_rows(models: dict, all_sets: dict, densities) -> list[dict]:
+    rows = []
+    for mname, model in models.items():
+        for sname, (pairs, scale) in all_sets.items():
+            for n in densities:
+                t = time.perf_counter()
+                r = evaluate(model, pairs, scale, n)
+                rows.append({"model": mname, "set": sname, "npoints": n if n else "own", **r})
+                print(mname, sname, n, f"{r['ratio']:.3f} acc10 {r['acc10']:.3f} ({time.perf_counter() - t:.0f} s)")
+    return rows
+
+
+def cmd_models(args) -> None:
+    torch.manual_seed(0)
+    models = {name: fast.load_model(name) for name in ("flownet3d-xyz", "flownet3dpp-xyz")}
+    rows = _eval_rows(models, sets(args.kitti, args.synthetic), (256, 1024, 2048))
+    _update("models", {"note": "Every point of frame 1 gets a flow (`fast.predict_flow`, chunks of N points with N "
+                               "drawn from frame 2); the models were trained at 256 points.", "rows": rows})
+
+
+def cmd_train(args) -> None:
+    import subprocess
+    import sys
+    unknown = [n for n in args.names if n not in PROBES]
+    if unknown or not args.names:
+        raise SystemExit(f"train: name probes among {', '.join(PROBES)}; got {unknown or 'none'}")
+    for name in args.names:
+        cmd = [sys.executable, "-m", "fast.train", "--threads", str(args.threads), "--runs-dir", args.runs,
+               "--name", name, "--no-progress", *PROBES[name]]
+        print(" ".join(cmd[1:]), flush=True)
+        subprocess.run(cmd, check=True)
+
+
+def cmd_probe(args) -> None:
+    models = {}
+    for run in sorted(Path(args.runs).iterdir()):
+        ckpt = run / "last.pt"
+        if ckpt.exists():
+            models[run.name] = fast.load_model(str(ckpt))
+    rows = _eval_rows(models, sets(args.kitti, args.synthetic), (None,))
+    _update("probe", {"note": args.note, "rows": rows})
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("what", choices=("stats", "models", "train", "probe"))
+    p.add_argument("names", nargs="*", help=f"train: the probes to run, one after another ({', '.join(PROBES)})")
+    p.add_argument("--kitti", help="folder of FlowNet3D-format KITTI .npz files")
+    p.add_argument("--synthetic", type=int, default=16, help="held-out synthetic pairs per view")
+    p.add_argument("--runs", default="runs/transfer", help="train, probe: folder of fast.train run folders")
+    p.add_argument("--note", default="", help="probe: the sentence above the table")
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    {"stats": cmd_stats, "models": cmd_models, "train": cmd_train, "probe": cmd_probe}[args.what](args)
+
+
+if __name__ == "__main__":
+    main()
