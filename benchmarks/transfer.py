@@ -30,7 +30,7 @@ import torch
 
 import fast
 from benchmarks._results import machine, write_keeping_findings
-from benchmarks.transfer_sets import DEFORMING_SCALE, deforming_pairs, kitti_pairs, synthetic_pairs
+from benchmarks.transfer_sets import deforming_pairs, kitti_pairs, synthetic_pairs, translated_pairs
 from fast.metrics import scene_flow_metrics
 from fast.neighbours import ball_query, farthest_point_sample, knn
 
@@ -46,16 +46,20 @@ HIERARCHIES = (
 )
 
 
-#: The probe runs: the no-argument run's recipe (`python -m fast.train`: quick preset, xyz, l2+pp+cos,
-#: 640 pairs, 20 epochs) with one change each. `python benchmarks/transfer.py train NAME` runs one.
+#: The probe runs: the first 10 epochs of the no-argument run's recipe (`python -m fast.train`: quick
+#: preset, xyz, l2+pp+cos, 640 pairs, learning-rate step at epoch 8; `--resume RUN --epochs 20`
+#: completes it) with one change each; `scenes-160` takes the same steps over a quarter of the
+#: scenes, `density-1024` (four times the cost a step) half the epochs. `python benchmarks/transfer.py
+#: train NAME ...` runs them one after another.
+PROBE_EPOCHS = ["--epochs", "10"]
 PROBES = {
     "base": [],
     "augment": ["--augment-rotation", "10", "--augment-scale", "0.05", "--augment-shift2", "0.3"],
     "ego": ["--synthetic-motion", "ego"],
     "whole-view": ["--synthetic-crop", "1.0"],
-    "density-1024": ["--npoints", "1024", "--synthetic-points", "2048", "--sa-npoints", "512", "128", "32", "8",
-                     "--embedding-k", "32"],
-    "scenes-160": ["--synthetic-train", "160", "--epochs", "80", "--lr-decay-epochs", "32"],
+    "density-1024": ["--epochs", "5", "--npoints", "1024", "--synthetic-points", "2048",
+                     "--sa-npoints", "512", "128", "32", "8", "--embedding-k", "32"],
+    "scenes-160": ["--synthetic-train", "160", "--epochs", "40", "--lr-decay-epochs", "32"],
 }
 
 
@@ -63,13 +67,20 @@ def sets(kitti: str | None, n_synthetic: int = 16) -> dict[str, tuple[list[dict]
     """The evaluation sets, each with the scale factor a model sees it at."""
     out = {
         "synthetic held-out, crop 0.5 (as trained)": (synthetic_pairs(n_synthetic, crop=0.5, npoints=2048), 1.0),
-        "synthetic held-out, whole view": (synthetic_pairs(n_synthetic, crop=1.0, npoints=8192), 1.0),
-        "synthetic held-out, ego motion": (synthetic_pairs(n_synthetic, crop=1.0, npoints=8192, motion="ego"), 1.0),
+        "synthetic held-out, whole view": (synthetic_pairs(n_synthetic, crop=1.0, npoints=2048), 1.0),
+        "synthetic held-out, ego motion": (synthetic_pairs(n_synthetic, crop=1.0, npoints=2048, motion="ego"), 1.0),
+        "translated frames (one translation a pair)": (translated_pairs(), 1.0),
     }
     if kitti:
         out["KITTI (FlowNet3D's conversion)"] = (kitti_pairs(kitti), 1.0)
-    out[f"deforming objects (x{DEFORMING_SCALE:g})"] = (deforming_pairs(), DEFORMING_SCALE)
+    out["deforming objects (x8 m / span)"] = (deforming_pairs(), 1.0)
     return out
+
+
+def _scaled(p: dict, scale: float) -> dict:
+    """The pair in the model's metres: times its own ``scale`` where it has one, else `scale`."""
+    k = p.get("scale", scale)
+    return {**p, "points1": p["points1"] * k, "points2": p["points2"] * k, "flow": p["flow"] * k}
 
 
 def _sample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -79,19 +90,20 @@ def _sample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
 
 def data_statistics(pairs: list[dict], scale: float) -> dict:
     """Flow magnitudes, the mean (ego-like) motion, depth range and point spacing, in the model's metres."""
-    flows = np.concatenate([p["flow"][p["mask"]] for p in pairs]) * scale
+    pairs = [_scaled(p, scale) for p in pairs]
+    flows = np.concatenate([p["flow"][p["mask"]] for p in pairs])
     mag = np.linalg.norm(flows, axis=1)
-    means = np.array([np.linalg.norm(p["flow"][p["mask"]].mean(0)) * scale for p in pairs])
-    spread = np.array([np.linalg.norm(p["flow"][p["mask"]] - p["flow"][p["mask"]].mean(0), axis=1).mean() * scale
+    means = np.array([np.linalg.norm(p["flow"][p["mask"]].mean(0)) for p in pairs])
+    spread = np.array([np.linalg.norm(p["flow"][p["mask"]] - p["flow"][p["mask"]].mean(0), axis=1).mean()
                        for p in pairs])
-    z = np.concatenate([p["points1"][:, 2] for p in pairs]) * scale
-    width = np.array([np.ptp(p["points1"][:, 0]) * scale for p in pairs])
+    z = np.concatenate([p["points1"][:, 2] for p in pairs])
+    width = np.array([np.ptp(p["points1"][:, 0]) for p in pairs])
     rng = np.random.default_rng(0)
     spacing = {}
     for n in (256, 1024, 2048):
         d = []
         for p in pairs:
-            pts = torch.as_tensor(p["points1"][_sample(p["points1"], n, rng)] * scale)
+            pts = torch.as_tensor(p["points1"][_sample(p["points1"], n, rng)])
             dist, _ = knn(pts, pts, 2)
             d.append(float(dist[:, 1].mean()))
         spacing[n] = float(np.mean(d))
@@ -107,10 +119,11 @@ def embedding_view(pairs: list[dict], scale: float, npoints: int, sa_npoints, ra
     rng = np.random.default_rng(1)
     seen, ratio_spacing, ratio_k, fill = [], [], [], []
     for p in pairs:
+        p = _scaled(p, scale)
         i1, i2 = _sample(p["points1"], npoints, rng), _sample(p["points2"], npoints, rng)
-        x1 = torch.as_tensor(p["points1"][i1] * scale)
-        x2 = torch.as_tensor(p["points2"][i2] * scale)
-        v1 = torch.as_tensor(p["flow"][i1] * scale)
+        x1 = torch.as_tensor(p["points1"][i1])
+        x2 = torch.as_tensor(p["points2"][i2])
+        v1 = torch.as_tensor(p["flow"][i1])
         m1 = torch.as_tensor(p["mask"][i1])
         c1 = farthest_point_sample(x1, sa_npoints[0])
         ball = ball_query(x1, x1[c1], radii[0], 16)                         # (M, 16)
@@ -132,14 +145,31 @@ def embedding_view(pairs: list[dict], scale: float, npoints: int, sa_npoints, ra
             "flow_over_kth": float(np.mean(ratio_k)), "sa1_distinct": float(np.mean(fill))}
 
 
-def evaluate(model, pairs: list[dict], scale: float, npoints: int | None) -> dict:
-    """Mean metrics over the pairs, every point of frame 1 given a flow (`fast.predict_flow`)."""
+def extents(points: np.ndarray) -> np.ndarray:
+    """The paper's box measure of a cloud: x and y extents (peak to peak) and the largest depth z."""
+    return np.array([np.ptp(points[:, 0]), np.ptp(points[:, 1]), points[:, 2].max()])
+
+
+def training_extents(crop: float = 0.5, motion: str = "objects") -> np.ndarray:
+    """The median `extents` of frame 1 over 16 pairs of the training data's kind (training seed 0)."""
+    pairs = synthetic_pairs(16, seed=0, npoints=2048, crop=crop, motion=motion)
+    return np.median([extents(p["points1"]) for p in pairs], axis=0)
+
+
+def evaluate(model, pairs: list[dict], scale: float, npoints: int | None, fit: np.ndarray | None = None) -> dict:
+    """Mean metrics over the pairs, every point of frame 1 given a flow (`fast.predict_flow`).
+
+    `fit`: the paper's KITTI protocol instead of `scale` — each pair resized per axis so that its
+    `extents` are these (the training data's), the flow resized back; the metrics in the same
+    metres as without it (the data's, times the pair's or the set's `scale`)."""
     rows, zero = [], []
     for p in pairs:
-        pred = fast.predict_flow(model, p["points1"], p["points2"], scale=scale, npoints=npoints)
+        k = p.get("scale", scale)
+        s = k if fit is None else tuple(fit / extents(p["points1"]))
+        pred = fast.predict_flow(model, p["points1"], p["points2"], scale=s, npoints=npoints)
         m = torch.as_tensor(p["mask"])
-        gt = torch.as_tensor(p["flow"]) * scale                              # metrics in the model's metres
-        rows.append(scene_flow_metrics(torch.as_tensor(pred) * scale, gt, m))
+        gt = torch.as_tensor(p["flow"]) * k                                  # metrics in the model's metres
+        rows.append(scene_flow_metrics(torch.as_tensor(pred) * k, gt, m))
         zero.append(scene_flow_metrics(torch.zeros_like(gt), gt, m))
     mean = lambda rs, k: float(np.mean([r[k] for r in rs]))
     return {"epe": mean(rows, "epe"), "acc10": mean(rows, "acc10"), "acc05": mean(rows, "acc05"),
@@ -159,7 +189,8 @@ def render(data: dict) -> None:
              f"machine: {data.get('machine', '?')}.", ""]
     if "stats" in data:
         lines += ["## The data: flows, motion, depth, density", "",
-                  "Per set, in the metres the model sees (the deforming set scaled by 10). *mean motion*: the "
+                  "Per set, in the metres the model sees (the deforming objects scaled to span 8 m, as "
+                  "`fast.reconstruct` does). *mean motion*: the "
                   "norm of a pair's mean flow (ego-motion and a dominant object), *spread*: the mean distance "
                   "of the flows from it (how far from one translation); *spacing*: mean nearest-neighbour "
                   "distance of frame 1 at N points.", "",
@@ -186,10 +217,11 @@ def render(data: dict) -> None:
         if section not in data:
             continue
         lines += [f"## {title}", "", data[section].get("note", ""), "",
-                  "| model | set | points | EPE (m) | zero flow | EPE / zero | ACC(0.10) % | ACC(0.05) % |",
-                  "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+                  "| model | set | points | resize | EPE (m) | zero flow | EPE / zero | ACC(0.10) % | ACC(0.05) % |",
+                  "| --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |"]
         for r in data[section]["rows"]:
-            lines.append(f"| {r['model']} | {r['set']} | {r['npoints']} | {r['epe']:.4f} | {r['zero_epe']:.4f} "
+            lines.append(f"| {r['model']} | {r['set']} | {r['npoints']} | {r.get('resize', '')} | {r['epe']:.4f} "
+                         f"| {r['zero_epe']:.4f} "
                          f"| {r['ratio']:.3f} | {100 * r['acc10']:.1f} | {100 * r['acc05']:.1f} |")
         lines.append("")
     write_keeping_findings(MD, lines)
@@ -208,22 +240,28 @@ def cmd_stats(args) -> None:
     _update("stats", json.loads(json.dumps(out)))
 
 
-def _eval_rows(models: dict, all_sets: dict, densities) -> list[dict]:
+def _eval_rows(models: dict, all_sets: dict, densities, fits: dict | None = None) -> list[dict]:
+    """Rows per model, set and density; with `fits` (model -> training extents) also the paper's resize."""
     rows = []
     for mname, model in models.items():
         for sname, (pairs, scale) in all_sets.items():
             for n in densities:
-                t = time.perf_counter()
-                r = evaluate(model, pairs, scale, n)
-                rows.append({"model": mname, "set": sname, "npoints": n if n else "own", **r})
-                print(mname, sname, n, f"{r['ratio']:.3f} acc10 {r['acc10']:.3f} ({time.perf_counter() - t:.0f} s)")
+                first = n == densities[0]                                    # the paper's resize at one density
+                for fit in [None] + ([fits[mname]] if fits and mname in fits and first else []):
+                    t = time.perf_counter()
+                    r = evaluate(model, pairs, scale, n, fit)
+                    rows.append({"model": mname, "set": sname, "npoints": n or "own",
+                                 "resize": "fit" if fit is not None else "as given", **r})
+                    print(mname, sname, n, rows[-1]["resize"], f"{r['ratio']:.3f} acc10 {r['acc10']:.3f} "
+                          f"({time.perf_counter() - t:.0f} s)", flush=True)
     return rows
 
 
 def cmd_models(args) -> None:
     torch.manual_seed(0)
     models = {name: fast.load_model(name) for name in ("flownet3d-xyz", "flownet3dpp-xyz")}
-    rows = _eval_rows(models, sets(args.kitti, args.synthetic), (256, 1024, 2048))
+    fit = training_extents()
+    rows = _eval_rows(models, sets(args.kitti, args.synthetic), (256, 1024, 2048), {m: fit for m in models})
     _update("models", {"note": "Every point of frame 1 gets a flow (`fast.predict_flow`, chunks of N points with N "
                                "drawn from frame 2); the models were trained at 256 points.", "rows": rows})
 
@@ -236,19 +274,24 @@ def cmd_train(args) -> None:
         raise SystemExit(f"train: name probes among {', '.join(PROBES)}; got {unknown or 'none'}")
     for name in args.names:
         cmd = [sys.executable, "-m", "fast.train", "--threads", str(args.threads), "--runs-dir", args.runs,
-               "--name", name, "--no-progress", *PROBES[name]]
+               "--name", name, "--no-progress", *PROBE_EPOCHS, *PROBES[name]]
         print(" ".join(cmd[1:]), flush=True)
         subprocess.run(cmd, check=True)
 
 
 def cmd_probe(args) -> None:
-    models = {}
+    models, fits = {}, {}
     for run in sorted(Path(args.runs).iterdir()):
         ckpt = run / "last.pt"
-        if ckpt.exists():
+        if ckpt.exists() and (not args.names or run.name in args.names):
             models[run.name] = fast.load_model(str(ckpt))
-    rows = _eval_rows(models, sets(args.kitti, args.synthetic), (None,))
-    _update("probe", {"note": args.note, "rows": rows})
+            cfg = json.loads((run / "config.json").read_text())
+            fits[run.name] = training_extents(cfg.get("synthetic_crop", 1.0), cfg.get("synthetic_motion", "objects"))
+    rows = _eval_rows(models, sets(args.kitti, args.synthetic), (None,), fits)
+    old = json.loads(JSON.read_text()).get("probe", {}).get("rows", []) if JSON.exists() else []
+    rows = [r for r in old if r["model"] not in models] + rows                  # runs evaluated earlier stay
+    _update("probe", {"note": args.note, "rows": sorted(rows, key=lambda r: list(PROBES).index(r["model"])
+                                                        if r["model"] in PROBES else len(PROBES))})
 
 
 def main(argv=None) -> None:

@@ -2,6 +2,7 @@
 
 Three kinds of pair, none of which any training or tuning decision of the study looked at:
 
+* ``translated``: frame 1 of held-out pairs and the same points translated (0.2-0.5 m);
 * ``synthetic-heldout``: pairs of the built-in generator drawn with seed 7 (the training data uses
   seed 0), either the whole 960 x 540 view (FlyingThings3D's camera) or its central half (the crop
   the shipped models were trained on);
@@ -10,9 +11,10 @@ Three kinds of pair, none of which any training or tuning decision of the study 
 * ``deforming``: a deforming object of `fast.data.sequences` (a 0.3 m arm, bar or sheet bending,
   twisting or waving 0.8 m in front of the camera, the DeepDeform / KillingFusion set-up), frame
   ``t`` against frame 0 with its exact ground-truth flow, in FlyingThings3D's axes (x right, y up,
-  z forward). Its flows are centimetres; the models see it scaled by ``DEFORMING_SCALE`` = 10 (the
-  object at 8 m, the middle of the generator's 2-14 m object depths), a factor fixed from the
-  geometry alone, before any model was run on it.
+  z forward). Its flows are centimetres; the models see it scaled as `fast.reconstruct` scales a
+  live frame (`fast.pipeline.flyingthings_scale`: the object's larger image-plane span made 8 m,
+  about 26 here), a rule fixed from the geometry alone, before any model was run on it; the pair
+  carries its factor as ``scale``.
 
 Each set is a list of dicts ``points1 (N1, 3), points2 (N2, 3), flow (N1, 3), mask (N1,)`` in
 metres, float64.
@@ -23,9 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from fast.data import sequences, synthetic
+import torch
 
-DEFORMING_SCALE = 10.0
+from fast.data import sequences, synthetic
+from fast.pipeline import flyingthings_scale
+
 DEFORMING = (("arm", "bend", 3), ("bar", "twist", 4), ("sheet", "wave", 5))   # (shape, motion, seed)
 
 
@@ -35,6 +39,21 @@ def synthetic_pairs(n: int, seed: int = 7, npoints: int = 8192, crop: float = 1.
     for i in range(n):
         p = synthetic.make_pair(np.random.default_rng((seed, 1, i)), npoints, crop=crop, motion=motion)
         out.append({"points1": p["points1"], "points2": p["points2"], "flow": p["flow"], "mask": p["valid_mask1"]})
+    return out
+
+
+TRANSLATIONS = ((0.2, 0.0, 0.1), (0.5, 0.0, 0.0), (0.0, 0.1, -0.3), (-0.3, 0.0, 0.2))
+
+
+def translated_pairs(n: int = 8, seed: int = 7) -> list[dict]:
+    """The easiest flow there is: frame 1 of a held-out pair (crop 0.5, 2048 points) and the same points
+    moved by one translation, cycling through `TRANSLATIONS` (metres)."""
+    out = []
+    for i, p in enumerate(synthetic_pairs(n, seed=seed, npoints=2048, crop=0.5)):
+        t = np.asarray(TRANSLATIONS[i % len(TRANSLATIONS)])
+        flow = np.broadcast_to(t, p["points1"].shape).copy()
+        out.append({"points1": p["points1"], "points2": p["points1"] + t, "flow": flow,
+                    "mask": np.ones(len(flow), bool)})
     return out
 
 
@@ -70,8 +89,9 @@ def deforming_pair(shape: str, motion: str, seed: int, frames: int = 12, t: int 
     p1, flow = cloud(sequences.render_frame(spec, rest, t, rng))
     p2, _ = cloud(sequences.render_frame(spec, rest, 0, rng))
     flip = np.array([1.0, -1.0, 1.0])
+    scale = float(flyingthings_scale(torch.from_numpy(p1))[0])
     return {"points1": p1 * flip, "points2": p2 * flip, "flow": flow * flip, "mask": np.ones(len(p1), bool),
-            "name": f"{shape}-{motion}-s{seed}-t{t}"}
+            "name": f"{shape}-{motion}-s{seed}-t{t}", "scale": scale}
 
 
 def deforming_pairs() -> list[dict]:

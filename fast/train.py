@@ -109,7 +109,8 @@ class TrainConfig:
                                       "(a narrower view: the same points sample the scene 1/crop^2 times more densely)")
     synthetic_motion: str = _opt("objects", "built-in data set only: objects = every object moves, the camera a "
                                             "little; ego = a driving camera moving forward, half the objects static "
-                                            "(KITTI's kind of flow)", choices=("objects", "ego"))
+                                            "(KITTI's kind of flow); mixed = either, with equal odds",
+                                 choices=("objects", "ego", "mixed"))
     augment_rotation: float = _opt(0.0, "training augmentation: rotation about the vertical axis, uniform in "
                                         "+-this many degrees (FlowNet3D: none)")
     augment_scale: float = _opt(0.0, "training augmentation: scale factor log-uniform in [1/(1+a), 1+a] "

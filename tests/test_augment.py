@@ -106,3 +106,13 @@ def test_default_motion_is_unchanged_and_bad_motion_named():
     assert all(np.array_equal(a[k], b[k]) for k in a)
     with pytest.raises(ValueError, match=re.escape("motion")):
         synthetic.random_scene(np.random.default_rng(0), motion="drive")
+
+
+def test_mixed_motion_draws_both_kinds():
+    """An "ego" scene keeps some objects exactly where they were; an "objects" scene moves every one."""
+    def has_static(scene):
+        return any(np.array_equal(m.poses[0][1], m.poses[1][1]) for m in scene.meshes)
+
+    kinds = [has_static(synthetic.random_scene(np.random.default_rng(i), motion="mixed")) for i in range(10)]
+    assert 0 < sum(kinds) < len(kinds)
+    assert not any(has_static(synthetic.random_scene(np.random.default_rng(i))) for i in range(4))

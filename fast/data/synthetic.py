@@ -149,7 +149,7 @@ def _unit(rng: np.random.Generator) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-MOTIONS = ("objects", "ego")
+MOTIONS = ("objects", "ego", "mixed")
 
 
 def random_scene(rng: np.random.Generator, crop: float = 1.0, motion: str = "objects") -> Scene:
@@ -161,10 +161,12 @@ def random_scene(rng: np.random.Generator, crop: float = 1.0, motion: str = "obj
     and 0.3 m in any direction). `motion="ego"`, a driving camera's frame pair as in KITTI: the
     camera moves forward 0.1-1.5 m (with up to 0.1 m sideways and vertical, up to 3 degrees of yaw
     and 0.5 of pitch and roll) and each object moves with probability 1/2, so most of a scene is
-    static and its flow is the camera's.
+    static and its flow is the camera's. `motion="mixed"`: one of the two, drawn with equal odds.
     """
     if motion not in MOTIONS:
         raise ValueError(f"motion must be one of {MOTIONS}, got {motion!r}")
+    if motion == "mixed":
+        motion = "ego" if rng.uniform() < 0.5 else "objects"
     u0, v0, width, height = crop_window(crop)
     meshes = []
     for _ in range(int(rng.integers(4, 10))):
@@ -479,7 +481,8 @@ def main(argv=None) -> int:
                              "denser points (default 1: FlyingThings3D's whole image)")
     parser.add_argument("--motion", choices=MOTIONS, default="objects",
                         help="objects: every object moves, the camera a little (default); ego: a driving camera "
-                             "moving forward 0.1-1.5 m, half the objects static (KITTI's kind of flow)")
+                             "moving forward 0.1-1.5 m, half the objects static (KITTI's kind of flow); mixed: "
+                             "either, with equal odds")
     args = parser.parse_args(argv)
     start = time.perf_counter()
     try:
