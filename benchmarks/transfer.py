@@ -1,8 +1,10 @@
 """What keeps a FlowNet3D trained on the built-in data from transferring: measurements for `transfer.md`.
 
-    python benchmarks/transfer.py stats  --kitti KITTI_NPZ_DIR     # data statistics, what the layers see
-    python benchmarks/transfer.py models --kitti KITTI_NPZ_DIR     # shipped models at 256 / 1024 / 2048 points
-    python benchmarks/transfer.py probe  --kitti KITTI_NPZ_DIR --runs RUNS   # evaluate probe runs' weights
+    python -m benchmarks.transfer stats  --kitti KITTI_NPZ_DIR                 # data statistics, what the layers see
+    python -m benchmarks.transfer models --kitti KITTI_NPZ_DIR --synthetic 16  # shipped models at 256 / 1024 / 2048 points
+    python -m benchmarks.transfer train base augment ...                       # the probe runs (PROBES), into runs/transfer
+    python -m benchmarks.transfer probe base augment ... --kitti KITTI_NPZ_DIR --synthetic 16   # evaluate them
+    python -m benchmarks.transfer probe --runs runs/ship --section retrained --kitti ...       # the retrained runs
 
 Each subcommand writes its section to `benchmarks/results/transfer.json` (merged with the others) and
 `benchmarks/results/transfer.md` is regenerated from that file, keeping its hand-written
@@ -60,20 +62,23 @@ PROBES = {
     "density-1024": ["--epochs", "5", "--npoints", "1024", "--synthetic-points", "2048",
                      "--sa-npoints", "512", "128", "32", "8", "--embedding-k", "32"],
     "scenes-160": ["--synthetic-train", "160", "--epochs", "40", "--lr-decay-epochs", "32"],
+    # the two that helped, together: the first 10 epochs of the shipped flownet3dpp-xyz's run
+    "augment-mixed": ["--augment-rotation", "10", "--augment-scale", "0.05", "--augment-shift2", "0.3",
+                      "--synthetic-motion", "mixed"],
 }
 
 
 def sets(kitti: str | None, n_synthetic: int = 16) -> dict[str, tuple[list[dict], float]]:
     """The evaluation sets, each with the scale factor a model sees it at."""
     out = {
-        "synthetic held-out, crop 0.5 (as trained)": (synthetic_pairs(n_synthetic, crop=0.5, npoints=2048), 1.0),
-        "synthetic held-out, whole view": (synthetic_pairs(n_synthetic, crop=1.0, npoints=2048), 1.0),
-        "synthetic held-out, ego motion": (synthetic_pairs(n_synthetic, crop=1.0, npoints=2048, motion="ego"), 1.0),
-        "translated frames (one translation a pair)": (translated_pairs(), 1.0),
+        "synthetic, crop 0.5": (synthetic_pairs(n_synthetic, crop=0.5, npoints=2048), 1.0),
+        "synthetic, whole view": (synthetic_pairs(n_synthetic, crop=1.0, npoints=2048), 1.0),
+        "synthetic, ego motion": (synthetic_pairs(n_synthetic, crop=1.0, npoints=2048, motion="ego"), 1.0),
+        "translated frames": (translated_pairs(), 1.0),
     }
     if kitti:
-        out["KITTI (FlowNet3D's conversion)"] = (kitti_pairs(kitti), 1.0)
-    out["deforming objects (x8 m / span)"] = (deforming_pairs(), 1.0)
+        out["KITTI"] = (kitti_pairs(kitti), 1.0)
+    out["deforming objects"] = (deforming_pairs(), 1.0)
     return out
 
 
@@ -185,8 +190,10 @@ def _update(section: str, value) -> None:
 
 def render(data: dict) -> None:
     lines = ["# Transfer: what keeps the model trained on the built-in data from working on real scenes", "",
-             f"Written by `python benchmarks/transfer.py {{stats,models,probe}}` ({JSON.name} holds the numbers); "
-             f"machine: {data.get('machine', '?')}.", ""]
+             f"Written by `python -m benchmarks.transfer {{stats,models,train,probe}}` (the commands in its "
+             f"docstring; {JSON.name} holds the numbers, KITTI_NPZ_DIR is the KITTI sample converted by "
+             f"`python -m fast.data.prepare_kitti`); machine: {data.get('machine', '?')}, shared with other work "
+             f"(load average 5-12 while these ran).", ""]
     if "stats" in data:
         lines += ["## The data: flows, motion, depth, density", "",
                   "Per set, in the metres the model sees (the deforming objects scaled to span 8 m, as "
@@ -213,16 +220,25 @@ def render(data: dict) -> None:
                          f"| {row['k']} | {100 * row['in_view']:.1f} % | {row['flow_over_spacing']:.2f} "
                          f"| {row['flow_over_kth']:.2f} | {row['sa1_distinct']:.1f} |")
         lines.append("")
-    for section, title in (("models", "Shipped models at each density"), ("probe", "Probe runs")):
+    for section, title in (("models", "The models shipped before this study, at each density"), ("probe", "Probe runs"),
+                           ("retrained", "The models retrained with what the probes found")):
         if section not in data:
             continue
+        rows = data[section]["rows"]
+        names = list(dict.fromkeys(r["set"] for r in rows))
+        zero = {r["set"]: r["zero_epe"] for r in rows}
         lines += [f"## {title}", "", data[section].get("note", ""), "",
-                  "| model | set | points | resize | EPE (m) | zero flow | EPE / zero | ACC(0.10) % | ACC(0.05) % |",
-                  "| --- | --- | ---: | --- | ---: | ---: | ---: | ---: | ---: |"]
-        for r in data[section]["rows"]:
-            lines.append(f"| {r['model']} | {r['set']} | {r['npoints']} | {r.get('resize', '')} | {r['epe']:.4f} "
-                         f"| {r['zero_epe']:.4f} "
-                         f"| {r['ratio']:.3f} | {100 * r['acc10']:.1f} | {100 * r['acc05']:.1f} |")
+                  "Each cell: EPE / zero flow's EPE, and ACC(0.10) in %; *resize* `fit` is the paper's KITTI protocol "
+                  "(each pair resized per axis to the training data's extents). Zero flow's EPE (m): "
+                  + ", ".join(f"{n} {zero[n]:.3f}" for n in names) + ".", "",
+                  "| model | points | resize | " + " | ".join(names) + " |",
+                  "| --- | ---: | --- | " + " | ".join("---:" for _ in names) + " |"]
+        keys = list(dict.fromkeys((r["model"], r["npoints"], r.get("resize", "")) for r in rows))
+        cell = {(r["model"], r["npoints"], r.get("resize", ""), r["set"]): r for r in rows}
+        for key in keys:
+            cells = [cell.get((*key, n)) for n in names]
+            lines.append(f"| {key[0]} | {key[1]} | {key[2]} | " + " | ".join(
+                f"{c['ratio']:.3f} ({100 * c['acc10']:.1f})" if c else "" for c in cells) + " |")
         lines.append("")
     write_keeping_findings(MD, lines)
 
@@ -288,9 +304,9 @@ def cmd_probe(args) -> None:
             cfg = json.loads((run / "config.json").read_text())
             fits[run.name] = training_extents(cfg.get("synthetic_crop", 1.0), cfg.get("synthetic_motion", "objects"))
     rows = _eval_rows(models, sets(args.kitti, args.synthetic), (None,), fits)
-    old = json.loads(JSON.read_text()).get("probe", {}).get("rows", []) if JSON.exists() else []
+    old = json.loads(JSON.read_text()).get(args.section, {}).get("rows", []) if JSON.exists() else []
     rows = [r for r in old if r["model"] not in models] + rows                  # runs evaluated earlier stay
-    _update("probe", {"note": args.note, "rows": sorted(rows, key=lambda r: list(PROBES).index(r["model"])
+    _update(args.section, {"note": args.note, "rows": sorted(rows, key=lambda r: list(PROBES).index(r["model"])
                                                         if r["model"] in PROBES else len(PROBES))})
 
 
@@ -302,6 +318,7 @@ def main(argv=None) -> None:
     p.add_argument("--synthetic", type=int, default=16, help="held-out synthetic pairs per view")
     p.add_argument("--runs", default="runs/transfer", help="train, probe: folder of fast.train run folders")
     p.add_argument("--note", default="", help="probe: the sentence above the table")
+    p.add_argument("--section", default="probe", choices=("probe", "retrained"), help="probe: the table it goes in")
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
