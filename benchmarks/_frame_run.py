@@ -3,18 +3,23 @@ benchmarks/recon.py, run in a subprocess so that two versions of the code can be
 
     python benchmarks/_frame_run.py --code DIR --data SEQ --flow {none,model} --frames 0:3 --out run.json
 
-Imports `fast` from DIR (this checkout, or e.g. a `git worktree` of an older commit) and runs what
+Imports `fast` from DIR (this checkout, or e.g. a `git worktree` of an older commit: recon.py runs it
+with ``PYTHONPATH=DIR``, and it refuses to run if `fast` came from elsewhere) and runs what
 `python -m fast.reconstruct` runs per frame (same depth, configuration and flow source), timing each
 `process_frame` call alone (no file input, no meshing). Writes a JSON with the per-frame wall times,
 the per-step times, the per-frame figures, a SHA-256 of the final TSDF, weight and pose bytes, and
 (with `--save`) the final volumes.
+
+Two layouts of `fast` are read: this one (`fast.load_model`, `fast.data.frames`) and the one of the
+whole-volume code that recon.py times against by default (`--baseline-ref`), which had neither and
+loaded models and frames through `fast.reconstruct.load_model` and `fast.frames`. That second branch is
+what lets the baseline run at all; it goes once recon.py no longer times code that old.
 """
 from __future__ import annotations
 
 import argparse
 import hashlib
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -32,15 +37,23 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--save", type=Path, default=None, help="also save the final (tsdf, weight) here (torch.save)")
     a = p.parse_args(argv)
-    sys.path.insert(0, str(a.code.resolve()))
+    import importlib.util
+
     import torch
 
     import fast
-    from fast import reconstruct
-    try:
+    if importlib.util.find_spec("fast.data.frames") is not None:     # this layout
         from fast.data.frames import open_frames
-    except ImportError:                              # the layout before fast/data/ (commit fe55ea6)
+
+        def load_model(path):
+            model = fast.load_model(str(path), device="cpu", dtype=torch.float32)
+            return model, model.trained_npoints
+    else:                                                               # the baseline's layout (docstring)
         from fast.frames import open_frames
+        from fast.reconstruct import load_model as old_load
+
+        def load_model(path):
+            return old_load(path, torch.device("cpu"), torch.float32)
     from fast.pipeline import PipelineConfig, Reconstruction, downsample, flownet_flow
 
     if not Path(fast.__file__).resolve().is_relative_to(a.code.resolve()):
@@ -48,8 +61,7 @@ def main(argv=None) -> int:
     if a.threads is not None:
         torch.set_num_threads(a.threads)
     frames = open_frames(a.data, a.frames)
-    model, npoints = (reconstruct.load_model(a.checkpoint, torch.device("cpu"), torch.float32)
-                      if a.flow == "model" else (None, None))
+    model, npoints = load_model(a.checkpoint) if a.flow == "model" else (None, None)
     cfg = PipelineConfig(volume=a.volume, voxel_size=a.voxel, npoints=npoints or PipelineConfig.npoints)
     K_full = torch.from_numpy(frames.K)
 

@@ -36,9 +36,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from benchmarks._results import machine  # noqa: E402
-from fast.train import QUICK, TrainConfig  # noqa: E402
+from _results import machine  # noqa: E402 (benchmarks/_results.py, beside this script)
+from fast.training.config import QUICK, TrainConfig  # noqa: E402
 KITTI_RAW = ROOT.parent / "shared" / "data" / "kitti_sf2015"
 LOSSES = ("l2", "l2+pp", "l2+cos", "l2+pp+cos")
 METRICS = ("acc05", "acc10", "epe", "ade_deg")
@@ -188,7 +187,7 @@ def first_below(ratio: list, x: float):
 def main(argv=None) -> None:
     args = parse_args(argv)
     t_start = time.time()
-    from benchmarks._results import write_keeping_findings
+    from _results import write_keeping_findings  # benchmarks/_results.py, beside this script
     from fast.data.synthetic import builtin_dataset
 
     preset = TrainConfig(**QUICK)

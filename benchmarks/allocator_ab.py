@@ -1,4 +1,4 @@
-"""`fast.train.keep_freed_memory` A/B at the paper's size, one arm per fresh process.
+"""`fast.training.allocator.keep_freed_memory` A/B at the paper's size, one arm per fresh process.
 
     python benchmarks/allocator_ab.py with 4       # the setting applied at start-up, as fast.train does
     python benchmarks/allocator_ab.py without 4    # glibc's default allocator
@@ -8,20 +8,17 @@ FlowNet3D (TF model_concat_upsa, `xyz`), batch 16, 2048 points a frame, 1 thread
 page faults (`getrusage`) and the peak resident memory. CPU time and page faults hold up on a busy
 machine where wall time does not; run the arms interleaved. The quick run's counterpart is
 `python -m fast.train --preset quick --epochs 3 --threads 1 --workers 0` under `/usr/bin/time -v`,
-as it is and with ``keep_freed_memory`` replaced by a no-op (``python -c "import sys, fast.train as t;
-t.keep_freed_memory = lambda: False; t.main(sys.argv[1:])" ...``). Results: `results/train.md`.
+as it is and with ``keep_freed_memory`` replaced by a no-op (``python -c "import sys, fast.train, fast.training.distributed as d;
+d.keep_freed_memory = lambda: False; fast.train.main(sys.argv[1:])" ...``). Results: `results/train.md`.
 """
 import resource
 import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import torch
 
-import torch  # noqa: E402
-
-from fast.flownet3d import FlowNet3D, FlowNet3DConfig  # noqa: E402
-from fast.train import keep_freed_memory  # noqa: E402
+from fast.flownet3d import FlowNet3D, FlowNet3DConfig
+from fast.training.allocator import keep_freed_memory
 
 
 def main(arm: str, steps: int) -> None:

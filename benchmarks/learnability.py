@@ -38,13 +38,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks._results import write_keeping_findings  # noqa: E402
+from _results import write_keeping_findings  # noqa: E402 (benchmarks/_results.py, beside this script)
 from fast.data import FlyingThings3D  # noqa: E402
 from fast.flownet3d import FlowHead, FlowNet3D  # noqa: E402
 from fast.data.synthetic import builtin_dataset  # noqa: E402
-from fast.train import keep_freed_memory  # noqa: E402
+from fast.training.allocator import keep_freed_memory  # noqa: E402
 from reference.flownet3d_config import FlowNet3DConfig  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent

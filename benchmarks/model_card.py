@@ -2,7 +2,7 @@
 
 Takes the run folders of the two committed training commands (below), writes each run's final
 weights (`last.pt`, not the best on the held-out split) as `fast/models/<name>.npz` in float32
-(`fast.flownet3d.save_weights`'s format, which `reference.flownet3d` reads without torch),
+(`fast.checkpoint.save_weights`'s format, which `reference.flownet3d` reads without torch),
 evaluates them with `python -m fast.evaluate` on pairs neither saw (256 pairs of the built-in
 generator with another seed, 7) and on the KITTI sample (converted by `fast.data.prepare_kitti`)
 beside zero flow, and writes the card: data and seed, command, steps, wall time, machine, metrics.
@@ -23,8 +23,7 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-from benchmarks._results import machine  # noqa: E402
+from _results import machine  # noqa: E402 (benchmarks/_results.py, beside this script)
 
 MODELS = {"flownet3d-xyz": "l2", "flownet3dpp-xyz": "l2+pp+cos"}
 TRAIN_COMMAND = ("python -m fast.train --synthetic-train 2000 --epochs {epochs} --lr-decay-epochs 7 --loss {loss} "
@@ -37,7 +36,7 @@ RULE = "| --- | ---: | ---: | ---: | ---: | ---: |"
 
 def export(run_dir: Path, out: Path) -> dict:
     """``run_dir/last.pt``'s model as float32 ``.npz``; returns the run's config and training record."""
-    from fast.flownet3d import save_weights
+    from fast.checkpoint import save_weights
     from fast.inference import load_model
 
     save_weights(load_model(run_dir / "last.pt").float(), out)    # strictly, through the checkpoint's model_config
@@ -87,7 +86,7 @@ def main(argv=None) -> None:
 
     lines = ["# Shipped models: model card", "",
              "`fast.load_model(NAME)` reads `fast/models/NAME.npz` (package data; the `.npz` format of "
-             "`fast.flownet3d.save_weights`, which `reference.flownet3d` also reads, without torch). "
+             "`fast.checkpoint.save_weights`, which `reference.flownet3d` also reads, without torch). "
              "Both are XYZ models (coordinates only, no colour), trained on the built-in procedural data "
              "by one command each, on CPU, and written by `python benchmarks/model_card.py` (this file too).",
              "", "| name | model | loss | file size |", "| --- | --- | --- | --- |"]

@@ -33,10 +33,11 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import fast.train as T  # noqa: E402
-from benchmarks._results import write_keeping_findings  # noqa: E402
+from fast.train import train  # noqa: E402
+from fast.training.config import TrainConfig  # noqa: E402
+from fast.training.model import build_model  # noqa: E402
+from _results import write_keeping_findings  # noqa: E402 (benchmarks/_results.py, beside this script)
 
 ROOT = Path(__file__).resolve().parent
 #: the data and hierarchy of the earlier quick preset, on which the plateau was first measured
@@ -72,20 +73,15 @@ class Scaled(torch.nn.Module):
 
 def run(variant: str, seed: int, epochs: int, runs_dir: Path, threads: int) -> dict:
     u, s, _ = VARIANTS[variant]
-    cfg = T.TrainConfig(**{**DATA, "input": "xyz", "loss": "l2", "length_unit": u, "epochs": epochs,
-                           "lr_decay_epochs": 10, "seed": seed, "threads": threads,
-                           "runs_dir": str(runs_dir), "name": f"{variant}-s{seed}"})
-    build = T.build_model
-    if s != 1.0:
-        def scaled(cfg, device):
-            model, opt, sched = build(cfg, device)
-            return Scaled(model, s), opt, sched
-        T.build_model = scaled
+    cfg = TrainConfig(**{**DATA, "input": "xyz", "loss": "l2", "length_unit": u, "epochs": epochs,
+                         "lr_decay_epochs": 10, "seed": seed, "threads": threads,
+                         "runs_dir": str(runs_dir), "name": f"{variant}-s{seed}"})
+
+    def scaled(cfg, device):
+        model, opt, sched = build_model(cfg, device)
+        return Scaled(model, s), opt, sched
     t0 = time.perf_counter()
-    try:
-        T.train(cfg, progress=False)
-    finally:
-        T.build_model = build
+    train(cfg, progress=False, build=scaled if s != 1.0 else build_model)
     with open(runs_dir / cfg.name / "metrics.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     ratio = [float(r["val_epe"]) / float(r["val_epe_zero"]) for r in rows]

@@ -35,10 +35,9 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 import fast  # noqa: E402
 import reference  # noqa: E402
-from benchmarks._results import write_keeping_findings  # noqa: E402
+from _results import write_keeping_findings  # noqa: E402 (benchmarks/_results.py, beside this script)
 from fast.pipeline import STEPS  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"

@@ -26,9 +26,8 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from benchmarks._results import write_keeping_findings  # noqa: E402
+from _results import write_keeping_findings  # noqa: E402 (benchmarks/_results.py, beside this script)
 from fast import reconstruct  # noqa: E402
 from fast.pipeline import STEPS  # noqa: E402
 from fast.data.sequences import generate_sequence  # noqa: E402

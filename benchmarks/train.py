@@ -41,13 +41,12 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 import fast.flownet3d as fm  # noqa: E402
-from benchmarks._results import write_keeping_findings  # noqa: E402
+from _results import write_keeping_findings  # noqa: E402 (benchmarks/_results.py, beside this script)
 from fast.losses import cosine_loss, l2_loss, point_to_plane_loss  # noqa: E402
 from fast.flownet3d import FlowNet3D, FlowNet3DConfig  # noqa: E402
-from fast.train import keep_freed_memory  # noqa: E402
+from fast.training.allocator import keep_freed_memory  # noqa: E402
 
 NEIGHBOUR_OPS = ("farthest_point_sample", "ball_query", "knn", "interpolate_three_nn")
 MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::matmul", "aten::linear")
@@ -233,7 +232,7 @@ def main(argv=None) -> int:
     if args.config == "paper":
         cfg, npoints = FlowNet3DConfig(features=args.features), args.npoints or 2048
     else:
-        from fast.train import QUICK
+        from fast.training.config import QUICK
         cfg = FlowNet3DConfig(features=args.features, sa_npoints=QUICK["sa_npoints"], embedding_k=QUICK["embedding_k"])
         npoints = args.npoints or QUICK["npoints"]
 

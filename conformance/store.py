@@ -6,7 +6,7 @@ handed to the port as Python scalars. ``meta/none`` lists the arguments passed a
 says how the output was stored (``array``, ``scalar``, ``tuple`` as parts 0, 1, ... or ``dict``).
 Plain NumPy arrays only, so ``np.load(..., allow_pickle=False)`` reads everything. A model case
 stores its inputs but not its weights: ``meta/weights`` names ``cases/weights/<name>.npz`` (the
-``fast.flownet3d.save_weights`` format, read without torch), which `load` turns back into the ``params``
+``fast.checkpoint.save_weights`` format, read without torch), which `load` turns back into the ``params``
 and ``config`` arguments.
 """
 from __future__ import annotations
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 CASES_DIR = Path(__file__).resolve().parent / "cases"
-WEIGHTS_DIR = "weights"      # model cases: meta/weights names cases/weights/<name>.npz (fast.flownet3d.save_weights format)
+WEIGHTS_DIR = "weights"      # model cases: meta/weights names cases/weights/<name>.npz (fast.checkpoint.save_weights format)
 
 
 @dataclass
@@ -70,7 +70,7 @@ def save(function: str, cases: list[Case], directory: Path = CASES_DIR) -> Path:
 
 
 def save_weights(name: str, params: dict, config, directory: Path = CASES_DIR) -> Path:
-    """A weight set in the format of ``fast.flownet3d.save_weights`` (state-dict names, config JSON)."""
+    """A weight set in the format of ``fast.checkpoint.save_weights`` (state-dict names, config JSON)."""
     from reference.flownet3d_config import CONFIG_KEY
 
     path = directory / WEIGHTS_DIR / f"{name}.npz"

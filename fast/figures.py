@@ -5,12 +5,19 @@
 * `write_pair_figure`: one pair (`python -m fast.evaluate --figures`): frame 1, frame 2, frame 1
   moved by the predicted flow, frame 1 moved by the ground truth, and frame 1 coloured by end-point
   error, each seen from above (x-z) and from the front (x-y).
+* `write_render`, `write_error_figure`: ``render.png`` and ``error.png`` of `python -m fast.reconstruct`,
+  the fused model shaded from the first camera, and the reconstructed mesh coloured by its distance
+  to the ground truth beside the ground-truth mesh, with what they are drawn from (`render_mesh`,
+  `error_image`, `grey_image`, `object_camera`, `error_colours`, `error_colorbar`; the tutorials
+  draw with them too).
 
-Matplotlib's object API with the Agg canvas only: no pyplot state, no display needed.
+The one rule: Matplotlib's object API with the Agg canvas only (`_figure`), no pyplot state, no display
+needed; every file written atomically (`_save`, `_save_tight`).
 """
 from __future__ import annotations
 
 import math
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -20,17 +27,23 @@ from ._files import write_atomic
 MAX_ARROWS = 400  # flow segments drawn per panel (a random subset of the points; all of them is a smudge)
 
 
-def _figure(width: float, height: float):
+def _figure(width: float, height: float, dpi: float = 100, layout: str | None = "constrained"):
+    """A Matplotlib figure of `width` x `height` inches on its own Agg canvas (no pyplot)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width, height), dpi=100, layout="constrained")
+    fig = Figure(figsize=(width, height), dpi=dpi, layout=layout)
     FigureCanvasAgg(fig)
     return fig
 
 
 def _save(fig, path) -> Path:
     return write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=100))
+
+
+def _save_tight(fig, path) -> Path:
+    """The figure at its own dpi, cropped to what is drawn."""
+    return write_atomic(path, lambda f: fig.savefig(f, format="png", bbox_inches="tight"))
 
 
 def _column(rows: list[dict], key: str) -> np.ndarray:
@@ -131,3 +144,150 @@ def write_pair_figure(path, pc1, pc2, flow_pred, flow_gt, mask=None, title: str 
     if title:
         fig.suptitle(title, fontsize=13)
     return _save(fig, path)
+
+
+# --------------------------------------------------------------------------------------------------
+# the reconstruction's pictures (python -m fast.reconstruct)
+# --------------------------------------------------------------------------------------------------
+ERROR_RANGE_MM = 5.0           # the colour scale's top, mm: 1.5 mm and 3 mm get clearly different colours
+ERROR_CMAP = "viridis_r"       # sequential: yellow = on the surface, green, blue, purple = ERROR_RANGE_MM
+ERROR_OVER = "#d62728"         # red: more than ERROR_RANGE_MM off
+
+
+def shade(normals: np.ndarray, light=(0.3, -0.5, -1.0)) -> np.ndarray:
+    """Lambertian grey level of `(H, W, 3)` world normals (NaN = background -> 1, white)."""
+    light = np.asarray(light) / np.linalg.norm(light)
+    g = 0.25 + 0.75 * np.abs(np.nan_to_num(normals) @ light)
+    return np.where(np.isfinite(normals[..., 0]), g, 1.0)
+
+
+def write_render(path, normals: np.ndarray, title: str) -> Path:
+    """``render.png`` (`python -m fast.reconstruct`): the fused model's `(H, W, 3)` ray-cast normals shaded
+    (`shade`) as seen from the first camera. Written atomically."""
+    fig = _figure(6.4, 4.8 * 1.05, layout=None)
+    ax = fig.subplots()
+    ax.imshow(shade(np.asarray(normals, dtype=np.float64)), cmap="gray", vmin=0, vmax=1)
+    ax.set_title(title, fontsize=9)
+    ax.axis("off")
+    return _save_tight(fig, path)
+
+
+def error_colours(errors_mm: np.ndarray) -> np.ndarray:
+    """`(V, 4)` uint8 RGBA of per-vertex errors in mm: `ERROR_CMAP` over [0, `ERROR_RANGE_MM`], `ERROR_OVER`
+    above (the colours of ``error.png`` and of ``canonical.ply``'s vertices)."""
+    import matplotlib
+
+    cmap = matplotlib.colormaps[ERROR_CMAP].with_extremes(over=ERROR_OVER)
+    return np.round(cmap(np.asarray(errors_mm, dtype=np.float64) / ERROR_RANGE_MM) * 255).astype(np.uint8)
+
+
+def object_camera(K: np.ndarray, points: np.ndarray, size: int) -> tuple[np.ndarray, int, int]:
+    """Intrinsics, height and width of a virtual image of the first camera cropped to `points`' projection
+    (padded) and scaled so its longer side has `size` pixels: the object fills the picture."""
+    z = points[:, 2]
+    points = points[z > 1e-6]
+    if len(points) == 0:
+        return K, size, size
+    uv = points[:, :2] / points[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    pad = 0.06 * max(hi - lo) + 1.0
+    lo, hi = lo - pad, hi + pad
+    s = size / max(hi - lo)
+    width, height = (int(np.ceil(x)) for x in (hi - lo) * s)
+    Kv = np.array([[K[0, 0] * s, 0.0, (K[0, 2] - lo[0]) * s], [0.0, K[1, 1] * s, (K[1, 2] - lo[1]) * s],
+                   [0.0, 0.0, 1.0]])
+    return Kv, height, width
+
+
+def render_mesh(verts: np.ndarray, faces: np.ndarray, K: np.ndarray, height: int, width: int,
+                vertex_values: np.ndarray | None = None, light=(0.3, -0.5, -1.0)) -> dict:
+    """Z-buffer rendering of a triangle mesh through `K` (camera at the origin looking down +z): per pixel
+    the nearest triangle (`fast.data.sequences.cast_mesh`), its Lambertian grey level ``shade`` (normal .
+    light, two-sided, the vertex normals interpolated over the triangle; 1 = background) and, where given,
+    `vertex_values` interpolated over the triangle (``value``, NaN = background)."""
+    from .data.sequences import cast_mesh  # trimesh and SciPy: loaded when a mesh is drawn, not with the module
+
+    hit = cast_mesh(verts, faces, K, height, width)
+    face = hit["face"]
+    seen = face >= 0
+    tri = verts[faces]
+    face_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])          # length = 2 x area
+    _, same = np.unique(verts, axis=0, return_inverse=True)                        # coincident vertices: one normal
+    same = same.reshape(-1)
+    normals = np.zeros((same.max() + 1, 3))
+    for corner in range(3):
+        np.add.at(normals, same[faces[:, corner]], face_normals)                     # area-weighted
+    normals = normals[same] / np.maximum(np.linalg.norm(normals[same], axis=1, keepdims=True), 1e-30)
+    b = hit["bary"][seen]
+    w = np.stack([1 - b[:, 0] - b[:, 1], b[:, 0], b[:, 1]], axis=1)[..., None]      # (P, 3, 1)
+    corners = faces[face[seen]]                                                      # (P, 3)
+    n = (w * normals[corners]).sum(axis=1)
+    light = np.asarray(light, dtype=np.float64) / np.linalg.norm(light)
+    shade = np.ones(face.shape)
+    shade[seen] = np.abs(n @ light) / np.maximum(np.linalg.norm(n, axis=1), 1e-30)
+    value = np.full(face.shape, np.nan)
+    if vertex_values is not None:
+        value[seen] = (w[..., 0] * vertex_values[corners]).sum(axis=1)
+    return {"seen": seen, "shade": shade, "value": value}
+
+
+def error_image(verts: np.ndarray, faces: np.ndarray, errors_mm: np.ndarray, K: np.ndarray, height: int,
+                width: int) -> np.ndarray:
+    """`(H, W, 3)` RGB in [0, 1]: the mesh rendered through `K` (`render_mesh`), each pixel the colour of its
+    interpolated error (`error_colours`) darkened by the shading; white background."""
+    r = render_mesh(verts, faces, K, height, width, errors_mm)
+    rgb = error_colours(np.nan_to_num(r["value"]))[..., :3] / 255.0 * (0.3 + 0.7 * r["shade"])[..., None]
+    rgb[~r["seen"]] = 1.0
+    return rgb
+
+
+def grey_image(verts: np.ndarray, faces: np.ndarray, K: np.ndarray, height: int, width: int) -> np.ndarray:
+    """`(H, W)` grey levels in [0, 1]: the mesh rendered through `K` and shaded; white background."""
+    r = render_mesh(verts, faces, K, height, width)
+    return np.where(r["seen"], 0.15 + 0.8 * r["shade"], 1.0)
+
+
+def error_colorbar(fig, axes):
+    """The colour scale of `error_image` beside `axes`: 0-`ERROR_RANGE_MM` mm, a tick every mm, red beyond."""
+    import matplotlib
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
+    cmap = matplotlib.colormaps[ERROR_CMAP].with_extremes(over=ERROR_OVER)
+    sm = ScalarMappable(cmap=cmap, norm=Normalize(0, ERROR_RANGE_MM))
+    bar = fig.colorbar(sm, ax=axes, fraction=0.04, shrink=0.9, extend="max",
+                       ticks=np.arange(0, ERROR_RANGE_MM + 0.5, 1.0))
+    bar.set_label(f"distance to ground truth, mm (scale 0-{ERROR_RANGE_MM:g} mm; red: over {ERROR_RANGE_MM:g} mm)",
+                  fontsize=8)
+    return bar
+
+
+def write_error_figure(path, K: np.ndarray, verts: np.ndarray, faces: np.ndarray, errors_mm: np.ndarray,
+                       gt, title: str, size: int = 600) -> Path:
+    """The ground-truth mesh (shaded grey) beside the reconstructed mesh shaded and coloured by each
+    vertex's distance to the ground truth, both rendered from the first camera and cropped to the
+    object (side by side, or one above the other for a wide object); the colour scale runs over
+    0-`ERROR_RANGE_MM` mm with a tick every mm, `ERROR_OVER` beyond. ``error.png`` of
+    `python -m fast.reconstruct`; `K` the first camera's `(3, 3)` intrinsics. Written atomically."""
+    gt_verts, gt_faces = np.asarray(gt[0], dtype=np.float64), np.asarray(gt[1])
+    K, height, width = object_camera(np.asarray(K, dtype=np.float64), np.concatenate([verts, gt_verts]), size)
+    aspect = width / height
+    panel = 5.2                                                     # inches of the panels' longer side
+    if aspect > 1.4:                                                # wide: one above the other
+        fig = _figure(panel + 1.4, 2 * panel / aspect + 1.2, dpi=size / panel, layout=None)
+        axes = fig.subplots(2, 1)
+    else:
+        fig = _figure(2 * panel * min(aspect, 1.0) + 1.4, panel / max(aspect, 1.0) + 0.9, dpi=size / panel,
+                      layout=None)
+        axes = fig.subplots(1, 2)
+    axes[0].imshow(grey_image(gt_verts, gt_faces, K, height, width), cmap="gray", vmin=0, vmax=1)
+    axes[0].set_title("ground-truth mesh (canonical frame)", fontsize=9)
+    axes[1].imshow(error_image(verts, faces, errors_mm, K, height, width))
+    axes[1].set_title(textwrap.fill(title, 70), fontsize=9)
+    for ax in axes:
+        ax.set_xticks([])
+        ax.set_yticks([])
+        for spine in ax.spines.values():
+            spine.set_visible(False)
+    error_colorbar(fig, list(axes))
+    return _save_tight(fig, path)

@@ -23,33 +23,31 @@ Neighbour search (`fast.neighbours`) selects indices and carries no gradient; th
 coordinates and features do. Two frames of one size go through sa1/sa2's neighbour search as one
 batch (one FPS loop), while in training each keeps its own BatchNorm statistics, as TF's two calls.
 
-Weights travel as a NumPy `.npz` of the state dict (`save_weights` / `model_from_weights`), which
-`reference.flownet3d_config.read_weights_npz` reads without torch:
+Weights travel as a NumPy `.npz` of the state dict (`fast.checkpoint.save_weights` /
+`model_from_weights`), which `reference.flownet3d_config.read_weights_npz` reads without torch:
 
     model = FlowNet3D(FlowNet3DConfig(features="xyz"))      # the paper's net, no colour input
     flow = model(pc1, pc2)                                  # (B, N, 3) from (B, N, 3) clouds
-    save_weights(model, "flownet3d_xyz.npz")
-    model = model_from_weights("flownet3d_xyz.npz")         # strict: any mismatch is a ValueError
+    fast.checkpoint.save_weights(model, "flownet3d_xyz.npz")
+    model = fast.checkpoint.model_from_weights("flownet3d_xyz.npz")   # strict: any mismatch is a ValueError
 """
 from __future__ import annotations
 
-from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 import torch
 from torch import nn
 
-# the plain layer table and its weights-file format (torch-free, no forward computation)
-from reference.flownet3d_config import CONFIG_KEY, FlowNet3DConfig, read_weights_npz
+# the plain layer table (torch-free, no forward computation)
+from reference.flownet3d_config import FlowNet3DConfig
 
 from ._checks import as_batched, same_batch
-from ._files import write_atomic
 from .neighbours import ball_query, farthest_point_sample, interpolate_three_nn, knn
 
 __all__ = ["FlowNet3D", "FlowNet3DConfig", "SetAbstraction", "FlowEmbedding", "SetUpConv",
            "FeaturePropagation", "FlowHead", "SharedMLP", "flownet3d_forward", "load_params",
-           "save_weights", "model_from_weights", "bn_momentum_at", "config_differences", "check_same_config"]
+           "bn_momentum_at", "config_differences", "check_same_config"]
 
 
 def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -610,29 +608,6 @@ def flownet3d_forward(params: dict, pc1, pc2, feat1=None, feat2=None,
     model = load_params(model, params).eval()
     with torch.no_grad():
         return model(pc1, pc2, feat1, feat2)
-
-
-def save_weights(model: FlowNet3D, path) -> Path:
-    """Write ``model``'s state dict as NumPy arrays (names as in ``state_dict()``) plus its
-    configuration as JSON under ``"__config__"``, to ``path`` (atomically: `fast._files.write_atomic`).
-    Read it back with `model_from_weights`, or without torch with ``reference.flownet3d_config.read_weights_npz``."""
-    path = Path(path)
-    arrays = {k: v.detach().cpu().numpy() for k, v in model.state_dict().items() if k != EXTRA_STATE_KEY}
-    arrays[CONFIG_KEY] = np.array(model.config.to_json())
-    return write_atomic(path, lambda f: np.savez(f, **arrays))
-
-
-def model_from_weights(path, map_location="cpu") -> FlowNet3D:
-    """The `FlowNet3D` saved by `save_weights`, strictly loaded (see `load_params`), in the dtype it was
-    saved in, on ``map_location``."""
-    params, config = read_weights_npz(path)
-    dtypes = {v.dtype for v in params.values() if np.issubdtype(v.dtype, np.floating)}
-    dtype = getattr(torch, np.result_type(*dtypes).name) if dtypes else torch.float32
-    try:
-        model = load_params(FlowNet3D(config).to(dtype), params)
-    except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
-    return model.to(map_location)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -18,8 +18,9 @@ averaging; it also smooths the dependence on which points share a chunk). Clouds
 ``npoints`` points go through in one pass, in the input order for R = 1 (frames with fewer than
 the network's ``sa_npoints[0]`` points are padded with repeated points).
 
-``npoints`` defaults to the model's training ``npoints`` where `load_model` read it from a
-checkpoint, else to ``2 * config.sa_npoints[0]`` (FlowNet3D's ratio: 2048 points into sa1's 1024).
+``npoints`` defaults to the model's own training ``npoints``, which weight files and checkpoints
+record (`fast.checkpoint`), else (a file written before they did) to ``2 * config.sa_npoints[0]``
+(FlowNet3D's ratio: 2048 points into sa1's 1024).
 
 **Scale.** FlowNet3D's radii are in FlyingThings3D's metres (scenes of about 30 x 16 x 35 m).
 Data at another scale (a 30 cm object, a lidar sweep of 100 m) is brought into that range with
@@ -35,12 +36,13 @@ import numpy as np
 import torch
 
 from ._checks import as_batched, as_int, as_positive, same_batch
-from .flownet3d import FlowNet3D, gather, model_from_weights
+from .checkpoint import load_checkpoint, model_from_checkpoint, model_from_weights
+from .flownet3d import FlowNet3D, gather
 
 __all__ = ["load_model", "predict_flow", "shipped_models", "MODELS_DIR", "SHIPPED_MODELS"]
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"
-#: the models the package ships as ``fast/models/<name>.npz`` (`fast.flownet3d.save_weights`'s format)
+#: the models the package ships as ``fast/models/<name>.npz`` (`fast.checkpoint.save_weights`'s format)
 SHIPPED_MODELS = {
     "flownet3d-xyz": "FlowNet3D, xyz input (coordinates only), trained with the L2 loss",
     "flownet3dpp-xyz": "FlowNet3D++, xyz input, trained with L2 + point-to-plane + cosine",
@@ -58,15 +60,14 @@ def load_model(name_or_path, device="cpu", dtype=None, models_dir=None) -> FlowN
 
     ``name_or_path`` is a shipped model's name (``"flownet3d-xyz"``, ``"flownet3dpp-xyz"``: the
     ``.npz`` files in ``fast/models/``, or in ``models_dir``), a ``.npz`` weights file written by
-    `fast.flownet3d.save_weights`, or a checkpoint (``best.pt`` / ``last.pt``) written by
+    `fast.checkpoint.save_weights`, or a checkpoint (``best.pt`` / ``last.pt``) written by
     ``python -m fast.train``. Strict: a missing, unexpected or misshapen weight, or a configuration
     that does not match the weights (a checkpoint whose ``model_config`` differs from the one its state
-    dict was saved with), is a `ValueError` naming the difference. A checkpoint's training ``npoints``
-    is kept as ``model.trained_npoints`` (`predict_flow`'s default chunk size). ``dtype`` casts the
-    parameters (default: as saved).
+    dict was saved with), is a `ValueError` naming the difference. What the model was trained at
+    (`fast.checkpoint.TrainedAt`) is kept as ``model.trained_npoints`` (`predict_flow`'s default chunk
+    size) and ``model.data_scale`` (None, with a warning, for a file that does not record them).
+    ``dtype`` casts the parameters (default: as saved).
     """
-    from .evaluate import load_checkpoint, model_from_checkpoint, trained_npoints
-
     if isinstance(name_or_path, str) and not name_or_path.endswith((".npz", ".pt", ".pth")) and \
             "/" not in name_or_path and "\\" not in name_or_path:
         folder = Path(models_dir) if models_dir is not None else MODELS_DIR
@@ -83,14 +84,10 @@ def load_model(name_or_path, device="cpu", dtype=None, models_dir=None) -> FlowN
         if not path.is_file():
             raise ValueError(f"model file {path} does not exist (give a shipped name: "
                              f"{shipped_models(models_dir) or sorted(SHIPPED_MODELS)}, a .npz or a checkpoint)")
-    npoints = None
     if path.suffix == ".npz":
         model = model_from_weights(path)
     else:
-        ckpt = load_checkpoint(path)
-        model = model_from_checkpoint(ckpt, f"checkpoint {path}")
-        npoints = trained_npoints(ckpt)
-    model.trained_npoints = npoints
+        model = model_from_checkpoint(load_checkpoint(path), f"checkpoint {path}")
     if dtype is not None:
         model = model.to(dtype)
     return model.to(device).eval()

@@ -40,7 +40,6 @@ import csv
 import io
 import json
 import sys
-import textwrap
 import time
 from pathlib import Path
 
@@ -54,12 +53,10 @@ from ._cli import USER_ERRORS, ArgumentParser, fail
 from ._files import check_output_folder, output_folder, write_atomic
 from .camera import depth_to_points
 from .data.frames import DepthFrames, open_frames
+from .figures import error_colours, write_error_figure, write_render
 from .pipeline import STEPS, PipelineConfig, Reconstruction, downsample, flownet_flow, oracle_flow
 from .tsdf import extract_mesh, mesh_error, raycast
 
-ERROR_RANGE_MM = 5.0           # the colour scale's top, mm: 1.5 mm and 3 mm get clearly different colours
-ERROR_CMAP = "viridis_r"       # sequential: yellow = on the surface, green, blue, purple = ERROR_RANGE_MM
-ERROR_OVER = "#d62728"         # red: more than ERROR_RANGE_MM off
 CSV_FIELDS = ("frame", "icp_rmse", "icp_fitness", "icp_iterations", "energy_before", "energy_after",
               "refine_iterations", "band_voxels", "live_points", "flow_mean") + tuple(f"time_{s}" for s in STEPS)
 
@@ -160,150 +157,6 @@ def cropped_share(rec: Reconstruction, depth) -> float:
     return share
 
 
-def shade(normals: np.ndarray, light=(0.3, -0.5, -1.0)) -> np.ndarray:
-    """Lambertian grey level of `(H, W, 3)` world normals (NaN = background -> 1, white)."""
-    light = np.asarray(light) / np.linalg.norm(light)
-    g = 0.25 + 0.75 * np.abs(np.nan_to_num(normals) @ light)
-    return np.where(np.isfinite(normals[..., 0]), g, 1.0)
-
-
-def render_png(path: Path, rec: Reconstruction, title: str) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    _, normals = raycast(rec.tsdf, rec.weight, rec.K, torch.eye(4, dtype=rec.dtype, device=rec.device),
-                         rec.height, rec.width, rec.origin, rec.config.voxel_size)
-    fig, ax = plt.subplots(figsize=(6.4, 4.8 * 1.05), dpi=100)
-    ax.imshow(shade(normals.cpu().double().numpy()), cmap="gray", vmin=0, vmax=1)
-    ax.set_title(title, fontsize=9)
-    ax.axis("off")
-    write_atomic(path, lambda f: fig.savefig(f, format="png", bbox_inches="tight"))
-    plt.close(fig)
-
-
-def error_colours(errors_mm: np.ndarray) -> np.ndarray:
-    """`(V, 4)` uint8 RGBA of per-vertex errors in mm: `ERROR_CMAP` over [0, `ERROR_RANGE_MM`], `ERROR_OVER`
-    above (the colours of ``error.png`` and of ``canonical.ply``'s vertices)."""
-    import matplotlib
-
-    cmap = matplotlib.colormaps[ERROR_CMAP].with_extremes(over=ERROR_OVER)
-    return np.round(cmap(np.asarray(errors_mm, dtype=np.float64) / ERROR_RANGE_MM) * 255).astype(np.uint8)
-
-
-def object_camera(K: np.ndarray, points: np.ndarray, size: int) -> tuple[np.ndarray, int, int]:
-    """Intrinsics, height and width of a virtual image of the first camera cropped to `points`' projection
-    (padded) and scaled so its longer side has `size` pixels: the object fills the picture."""
-    z = points[:, 2]
-    points = points[z > 1e-6]
-    if len(points) == 0:
-        return K, size, size
-    uv = points[:, :2] / points[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + K[:2, 2]
-    lo, hi = uv.min(axis=0), uv.max(axis=0)
-    pad = 0.06 * max(hi - lo) + 1.0
-    lo, hi = lo - pad, hi + pad
-    s = size / max(hi - lo)
-    width, height = (int(np.ceil(x)) for x in (hi - lo) * s)
-    Kv = np.array([[K[0, 0] * s, 0.0, (K[0, 2] - lo[0]) * s], [0.0, K[1, 1] * s, (K[1, 2] - lo[1]) * s],
-                   [0.0, 0.0, 1.0]])
-    return Kv, height, width
-
-
-def render_mesh(verts: np.ndarray, faces: np.ndarray, K: np.ndarray, height: int, width: int,
-                vertex_values: np.ndarray | None = None, light=(0.3, -0.5, -1.0)) -> dict:
-    """Z-buffer rendering of a triangle mesh through `K` (camera at the origin looking down +z): per pixel
-    the nearest triangle (`fast.data.sequences.cast_mesh`), its Lambertian grey level ``shade`` (normal .
-    light, two-sided, the vertex normals interpolated over the triangle; 1 = background) and, where given,
-    `vertex_values` interpolated over the triangle (``value``, NaN = background)."""
-    from .data.sequences import cast_mesh
-
-    hit = cast_mesh(verts, faces, K, height, width)
-    face = hit["face"]
-    seen = face >= 0
-    tri = verts[faces]
-    face_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])          # length = 2 x area
-    _, same = np.unique(verts, axis=0, return_inverse=True)                        # coincident vertices: one normal
-    same = same.reshape(-1)
-    normals = np.zeros((same.max() + 1, 3))
-    for corner in range(3):
-        np.add.at(normals, same[faces[:, corner]], face_normals)                     # area-weighted
-    normals = normals[same] / np.maximum(np.linalg.norm(normals[same], axis=1, keepdims=True), 1e-30)
-    b = hit["bary"][seen]
-    w = np.stack([1 - b[:, 0] - b[:, 1], b[:, 0], b[:, 1]], axis=1)[..., None]      # (P, 3, 1)
-    corners = faces[face[seen]]                                                      # (P, 3)
-    n = (w * normals[corners]).sum(axis=1)
-    light = np.asarray(light, dtype=np.float64) / np.linalg.norm(light)
-    shade = np.ones(face.shape)
-    shade[seen] = np.abs(n @ light) / np.maximum(np.linalg.norm(n, axis=1), 1e-30)
-    value = np.full(face.shape, np.nan)
-    if vertex_values is not None:
-        value[seen] = (w[..., 0] * vertex_values[corners]).sum(axis=1)
-    return {"seen": seen, "shade": shade, "value": value}
-
-
-def error_image(verts: np.ndarray, faces: np.ndarray, errors_mm: np.ndarray, K: np.ndarray, height: int,
-                width: int) -> np.ndarray:
-    """`(H, W, 3)` RGB in [0, 1]: the mesh rendered through `K` (`render_mesh`), each pixel the colour of its
-    interpolated error (`error_colours`) darkened by the shading; white background."""
-    r = render_mesh(verts, faces, K, height, width, errors_mm)
-    rgb = error_colours(np.nan_to_num(r["value"]))[..., :3] / 255.0 * (0.3 + 0.7 * r["shade"])[..., None]
-    rgb[~r["seen"]] = 1.0
-    return rgb
-
-
-def grey_image(verts: np.ndarray, faces: np.ndarray, K: np.ndarray, height: int, width: int) -> np.ndarray:
-    """`(H, W)` grey levels in [0, 1]: the mesh rendered through `K` and shaded; white background."""
-    r = render_mesh(verts, faces, K, height, width)
-    return np.where(r["seen"], 0.15 + 0.8 * r["shade"], 1.0)
-
-
-def error_colorbar(fig, axes):
-    """The colour scale of `error_image` beside `axes`: 0-`ERROR_RANGE_MM` mm, a tick every mm, red beyond."""
-    import matplotlib
-    import matplotlib.pyplot as plt
-
-    cmap = matplotlib.colormaps[ERROR_CMAP].with_extremes(over=ERROR_OVER)
-    sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, ERROR_RANGE_MM))
-    bar = fig.colorbar(sm, ax=axes, fraction=0.04, shrink=0.9, extend="max",
-                       ticks=np.arange(0, ERROR_RANGE_MM + 0.5, 1.0))
-    bar.set_label(f"distance to ground truth, mm (scale 0-{ERROR_RANGE_MM:g} mm; red: over {ERROR_RANGE_MM:g} mm)",
-                  fontsize=8)
-    return bar
-
-
-def error_png(path: Path, rec: Reconstruction, verts: np.ndarray, faces: np.ndarray, errors_mm: np.ndarray,
-              gt, title: str, size: int = 600) -> None:
-    """The ground-truth mesh (shaded grey) beside the reconstructed mesh shaded and coloured by each
-    vertex's distance to the ground truth, both rendered from the first camera and cropped to the
-    object (side by side, or one above the other for a wide object); the colour scale runs over
-    0-`ERROR_RANGE_MM` mm with a tick every mm, `ERROR_OVER` beyond."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    gt_verts, gt_faces = np.asarray(gt[0], dtype=np.float64), np.asarray(gt[1])
-    K, height, width = object_camera(rec.K.cpu().double().numpy(), np.concatenate([verts, gt_verts]), size)
-    aspect = width / height
-    panel = 5.2                                                     # inches of the panels' longer side
-    if aspect > 1.4:                                                # wide: one above the other
-        fig, axes = plt.subplots(2, 1, figsize=(panel + 1.4, 2 * panel / aspect + 1.2), dpi=size / panel)
-    else:
-        fig, axes = plt.subplots(1, 2, figsize=(2 * panel * min(aspect, 1.0) + 1.4, panel / max(aspect, 1.0) + 0.9),
-                                 dpi=size / panel)
-    axes[0].imshow(grey_image(gt_verts, gt_faces, K, height, width), cmap="gray", vmin=0, vmax=1)
-    axes[0].set_title("ground-truth mesh (canonical frame)", fontsize=9)
-    axes[1].imshow(error_image(verts, faces, errors_mm, K, height, width))
-    axes[1].set_title(textwrap.fill(title, 70), fontsize=9)
-    for ax in axes:
-        ax.set_xticks([])
-        ax.set_yticks([])
-        for spine in ax.spines.values():
-            spine.set_visible(False)
-    error_colorbar(fig, list(axes))
-    write_atomic(path, lambda f: fig.savefig(f, format="png", bbox_inches="tight"))
-    plt.close(fig)
-
-
 def run(args) -> dict:
     """Reconstruct `args.data` into `args.out`; returns the summary (also written as summary.json).
 
@@ -400,7 +253,10 @@ def _reconstruct(args, frames, rec, cfg, model, depth_of, gt, device, out: Path)
              f"KF + {args.checkpoint.parent.name if args.checkpoint.suffix == '.pt' else args.checkpoint.stem}"
              if args.flow == "model" else
              "zero flow + refinement" if args.flow == "zero" else "ground-truth flow")
-    render_png(out / "render.png", rec, f"{frames.root.name} {frames.ids[0]}-{frames.ids[-1]}: {label}")
+    _, normals = raycast(rec.tsdf, rec.weight, rec.K, torch.eye(4, dtype=rec.dtype, device=rec.device),
+                         rec.height, rec.width, rec.origin, rec.config.voxel_size)
+    write_render(out / "render.png", normals.cpu().double().numpy(),
+                 f"{frames.root.name} {frames.ids[0]}-{frames.ids[-1]}: {label}")
     step_total = {s: float(sum(r[f"time_{s}"] for r in rows)) for s in STEPS}
     summary = {"command": getattr(args, "command", None), "data": str(args.data), "flow": args.flow, "label": label,
                "checkpoint": str(args.checkpoint) if args.checkpoint else None, "frames": frames.ids,
@@ -415,9 +271,9 @@ def _reconstruct(args, frames, rec, cfg, model, depth_of, gt, device, out: Path)
         per_vertex = trimesh.proximity.closest_point(trimesh.Trimesh(*gt, process=False), verts)[1] * 1000
         summary["mesh_error_mm"] = {k: v * 1000 for k, v in err.items()}
         colours = error_colours(per_vertex)
-        error_png(out / "error.png", rec, verts, faces, per_vertex, gt,
-                  f"{label}: mean {err['mean'] * 1000:.3f} mm, median {err['median'] * 1000:.3f} mm "
-                  f"(reconstruction to ground truth), symmetric {err['symmetric_mean'] * 1000:.3f} mm")
+        write_error_figure(out / "error.png", rec.K.cpu().double().numpy(), verts, faces, per_vertex, gt,
+                           f"{label}: mean {err['mean'] * 1000:.3f} mm, median {err['median'] * 1000:.3f} mm "
+                           f"(reconstruction to ground truth), symmetric {err['symmetric_mean'] * 1000:.3f} mm")
         print(f"mean error {err['mean'] * 1000:.3f} mm (median {err['median'] * 1000:.3f} mm, "
               f"RMSE {err['rmse'] * 1000:.3f} mm) over {len(verts)} vertices, reconstruction to ground truth; "
               f"symmetric {err['symmetric_mean'] * 1000:.3f} mm (the mean of both directions: high where "

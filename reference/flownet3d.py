@@ -4,7 +4,7 @@ The TF `model_concat_upsa` of FlowNet3D (Liu, Qi & Guibas, CVPR 2019), the netwo
 trains (docs/SPECIFICATION.md, "FlowNet3D"); the numbers are `FlowNet3DConfig` (`flownet3d_config.py`). Weights
 come as ``params``, the fast model's ``state_dict`` names mapped to arrays
 (``{k: v.numpy() for k, v in model.state_dict().items()}``, or the ``params`` that
-`flownet3d_config.read_weights_npz` reads from `fast.flownet3d.save_weights`'s file). BatchNorm uses
+`flownet3d_config.read_weights_npz` reads from `fast.checkpoint.save_weights`'s file). BatchNorm uses
 its running statistics (eval mode).
 
 Notation: :math:`x_i` a point of the level being computed, :math:`x_j` a neighbour, :math:`f` features,

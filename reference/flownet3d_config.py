@@ -238,14 +238,20 @@ def dataclass_from_dict(cls, d: dict, what: str = "config"):
 
 
 CONFIG_KEY = "__config__"
+#: what the model was trained at, ``{"npoints": points per frame, "data_scale": its data's scale relative to
+#: metres}`` as JSON (``fast.checkpoint.TrainedAt``); absent from files written before it was recorded
+TRAINED_AT_KEY = "__trained_at__"
 
 
-def read_weights_npz(path) -> tuple[dict, FlowNet3DConfig]:
-    """Read a FlowNet3D weights file: (name -> array, config), with NumPy alone.
+def read_weights_npz(path, trained_at: bool = False):
+    """Read a FlowNet3D weights file: (name -> array, config), with NumPy alone; with ``trained_at``,
+    (name -> array, config, record), the record the dict of ``"__trained_at__"`` (``npoints``,
+    ``data_scale``), or None for a file written before it was recorded.
 
-    The format (written by ``fast.flownet3d.save_weights``): an uncompressed ``.npz`` holding every
-    ``state_dict`` entry under its name, and the `FlowNet3DConfig` as a JSON string under
-    ``"__config__"``. Nothing is unpickled.
+    The format (written by ``fast.checkpoint.save_weights``): an uncompressed ``.npz`` holding every
+    ``state_dict`` entry under its name, the `FlowNet3DConfig` as a JSON string under
+    ``"__config__"`` and the training record as a JSON string under ``"__trained_at__"``. Nothing is
+    unpickled.
     """
     path = Path(path)
     try:
@@ -254,9 +260,17 @@ def read_weights_npz(path) -> tuple[dict, FlowNet3DConfig]:
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:  # BadZipFile: a truncated file
         raise ValueError(f"{path}: not a readable .npz file ({type(exc).__name__}: {exc})") from None
     if CONFIG_KEY not in arrays:
-        raise ValueError(f"{path}: no {CONFIG_KEY!r} entry; not a FlowNet3D weights file (fast.flownet3d.save_weights)")
+        raise ValueError(f"{path}: no {CONFIG_KEY!r} entry; not a FlowNet3D weights file (fast.checkpoint.save_weights)")
     try:
         config = FlowNet3DConfig.from_json(str(arrays.pop(CONFIG_KEY)))
     except ValueError as exc:
         raise ValueError(f"{path}: bad {CONFIG_KEY!r} entry: {exc}") from None
-    return arrays, config
+    record = None
+    if TRAINED_AT_KEY in arrays:
+        try:
+            record = json.loads(str(arrays.pop(TRAINED_AT_KEY)))
+        except ValueError as exc:
+            raise ValueError(f"{path}: bad {TRAINED_AT_KEY!r} entry: {exc}") from None
+        if not isinstance(record, dict):
+            raise ValueError(f"{path}: bad {TRAINED_AT_KEY!r} entry: not a JSON object")
+    return (arrays, config, record) if trained_at else (arrays, config)

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from fast.evaluate import detect_format, load_state_strict, main
+from fast.checkpoint import load_state_strict
+from fast.data.formats import detect_format
+from fast.evaluate import main
 from fast.flownet3d import FlowNet3D, FlowNet3DConfig
 from fast.inference import predict_flow
 
@@ -184,7 +186,7 @@ def test_reorderings_average_predictions_in_the_input_order():
 
 
 def test_pairs_without_a_valid_point_are_left_out_with_a_warning():
-    from fast.evaluate import evaluate_model
+    from fast.evaluation import evaluate_model
 
     model = FlowNet3D(small_config("xyz"))
     g = torch.Generator().manual_seed(0)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from fast.figures import write_curves, write_pair_figure
-from fast.train import held_out_line
+from fast.evaluation import held_out_line
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

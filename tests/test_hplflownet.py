@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from fast.data.hplflownet import HPLFlowNet, hpl_variant, is_hpl_folder, load_hpl_pair
-from fast.evaluate import detect_format, main as evaluate_main
+from fast.data.formats import detect_format
+from fast.evaluate import main as evaluate_main
 from fast.flownet3d import FlowNet3D, FlowNet3DConfig
 
 N = 400

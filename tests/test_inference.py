@@ -9,7 +9,8 @@ import pytest
 import torch
 
 import fast
-from fast.flownet3d import FlowNet3D, FlowNet3DConfig, save_weights
+from fast.checkpoint import save_weights
+from fast.flownet3d import FlowNet3D, FlowNet3DConfig
 from fast.inference import default_npoints, load_model, predict_flow
 from reference.flownet3d_config import read_weights_npz
 

@@ -49,3 +49,141 @@ def test_the_lazy_package_still_exposes_every_name():
         assert callable(getattr(reference, name)), name
     with pytest.raises(AttributeError, match="no_such_function"):
         reference.no_such_function  # noqa: B018
+
+
+# --------------------------------------------------------------------------------------------------
+# the import graph of fast/, drawn from the code (every import statement, at module level or inside a
+# function, parsed with ast), and in fresh interpreters
+# --------------------------------------------------------------------------------------------------
+#: the command lines: `python -m fast.train`, `fast.evaluate`, `fast.reconstruct`, `fast.data` (folder check)
+COMMAND_LINES = {"fast.train", "fast.evaluate", "fast.reconstruct", "fast.data.__main__"}
+#: what code outside fast/ may take from a command line: its entry points, never its internals
+ENTRY_POINTS = {"main", "train", "run", "build_parser"}
+#: the one exception, and why
+EXEMPT = {"benchmarks/_frame_run.py": "it also times the older checkout benchmarks/recon.py compares against, whose "
+                                      "only model loader was fast.reconstruct's (its docstring)"}
+
+
+def _modules(package: str) -> dict[str, tuple[Path, bool]]:
+    """Dotted module name -> (file, is a package's __init__) for every .py under `package`."""
+    out = {}
+    for path in sorted((ROOT / package).rglob("*.py")):
+        parts = list(path.relative_to(ROOT).with_suffix("").parts)
+        is_package = parts[-1] == "__init__"
+        out[".".join(parts[:-1] if is_package else parts)] = (path, is_package)
+    return out
+
+
+def _imports(name: str, path: Path, is_package: bool, known) -> dict[str, set[str]]:
+    """Module -> the names used from it, for every import statement of the file (absolute or relative,
+    at any depth): ``from m import a`` uses ``a``; a module bound to a name (``import m as M``, ``from p
+    import m``) uses the attributes read from that name (``M.a``), or ``*`` if none is."""
+    import ast
+
+    base = name.split(".") if is_package else name.split(".")[:-1]
+    tree = ast.parse(path.read_text())
+    found: dict[str, set[str]] = {}
+    bound: dict[str, str] = {}  # local name -> the module it is
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                found.setdefault(alias.name, set())
+                if alias.asname:
+                    bound[alias.asname] = alias.name
+        elif isinstance(node, ast.ImportFrom):
+            module = (".".join(base[:len(base) - node.level + 1] + ([node.module] if node.module else []))
+                      if node.level else node.module)
+            for alias in node.names:
+                sub = f"{module}.{alias.name}"
+                if sub in known:
+                    found.setdefault(sub, set())
+                    bound[alias.asname or alias.name] = sub
+                else:
+                    found.setdefault(module, set()).add(alias.name)
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in bound:
+            found[bound[node.value.id]].add(node.attr)
+    return {m: names or {"*"} for m, names in found.items()}
+
+
+def _fast_graph() -> dict[str, set[str]]:
+    mods = _modules("fast")
+    return {n: {m for m in _imports(n, p, pkg, mods) if m in mods and m != n} for n, (p, pkg) in mods.items()}
+
+
+def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import cycle of `graph` as a path, or None."""
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(n):
+        state[n] = 1
+        stack.append(n)
+        for m in sorted(graph[n]):
+            if state.get(m) == 1:
+                return stack[stack.index(m):] + [m]
+            if m not in state and (found := visit(m)):
+                return found
+        state[n] = 2
+        stack.pop()
+        return None
+
+    for n in sorted(graph):
+        if n not in state and (found := visit(n)):
+            return found
+    return None
+
+
+def test_the_graph_sees_function_level_imports(tmp_path):
+    """The parser finds an import inside a function (the kind that once hid a cycle) and names a cycle."""
+    (tmp_path / "pkg").mkdir()
+    (tmp_path / "pkg" / "__init__.py").write_text("")
+    (tmp_path / "pkg" / "a.py").write_text("from .b import f\n")
+    (tmp_path / "pkg" / "b.py").write_text("def f():\n    from . import a\n    from .a import g\n")
+    known = {"pkg", "pkg.a", "pkg.b"}
+    graph = {n: {m for m in _imports(n, tmp_path / (n.replace(".", "/") + ".py"), False, known) if m in known and m != n}
+             for n in ("pkg.a", "pkg.b")}
+    assert graph == {"pkg.a": {"pkg.b"}, "pkg.b": {"pkg.a"}}
+    assert _cycle(graph) in (["pkg.a", "pkg.b", "pkg.a"], ["pkg.b", "pkg.a", "pkg.b"])
+    assert _cycle({"x": {"y"}, "y": set()}) is None
+
+
+def test_fast_has_no_import_cycle():
+    cycle = _cycle(_fast_graph())
+    assert cycle is None, "import cycle in fast/: " + " -> ".join(cycle)
+
+
+def test_no_module_but_a_command_line_imports_a_command_line():
+    arrows = sorted(f"{n} -> {m}" for n, targets in _fast_graph().items() if n not in COMMAND_LINES
+                    for m in targets & COMMAND_LINES)
+    assert not arrows, f"core modules import command lines: {arrows}"
+
+
+def test_tutorials_and_benchmarks_take_only_entry_points_from_a_command_line():
+    """A tutorial or a benchmark uses the library; from a command line only what a user runs
+    (`main`, `train`, `run`, `build_parser`), never its internals."""
+    known = _modules("fast")
+    bad = []
+    for folder in ("tutorials", "benchmarks"):
+        for path in sorted((ROOT / folder).glob("*.py")):
+            name = f"{folder}.{path.stem}"
+            if str(path.relative_to(ROOT)) in EXEMPT:
+                continue
+            for module, names in _imports(name, path, False, known).items():
+                if module in COMMAND_LINES and not names <= ENTRY_POINTS:
+                    bad.append(f"{path.relative_to(ROOT)}: {module} {sorted(names - ENTRY_POINTS)}")
+    assert not bad, bad
+
+
+@pytest.mark.parametrize("module", ["fast", "fast.pipeline", "fast.inference", "fast.checkpoint", "fast.evaluation",
+                                    "fast.figures", "fast.training.runs", "fast.training.log", "fast.training.batches"])
+def test_importing_the_core_loads_no_command_line(module):
+    cli = sorted(COMMAND_LINES)
+    proc = _python(f"import {module}, sys; loaded = sorted(set({cli!r}) & set(sys.modules)); assert not loaded, loaded")
+    assert proc.returncode == 0, f"import {module} loaded a command line:\n{proc.stderr}"
+
+
+def test_train_is_a_short_script():
+    """`fast/train.py` is the loop (parse, build, loop, save); what others reuse lives in library modules."""
+    lines = (ROOT / "fast" / "train.py").read_text().splitlines()
+    assert len(lines) <= 320, f"fast/train.py has {len(lines)} lines"

@@ -20,8 +20,9 @@ import reference.flownet3d as rf
 from fast.flownet3d import (
     FeaturePropagation, FlowEmbedding, FlowHead, FlowNet3D, FlowNet3DConfig, Grouped, SetAbstraction, SetUpConv,
     SharedMLP,
-    bn_momentum_at, flownet3d_forward as fast_forward, model_from_weights, load_params, save_weights,
+    bn_momentum_at, flownet3d_forward as fast_forward, load_params,
 )
+from fast.checkpoint import model_from_weights, save_weights
 from reference.flownet3d import check_params, flownet3d_forward, mlp_layers
 from reference.flownet3d_config import parameter_shapes, read_weights_npz
 

@@ -11,7 +11,8 @@ from hypothesis import strategies as st
 import fast.pipeline as fp
 import reference.pipeline as rp
 from fast.data.frames import open_frames
-from fast.flownet3d import FlowNet3D, FlowNet3DConfig, save_weights
+from fast.checkpoint import save_weights
+from fast.flownet3d import FlowNet3D, FlowNet3DConfig
 from fast.data.sequences import generate_sequence
 from reference.flownet3d_config import read_weights_npz
 from tests.conftest import shared_data_path

@@ -12,8 +12,9 @@ import pytest
 import torch
 import trimesh
 
-from fast import reconstruct
-from fast.flownet3d import FlowNet3D, FlowNet3DConfig, save_weights
+from fast import figures, reconstruct
+from fast.checkpoint import save_weights
+from fast.flownet3d import FlowNet3D, FlowNet3DConfig
 from fast.data.sequences import generate_sequence
 from tests.conftest import shared_data_path
 
@@ -67,7 +68,7 @@ def test_canonical_ply_carries_the_error_colours_of_error_png(bar, oracle_run):
     gt = trimesh.load(bar / "gt_mesh.ply", process=False)
     err_mm = trimesh.proximity.closest_point(gt, mesh.vertices)[1] * 1000
     assert err_mm.max() > 2 * err_mm.min()                            # errors that differ ...
-    assert np.array_equal(rgb, reconstruct.error_colours(err_mm)[:, :3].astype(int))   # ... are its colours
+    assert np.array_equal(rgb, figures.error_colours(err_mm)[:, :3].astype(int))   # ... are its colours
     near, far = err_mm < np.quantile(err_mm, 0.2), err_mm > np.quantile(err_mm, 0.8)
     assert np.abs(rgb[near].mean(axis=0) - rgb[far].mean(axis=0)).sum() > 60  # and the colours vary with them
     png = (out / "error.png").read_bytes()
@@ -85,7 +86,7 @@ def test_without_a_ground_truth_mesh_canonical_ply_has_no_colours(bar, tmp_path)
 
 
 def test_the_error_scale_tells_1_5_mm_from_3_mm():
-    c = reconstruct.error_colours(np.array([0.0, 1.5, 3.0, 5.0, 7.0])).astype(int)
+    c = figures.error_colours(np.array([0.0, 1.5, 3.0, 5.0, 7.0])).astype(int)
     assert c.dtype == int and c.shape == (5, 4)
     assert np.abs(c[1, :3] - c[2, :3]).sum() > 100                   # green against teal on the 0-5 mm scale
     assert len({tuple(x) for x in c[:4, :3]}) == 4
@@ -98,7 +99,7 @@ def test_render_mesh_shades_and_interpolates_over_the_nearest_triangle():
     verts = np.concatenate([square, square * [2, 2, 2]])
     faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
     K = np.array([[20.0, 0, 20], [0, 20.0, 20], [0, 0, 1]])
-    r = reconstruct.render_mesh(verts, faces, K, 40, 40, vertex_values=np.array([0, 1, 1, 0, 9, 9, 9, 9.0]),
+    r = figures.render_mesh(verts, faces, K, 40, 40, vertex_values=np.array([0, 1, 1, 0, 9, 9, 9, 9.0]),
                                 light=(0, 0, -1))
     assert r["seen"][20, 20] and not r["seen"][0, 0] and r["shade"][0, 0] == 1.0
     assert r["shade"][20, 20] == pytest.approx(1.0)                   # facing the light

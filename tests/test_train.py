@@ -14,7 +14,9 @@ import pytest
 import torch
 
 from fast.flownet3d import FlowNet3D
-from fast.train import QUICK, TrainConfig, bn_momentum, lr_factor, main, verdict
+from fast.evaluation import verdict
+from fast.train import main
+from fast.training.config import QUICK, TrainConfig, bn_momentum, lr_factor
 
 N_FILE = 320  # points per frame in the test files (>= the 256 the runs draw)
 

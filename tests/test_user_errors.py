@@ -31,13 +31,16 @@ import reference
 from fast import _files
 from fast.data import datasets, frames, prepare_kitti, sequences, synthetic
 from fast.data import io as fio
-from fast.evaluate import load_checkpoint
+from fast.checkpoint import load_checkpoint
 from fast.evaluate import main as evaluate_main
 from fast.reconstruct import main as reconstruct_main
-from fast.train import (
-    Position, TrainConfig, build_model, checkpoint, open_run_folder, rng_state, train,
-)
+from fast.train import train
 from fast.train import main as train_main
+from fast.training.config import TrainConfig
+from fast.training.model import build_model
+from fast.training.rng import rng_state
+from fast.training.runs import Position, open_run_folder
+from fast.training.runs import checkpoint_record as checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 N_FILE = 300
@@ -335,7 +338,7 @@ def _npz_pair(tmp_path) -> Path:
 
 def _weights(tmp_path) -> Path:
     model = fast.FlowNet3D(fast.FlowNet3DConfig(features="xyz", sa_npoints=(64, 32, 16, 8), embedding_k=16))
-    return fast.flownet3d.save_weights(model, tmp_path / "w.npz")
+    return fast.checkpoint.save_weights(model, tmp_path / "w.npz")
 
 
 def _png(tmp_path) -> Path:
@@ -352,7 +355,7 @@ FILE_CASES = [
     ("pair missing", lambda t: t / "none.npz", datasets.load_pair, ValueError, "cannot read"),
     ("weights truncated", lambda t: truncate(_weights(t)), reference.flownet3d_config.read_weights_npz, ValueError,
      "not a readable .npz"),
-    ("weights truncated (fast)", lambda t: truncate(_weights(t)), fast.flownet3d.model_from_weights, ValueError,
+    ("weights truncated (fast)", lambda t: truncate(_weights(t)), fast.checkpoint.model_from_weights, ValueError,
      "not a readable .npz"),
     ("weights not npz", lambda t: _text(t / "w.npz", "x" * 100), reference.flownet3d_config.read_weights_npz, ValueError,
      "not a readable .npz"),
@@ -938,7 +941,6 @@ def test_kill_mid_epoch_then_resume_loses_nothing(runs, tmp_path, monkeypatch):
 def test_full_disk_during_training_names_the_checkpoint(runs, tmp_path, monkeypatch, capsys):
     import shutil
 
-    import fast.train as ft
 
     run = Path(shutil.copytree(runs["done"], tmp_path / "run"))
     before = (run / "last.pt").read_bytes()
@@ -946,7 +948,7 @@ def test_full_disk_during_training_names_the_checkpoint(runs, tmp_path, monkeypa
     def full(obj, path):
         raise _files.WriteError(path, os.strerror(errno.ENOSPC), errno.ENOSPC)
 
-    monkeypatch.setattr(ft, "save_torch", full)
+    monkeypatch.setattr(fast.training.log, "save_torch", full)
     assert_user_error(train_main, ["--resume", run, "--epochs", "2", "--no-progress"], capsys,
                       "cannot write", "last.pt", "No space left on device")
     assert (run / "last.pt").read_bytes() == before and not temporaries(run)

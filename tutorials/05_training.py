@@ -37,7 +37,11 @@ import torch
 
 from _tutorial import pick, save, table
 from fast.data.synthetic import generate
-from fast.train import TrainConfig, build_datasets, init_distributed, loss_terms, train
+from fast.train import train
+from fast.training.batches import build_datasets
+from fast.training.config import TrainConfig
+from fast.training.distributed import init_distributed
+from fast.training.objective import loss_terms
 from reference import combined_loss, scene_flow_metrics
 
 runs_dir = Path(os.environ.get("TUTORIAL_RUNS") or tempfile.mkdtemp(prefix="flownet3dpp-tutorial05-"))

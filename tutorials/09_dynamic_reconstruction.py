@@ -42,7 +42,7 @@ import trimesh
 
 from _tutorial import pick, save, table
 from fast.data.sequences import SequenceSpec, intrinsics, render_frame, rest_shape
-from fast.reconstruct import error_colorbar, error_image, grey_image, object_camera
+from fast.figures import error_colorbar, error_image, grey_image, object_camera
 from reference import depth_to_points, extract_mesh, mesh_error
 from reference.pipeline import PipelineConfig, Reconstruction, downsample, oracle_flow
 

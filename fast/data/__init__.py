@@ -7,6 +7,7 @@ module              what
                     with the frame-2 normals cache (``python -m fast.data ROOT`` checks a folder)
 `hplflownet`        HPLFlowNet's layout (a folder per pair, ``pc1.npy`` / ``pc2.npy``), FlyingThings3D
                     subset and KITTI, with its depth cut and ground removal
+`formats`           which of these reads a folder (``detect_format``, ``open_dataset``)
 `synthetic`         the procedural FlyingThings3D-format set (``python -m fast.data.synthetic OUT``)
 `prepare_kitti`     KITTI Scene Flow 2015 to FlowNet3D's KITTI ``.npz``
                     (``python -m fast.data.prepare_kitti RAW OUT``)
