@@ -1,9 +1,9 @@
 """One timed run of the reconstruction pipeline with the `fast` package of a given checkout (a helper of
-benchmarks/recon.py, run in a subprocess so that two versions of the code can be timed side by side):
+benchmarks/reconstruction_speed.py, run in a subprocess so that two versions of the code can be timed side by side):
 
     python benchmarks/_frame_run.py --code DIR --data SEQ --flow {none,model} --frames 0:3 --out run.json
 
-Imports `fast` from DIR (this checkout, or e.g. a `git worktree` of an older commit: recon.py runs it
+Imports `fast` from DIR (this checkout, or e.g. a `git worktree` of an older commit: reconstruction_speed.py runs it
 with ``PYTHONPATH=DIR``, and it refuses to run if `fast` came from elsewhere) and runs what
 `python -m fast.reconstruct` runs per frame (same depth, configuration and flow source), timing each
 `process_frame` call alone (no file input, no meshing). Writes a JSON with the per-frame wall times,
@@ -11,9 +11,9 @@ the per-step times, the per-frame figures, a SHA-256 of the final TSDF, weight a
 (with `--save`) the final volumes.
 
 Two layouts of `fast` are read: this one (`fast.load_model`, `fast.data.frames`) and the one of the
-whole-volume code that recon.py times against by default (`--baseline-ref`), which had neither and
+whole-volume code that reconstruction_speed.py times against by default (`--baseline-ref`), which had neither and
 loaded models and frames through `fast.reconstruct.load_model` and `fast.frames`. That second branch is
-what lets the baseline run at all; it goes once recon.py no longer times code that old.
+what lets the baseline run at all; it goes once reconstruction_speed.py no longer times code that old.
 """
 from __future__ import annotations
 

@@ -131,7 +131,7 @@ def main(argv=None) -> int:
         "(the Sobolev smoothing and the Killing term's Laplacian spread updates of ~1e-6 voxel next to the "
         "truncation band; e.g. u_z = -8e-7 at z = 19 after one SobolevFusion iteration at 24^3), float32 rounds "
         "the point onto the face and takes the other cell's one-sided derivative (psi "
-        "truncated on one side: a different gradient there); the implementation before this one (commit 9200dde^), measured "
+        "truncated on one side: a different gradient there); the implementation before this one, measured "
         "at 16^3, 24^3 and 64^3, gives the same float32 field to 1e-8.",
         "- `--threads 1` is the default: on this shared, oversubscribed 2-core machine torch's second thread waits "
         "for a core at every parallel op and an iteration becomes several times slower and erratic; the reference "

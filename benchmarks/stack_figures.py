@@ -2,8 +2,8 @@
 
     python benchmarks/stack_figures.py OUT.png "TITLE" RUN1/error.png "caption 1" RUN2/error.png "caption 2" ...
 
-`benchmarks/results/reconstruction_arm-bend_errors.png` is made this way from the runs that
-`benchmarks/reconstruction.py` leaves under its `--work` folder.
+`benchmarks/results/reconstruction_accuracy_arm-bend_errors.png` is made this way from the runs that
+`benchmarks/reconstruction_accuracy.py` leaves under its `--work` folder.
 """
 from __future__ import annotations
 

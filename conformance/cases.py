@@ -1,10 +1,10 @@
 """The golden inputs: a fixed-seed random case or two per function, and docs/SPECIFICATION.md's edge cases.
 
-`golden_inputs()` lists ``(function, case, kwargs)``; `conformance.generate` runs the reference on
-each and stores the outputs. Every coordinate fed to a neighbour search is a multiple of
-``GRID = 2**-10`` inside [-1, 1] (radii too), so that every squared distance is exact in float32 as
-in float64 and the reference's indices, ties included, are owed exactly by a float32 port
-(PROTOCOL.md, "Inputs the suite uses").
+The case makers here (and the reconstruction's in `cases_recon`) give ``(case, kwargs)``;
+`conformance.generate.golden_inputs` lists them all and runs the reference on each, storing the
+outputs. Every coordinate fed to a neighbour search is a multiple of ``GRID = 2**-10`` inside [-1, 1]
+(radii too), so that every squared distance is exact in float32 as in float64 and the reference's
+indices, ties included, are owed exactly by a float32 port (PROTOCOL.md, "Inputs the suite uses").
 """
 from __future__ import annotations
 
@@ -333,23 +333,4 @@ def model_cases(weights: dict):
             if variant == "rgb":
                 kw.update(feat1=r.uniform(0, 1, size=(len(pc1), 3)), feat2=r.uniform(0, 1, size=(len(pc2), 3)))
             out.append(("flownet3d_forward", f"{variant}_{name}", kw, {"weights": f"tiny_{variant}"}))
-    return out
-
-
-# ---------------------------------------------------------------------------------------------- registry
-def golden_inputs(weights: dict | None = None) -> list[tuple[str, str, dict, dict]]:
-    """Every golden case as (function, case name, keyword arguments, meta); `weights` are the model's
-    weight sets (`model_weights()` unless given). The reconstruction cases are in `cases_recon`."""
-    from .cases_recon import recon_inputs
-
-    out = []
-    for fn, make in (("farthest_point_sample", fps_cases), ("ball_query", ball_cases), ("knn", knn_cases),
-                     ("interpolate_three_nn", interpolate_cases), ("estimate_normals", normals_cases)):
-        out += [(fn, name, kw, {}) for name, kw in make()]
-    for fn, name, kw in loss_cases():
-        out.append((fn, name, kw, {}))
-        out.append((GRADIENTS[fn], name, kw, {}))
-    out += [(fn, name, kw, {}) for fn, name, kw in metrics_cases()]
-    out += model_cases(weights if weights is not None else model_weights())
-    out += [(fn, name, kw, {}) for fn, name, kw in recon_inputs()]
     return out

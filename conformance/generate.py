@@ -1,6 +1,7 @@
 """Regenerate the golden cases: ``python -m conformance.generate`` (from the project root).
 
-Runs the reference on every input of `conformance.cases.golden_inputs` (fixed seed) and writes one
+Runs the reference on every input of `golden_inputs` (the makers of `conformance.cases` and
+`conformance.cases_recon`, fixed seed) and writes one
 ``conformance/cases/<function>.npz`` per function. ``--check`` regenerates in memory and compares
 with the stored files instead, exiting non-zero if the reference or the inputs have drifted from
 them (run it after changing the reference: a changed golden output is a change of the contract and
@@ -8,7 +9,7 @@ belongs in PROTOCOL.md). ``--only FUNCTION`` (repeatable) builds, checks or writ
 cases, and writes no weights: a change of one function rewrites one file, whatever the last bits of
 the others do on this machine's BLAS; in that file, the cases whose stored inputs and output agree
 with the fresh ones up to platform rounding keep their stored values (`keep_stored`).
-``--only tables`` (re)writes or checks ``cases/tables.json`` (`conformance.tables`), which a full run
+``--only tables`` (re)writes or checks ``cases/tables.json`` (`conformance.config_tables`), which a full run
 writes too.
 """
 from __future__ import annotations
@@ -22,11 +23,32 @@ import numpy as np
 
 import reference
 
-from .cases import golden_inputs, model_weights
+from .cases import (
+    GRADIENTS, ball_cases, fps_cases, interpolate_cases, knn_cases, loss_cases, metrics_cases, model_cases,
+    model_weights, normals_cases,
+)
+from .cases_recon import recon_inputs
 from .compare import PERTURB, stable_elements
 from .store import CASES_DIR, Case, load, load_weights, save, save_weights
-from .tables import TABLES_FILE, differences, load_tables, save_tables, tables
+from .config_tables import TABLES_FILE, differences, load_tables, save_tables, tables
 from .tolerances import tolerance
+
+
+def golden_inputs(weights: dict | None = None) -> list[tuple[str, str, dict, dict]]:
+    """Every golden case as (function, case name, keyword arguments, meta); `weights` are the model's
+    weight sets (`model_weights()` unless given): the makers of `cases`, then the reconstruction's of
+    `cases_recon`."""
+    out = []
+    for fn, make in (("farthest_point_sample", fps_cases), ("ball_query", ball_cases), ("knn", knn_cases),
+                     ("interpolate_three_nn", interpolate_cases), ("estimate_normals", normals_cases)):
+        out += [(fn, name, kw, {}) for name, kw in make()]
+    for fn, name, kw in loss_cases():
+        out.append((fn, name, kw, {}))
+        out.append((GRADIENTS[fn], name, kw, {}))
+    out += [(fn, name, kw, {}) for fn, name, kw in metrics_cases()]
+    out += model_cases(weights if weights is not None else model_weights())
+    out += [(fn, name, kw, {}) for fn, name, kw in recon_inputs()]
+    return out
 
 
 def build(weights: dict, only: set[str] | None = None) -> dict[str, list[Case]]:

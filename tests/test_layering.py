@@ -60,8 +60,8 @@ COMMAND_LINES = {"fast.train", "fast.evaluate", "fast.reconstruct", "fast.data._
 #: what code outside fast/ may take from a command line: its entry points, never its internals
 ENTRY_POINTS = {"main", "train", "run", "build_parser"}
 #: the one exception, and why
-EXEMPT = {"benchmarks/_frame_run.py": "it also times the older checkout benchmarks/recon.py compares against, whose "
-                                      "only model loader was fast.reconstruct's (its docstring)"}
+EXEMPT = {"benchmarks/_frame_run.py": "it also times the older checkout benchmarks/reconstruction_speed.py compares "
+                                      "against, whose only model loader was fast.reconstruct's (its docstring)"}
 
 
 def _modules(package: str) -> dict[str, tuple[Path, bool]]:

@@ -240,7 +240,7 @@ def test_icp_grid_search_matches_the_reference(seed):
 
 @settings(max_examples=6)
 @given(seed=st.integers(0, 2**32 - 1), radius=st.floats(0.02, 0.5))
-@example(seed=10001, radius=0.5)                     # the draw of issue 17's failure (then on a 0.01 lattice)
+@example(seed=10001, radius=0.5)                     # a draw that once failed (then on a 0.01 lattice)
 def test_grid_nearest_is_exact_within_the_radius(seed, radius):
     """nearest_within == brute force: every match within `radius`, none beyond, ties to the lower index.
 

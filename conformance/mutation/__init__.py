@@ -1,4 +1,4 @@
-"""Mutation testing of the reference against the conformance suite (issue 17, item 3).
+"""Mutation testing of the reference against the conformance suite.
 
 `cosmic-ray` mutates the constants of `reference/` (numbers, comparison boundaries, +-1 offsets,
 signs of literals); every mutant is tested by the golden cases alone (``CONFORMANCE_PORT=reference``:

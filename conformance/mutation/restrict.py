@@ -52,7 +52,7 @@ NOT_IN_PROTOCOL = {
     "baselines.py": {"data_energy", "killing_energy", "smoothness_energy", "level_set_energy"},
 }
 #: file -> source text of statements whose mutants are pending (a known bug, fixed elsewhere)
-PENDING: dict[str, list[str]] = {}   # none now: extract_mesh's observed-cube mask (issue 17) is fixed
+PENDING: dict[str, list[str]] = {}   # none now: extract_mesh's observed-cube mask is fixed
 AXIS_KEYWORDS = {"axis", "axes", "keepdims", "shape"}
 #: calls whose literal arguments are shapes, axes or counts of dimensions, not constants of the contract
 SHAPE_CALLS = {"reshape", "moveaxis", "range", "eye", "zeros", "ones", "empty", "full", "transpose", "swapaxes"}
@@ -150,7 +150,7 @@ def reason_to_skip(module, operator: str, pos: tuple[int, int], filename: str, o
     text = _statement_text(leaf)
     for pending in PENDING.get(filename, ()):
         if text.startswith(pending):
-            return "pending: a known bug on this line (issue 17)"
+            return "pending: a known bug on this line"
     if operator == "core/NumberReplacer":
         if occurrence is not None and zlib.crc32(f"{filename}:{pos[0]}:{pos[1]}".encode()) % 2 != occurrence % 2:
             return "sampled out: the other offset of this literal is run"

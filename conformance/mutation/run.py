@@ -1,4 +1,4 @@
-"""Run the mutation testing of issue 17: ``python -m conformance.mutation.run [MODULE ...]``.
+"""Run the mutation testing of the reference: ``python -m conformance.mutation.run [MODULE ...]``.
 
 For each module of ``cosmic-ray.toml`` (or the ones named): a cosmic-ray session
 ``mutants/w<k>/<module>.sqlite`` made by ``cosmic-ray init``, cut down to the constants of the contract

@@ -17,10 +17,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-SUITE = ["conformance/test_tables.py", "conformance/test_golden.py", "conformance/test_bad_input.py"]
+SUITE = ["conformance/test_config_tables.py", "conformance/test_golden.py", "conformance/test_bad_input.py"]
 #: a module-level line (a constant, a table's default): the tables first, on their own (they load no
 #: golden case), then everything
-MODULE_LEVEL = ["conformance/test_tables.py", "--then", *SUITE]
+MODULE_LEVEL = ["conformance/test_config_tables.py", "--then", *SUITE]
 
 
 def mutated_line(root: Path) -> tuple[str, int] | None:

@@ -7,7 +7,7 @@ Each translation is stated in the adapter's docstring with the library documenta
 What an adapter cannot express in the library (a parameter the library lacks) raises
 `NotImplementedError` saying so, which the suite reports as a failure of that case.
 
-`python -m conformance.ports.table` runs `pytest conformance/` once per adapter and writes
+`python -m conformance.ports.report` runs `pytest conformance/` once per adapter and writes
 `conformance/results/ports.md`; `PORTS` below is the list it runs, with the distribution that
 provides each library (the `ports` extra of pyproject.toml installs them).
 """

@@ -11,7 +11,7 @@
 A flaw of the suite itself is fixed in the suite, so it has no entry here. `BAD_INPUT` says, per
 adapter, why the library does not reject bad input as the protocol asks.
 
-`conformance.ports.table` writes "cause not stated" (and exits 1) for a failure without an entry.
+`conformance.ports.report` writes "cause not stated" (and exits 1) for a failure without an entry.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""pytest plugin for `conformance.ports.table`: every conformance test's outcome, as JSON.
+"""pytest plugin for `conformance.ports.report`: every conformance test's outcome, as JSON.
 
 ``python -m pytest conformance -p conformance.ports.collect`` with ``CONFORMANCE_COLLECT=path``
 appends one JSON line per test to ``path`` (after a first line ``{"port", "version"}``), each

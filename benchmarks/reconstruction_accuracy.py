@@ -1,6 +1,7 @@
-"""The shape of the paper's Table 3 on generated deforming sequences, and the pipeline's frame rate.
+"""Accuracy of the reconstruction: the shape of the paper's Table 3 on generated deforming sequences, and the
+pipeline's frame rate (the speed of its steps is `benchmarks/reconstruction_speed.py`'s).
 
-    python benchmarks/reconstruction.py            # the shipped flownet3d-xyz and flownet3dpp-xyz
+    python benchmarks/reconstruction_accuracy.py            # the shipped flownet3d-xyz and flownet3dpp-xyz
 
 For each sequence of `fast.data.sequences` (arm bending, bar twisting, sheet waving) it runs
 `python -m fast.reconstruct` with every flow source and reports the mean distance of the canonical
@@ -10,7 +11,7 @@ KF + FlowNet3D, KF + FlowNet3D++ (the checkpoints given; a row without one is ma
 checkpoint") and the ground-truth flow (the upper bound); `--reuse` keeps finished runs. Then one
 timing run of the fast pipeline at `--timing-volume` (256^3, the paper's size) gives frames per
 second and the share of each step. Writes a Markdown report (`--out`, default
-benchmarks/results/reconstruction.md) with the command and the machine (a `## Findings` part written
+benchmarks/results/reconstruction_accuracy.md) with the command and the machine (a `## Findings` part written
 by hand below it is kept), and each run's folder (meshes, CSVs, Fig. 4-style error pictures) under
 `--work`.
 """
@@ -77,7 +78,7 @@ def main(argv=None) -> int:
     p.add_argument("--reuse", action="store_true",
                    help="keep the runs already in --work that were made by the same command (resume an interrupted run)")
     p.add_argument("--work", type=Path, default=ROOT / "runs" / "reconstruction-benchmark")
-    p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "reconstruction.md")
+    p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "reconstruction_accuracy.md")
     a = p.parse_args(argv)
     common = ["--volume", str(a.volume), "--voxel", str(a.voxel), "--downsample", str(a.downsample)]
     if a.baseline_step is not None:
@@ -111,7 +112,7 @@ def write_report(a, table, timing, seconds, argv) -> None:
     names = sorted({n for n, _ in table}, key=[f"{s}-{m}" for s, m in SEQUENCES].index)
     labels = [label for label, _ in methods(a)]
     lines = ["# Dynamic reconstruction: the shape of the paper's Table 3", "",
-             f"Command: `python benchmarks/reconstruction.py {' '.join(map(str, argv))}` "
+             f"Command: `python benchmarks/reconstruction_accuracy.py {' '.join(map(str, argv))}` "
              f"({seconds / 60:.1f} min)", "",
              f"Machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, "
              f"torch {torch.__version__}, "

@@ -1,4 +1,4 @@
-"""The contract's tables of numbers: stored in ``conformance/cases/tables.json``, checked by `test_tables`.
+"""The contract's tables of numbers: stored in ``conformance/cases/tables.json``, checked by `test_config_tables`.
 
 A port reads two tables rather than computing anything from them: the FlowNet3D layer table
 (`reference.flownet3d_config.FlowNet3DConfig`'s defaults, TF ``model_concat_upsa``: points, radii,

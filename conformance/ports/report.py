@@ -1,7 +1,7 @@
 """Build `conformance/results/ports.md`: every adapter of `conformance.ports` through `pytest conformance/`.
 
-    python -m conformance.ports.table                  # all adapters, writes conformance/results/ports.md
-    python -m conformance.ports.table --only scipy_port,numpy_port --output /tmp/ports.md
+    python -m conformance.ports.report                  # all adapters, writes conformance/results/ports.md
+    python -m conformance.ports.report --only scipy_port,numpy_port --output /tmp/ports.md
 
 Each adapter runs in its own subprocess, ``python -m pytest conformance -p conformance.ports.collect``
 with ``CONFORMANCE_PORT=conformance.ports.<adapter>`` and the CI profile (derandomised, 4 live examples
@@ -35,7 +35,7 @@ from .collect import COLLECT_ENV
 
 ROOT = Path(__file__).resolve().parents[2]
 OUTPUT = ROOT / "conformance" / "results" / "ports.md"
-COMMAND = "python -m conformance.ports.table"
+COMMAND = "python -m conformance.ports.report"
 NO_CAUSE = "**cause not stated**"
 MAX_CRASHES = 5            # tests that kill the interpreter, deselected one by one before giving up
 

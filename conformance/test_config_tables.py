@@ -1,4 +1,4 @@
-"""The contract's tables (`conformance.tables`): the reference's defaults are the stored ones.
+"""The contract's tables (`conformance.config_tables`): the reference's defaults are the stored ones.
 
 The FlowNet3D layer table and the reconstruction pipeline's numbers are read by a port, not computed;
 this pins each of their defaults to ``conformance/cases/tables.json``, so that a changed default fails
@@ -6,7 +6,7 @@ here, naming the entry, until the contract is regenerated (``python -m conforman
 """
 from __future__ import annotations
 
-from .tables import differences, load_tables, tables
+from .config_tables import differences, load_tables, tables
 
 
 def test_tables_are_the_stored_ones():

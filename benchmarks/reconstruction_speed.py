@@ -1,17 +1,18 @@
-"""Speed of the reconstruction at 256^3: this code against the code at commit fe55ea6 and Open3D, in one run.
+"""Speed of the reconstruction at 256^3: this code against an older commit's and Open3D, in one run.
 
-    python benchmarks/recon.py --checkpoint CKPT [--baseline-ref fe55ea6] [--frames 4] [--repeats 3]
+    python benchmarks/reconstruction_speed.py --checkpoint CKPT --baseline-ref REF [--frames 4] [--repeats 3]
 
-Part 1, the pipeline per frame (issue 21): `python -m fast.reconstruct`'s frames (`process_frame`
+(the accuracy of the reconstruction is `benchmarks/reconstruction_accuracy.py`'s). Part 1, the pipeline
+per frame: `python -m fast.reconstruct`'s frames (`process_frame`
 alone, no file input or meshing) at its defaults, 256^3 at 3 mm, 640x480, on a generated arm-bend
-sequence (`fast.sequences`), with `--flow none` (KillingFusion to its cap of 100 iterations) and
+sequence (`fast.data.sequences`), with `--flow none` (KillingFusion to its cap of 100 iterations) and
 `--flow model` (the FlowNet3D checkpoint given, then the 30 Eq. 6-8 iterations), timed for this
-checkout and for a `git worktree` of `--baseline-ref`, each in a subprocess
+checkout and for a `git worktree` of `--baseline-ref` (the commit the results file names), each in a subprocess
 (`benchmarks/_frame_run.py`), one after the other in the same run; the final volumes are compared
 (SHA-256 of the TSDF, weight and pose). The baseline code runs KillingFusion over the whole volume
 (minutes a frame), so it runs one live frame; this code runs `--frames`.
 
-Part 2, the core steps (issue 4): integrating one 640x480 depth frame into a 256^3 TSDF (the paper's
+Part 2, the core steps: integrating one 640x480 depth frame into a 256^3 TSDF (the paper's
 Snoopy setting, 3 mm voxels, truncation 4 voxels; out of place as `fast.integrate_tsdf` returns by
 default, and in place as Open3D works); ray casting that volume; one `refine_field` iteration and one
 KillingFusion iteration on 256^3, restricted to the band; point-to-plane ICP on 20k points (7-Scenes
@@ -211,14 +212,14 @@ def bench_killing(repeats):
     return {"task": f"one KillingFusion iteration, 256^3, band (union) of {band} voxels (set-up excluded)",
             "reference": None, "fast": band_it, "whole": whole_it,
             "note": f"fast on the band (the default, `band_union_only=True`) against fast over the whole volume "
-                    f"(`band_union_only=False`, the solver of commit fe55ea6): {whole_it:.3f} s an iteration, "
+                    f"(`band_union_only=False`, the whole-volume solver part 1's baseline runs): {whole_it:.3f} s an iteration, "
                     f"{whole_it / band_it:.0f}x; one call with 1 iteration including set-up (band, Killing rows, "
                     f"the (X, Y, Z, 3) result): band {band_one:.3f} s, whole volume {whole_one:.3f} s"}
 
 
 def sequence(work: Path, frames: int) -> Path:
     """The generated arm-bend sequence of part 1 (made once under `work`)."""
-    from fast.sequences import generate_sequence
+    from fast.data.sequences import generate_sequence
 
     data = work / f"arm-bend-s0-f{frames}"
     if not (data / "sequence.json").is_file():
@@ -373,19 +374,22 @@ def frame_lines(rows, ref: str) -> list[str]:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "recon.md")
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "reconstruction_speed.md")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch (and cKDTree) threads; default torch's own choice. On a shared, loaded "
                              "machine 1 avoids the thread pool's spin-waits, which cost 10-20x there")
     parser.add_argument("--checkpoint", type=Path, default=None,
                         help="FlowNet3D checkpoint (xyz variant) for the `--flow model` frames; without it part 1 "
                              "times `--flow none` only")
-    parser.add_argument("--baseline-ref", default="fe55ea6", help="the commit this code is timed against in part 1")
+    parser.add_argument("--baseline-ref", default=None,
+                        help="the commit this code is timed against in part 1 (needed unless --skip-frames)")
     parser.add_argument("--frames", type=int, default=4, help="live frames this code runs per flow source in part 1")
     parser.add_argument("--work", type=Path, default=Path("/tmp/recon-benchmark"),
                         help="sequence, baseline checkout and per-run files of part 1")
     parser.add_argument("--skip-frames", action="store_true", help="part 2 only")
     args = parser.parse_args(argv)
+    if args.baseline_ref is None and not args.skip_frames:
+        parser.error("--baseline-ref REF is needed for part 1 (or --skip-frames for part 2 alone)")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     try:
@@ -398,7 +402,7 @@ def main(argv=None) -> int:
     rows = [*bench_integrate(args.repeats, o3d), bench_raycast(args.repeats, o3d), bench_refine(args.repeats),
             bench_killing(args.repeats), *bench_icp(args.repeats, o3d)]
     load_after = os.getloadavg()
-    command = "python benchmarks/recon.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python benchmarks/reconstruction_speed.py " + " ".join(argv if argv is not None else sys.argv[1:])
     lines = [
         "# Reconstruction: speed at 256^3 (this code vs commit " + args.baseline_ref + ", the reference and Open3D)", "",
         f"Command: `{command}` ({(time.time() - started) / 60:.0f} min; part 2: median of {args.repeats} runs after a "
