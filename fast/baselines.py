@@ -157,8 +157,14 @@ def _union_band(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     mask = torch.empty((X, Y, Z), dtype=torch.bool, device=a.device)
     slab = max(1, _SLAB // (Y * Z))
     for i in range(0, X, slab):
-        torch.lt(torch.minimum(a[i:i + slab].abs(), b[i:i + slab].abs()), 1.0, out=mask[i:i + slab])
+        in_union_band(a[i:i + slab], b[i:i + slab], out=mask[i:i + slab])
     return mask
+
+
+def in_union_band(phi_live: torch.Tensor, phi_global: torch.Tensor, out=None) -> torch.Tensor:
+    """`solver_band`'s test, min(|phi_live|, |phi_global|) < 1, elementwise on tensors of any one shape,
+    unchecked: for values a caller gathered from checked volumes (`fast.pipeline.Reconstruction`)."""
+    return torch.lt(torch.minimum(phi_live.abs(), phi_global.abs()), 1.0, out=out)
 
 
 #: voxels per chunk of the fused data + level-set gradient (its temporaries, ~40 values per voxel, stay

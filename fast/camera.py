@@ -69,8 +69,12 @@ def check_depth(depth, name: str = "depth") -> torch.Tensor:
 def depth_to_points(depth, K, cam_to_world) -> torch.Tensor:
     """World points `(M, 3)` of the pixels with depth > 0, row-major (x_w = R z K^-1 (u, v, 1) + t)."""
     depth = check_depth(depth)
-    K = check_intrinsics(K, like=depth)
-    T = check_pose(cam_to_world, like=depth)
+    return points_of_depth(depth, check_intrinsics(K, like=depth), check_pose(cam_to_world, like=depth))
+
+
+def points_of_depth(depth: torch.Tensor, K: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """`depth_to_points` on inputs checked already (K and T in depth's dtype and device): for callers
+    that validated them at their own boundary (`fast.pipeline.Reconstruction`)."""
     rows, cols = torch.nonzero(depth > 0, as_tuple=True)
     z = depth[rows, cols]                                                          # (M,)
     y = (rows.to(depth.dtype) - K[1, 2]) / K[1, 1]
@@ -91,10 +95,12 @@ def project_points(points_world: torch.Tensor, K: torch.Tensor, T: torch.Tensor)
 def project_to_depth(points_world, K, cam_to_world, height, width) -> torch.Tensor:
     """Z-buffer: each point with z > 0 on its nearest pixel, smallest depth wins, empty pixels 0."""
     points = as_points(points_world, "points_world")
-    K = check_intrinsics(K, like=points)
-    T = check_pose(cam_to_world, like=points)
-    height = as_int(height, "height", low=1)
-    width = as_int(width, "width", low=1)
+    return zbuffer(points, check_intrinsics(K, like=points), check_pose(cam_to_world, like=points),
+                   as_int(height, "height", low=1), as_int(width, "width", low=1))
+
+
+def zbuffer(points: torch.Tensor, K: torch.Tensor, T: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """`project_to_depth` on inputs checked already (K and T in the points' dtype and device)."""
     z, u, v = project_points(points, K, T)
     col = torch.floor(u + 0.5)
     row = torch.floor(v + 0.5)

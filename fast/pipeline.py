@@ -39,14 +39,15 @@ import torch
 from reference.pipeline_config import AUTO_EXTENT, PipelineConfig  # the shared table (no computation)
 
 from ._checks import as_int, as_points
-from .baselines import killing_fusion, killing_fusion_band, sobolev_fusion, sobolev_fusion_band
-from .camera import check_depth, check_intrinsics, depth_to_points, project_to_depth
+from .baselines import in_union_band, killing_fusion, killing_fusion_band, sobolev_fusion, sobolev_fusion_band
+from .camera import check_depth, check_intrinsics, points_of_depth, project_to_depth, zbuffer
 from .icp import point_to_plane_icp
 from .inference import predict_flow
 from .neighbours import interpolate_three_nn
-from .refine import band_energy, descend_band, fuse_region, band_mask, fuse, refine_energy, refine_field, warp_volume
-from .tsdf import (BEHIND, FULL, Blocks, active_voxels, integrate_unchecked, integration_inputs, raycast_unchecked, active_blocks,
-                   empty_volume, integrate_tsdf, raycast)
+from .refine import (band_energy, band_mask, descend_band, fuse, fuse_region, in_band, refine_energy, refine_field,
+                     warp_volume)
+from .tsdf import (BEHIND, FULL, Blocks, active_blocks, active_voxels, empty_volume, integrate_tsdf, integrate_unchecked,
+                   integration_args, raycast, raycast_unchecked)
 
 __all__ = ["PipelineConfig", "Reconstruction", "volume_origin", "downsample", "rigid_alignment", "oracle_flow",
            "flyingthings_scale", "sample_indices", "flownet_flow", "warp_points", "synthetic_depth", "live_volume",
@@ -175,9 +176,15 @@ def refine(phi_n, w_n, phi_g, w_g, config: PipelineConfig, baseline: str | None 
 
 def observed_only(phi_n, w_n, phi_g, w_g) -> tuple[torch.Tensor, torch.Tensor]:
     """The volumes as the baselines see them: where only one is observed, the other takes its value
-    (see reference.observed_only: the observation edge is otherwise a TSDF jump of 2)."""
-    live = torch.where(w_n > 0, phi_n, phi_g)                                       # (X, Y, Z)
+    (see reference.observed_only: the observation edge is otherwise a TSDF jump of 2). Elementwise:
+    volumes `(X, Y, Z)`, or the values of some voxels of each (`Reconstruction`'s band)."""
+    live = observed_live(phi_n, w_n, phi_g)
     return live, torch.where(w_g > 0, phi_g, live)
+
+
+def observed_live(phi_n, w_n, phi_g) -> torch.Tensor:
+    """The live half of `observed_only`: phi_n where it is observed, phi_g elsewhere."""
+    return torch.where(w_n > 0, phi_n, phi_g)
 
 
 def fuse_live(phi_g, w_g, phi_n, w_n, v, max_weight=float("inf")) -> tuple[torch.Tensor, torch.Tensor]:
@@ -212,8 +219,8 @@ class Reconstruction:
 
     def first_frame(self, depth) -> dict:
         """Place the volume on frame 0's cloud and integrate it at the identity pose (world = this camera)."""
-        depth = self._depth(depth)
-        points = depth_to_points(depth, self.K, self.pose)                          # (N, 3)
+        depth = self._depth(depth)                                                  # checked here, once
+        points = points_of_depth(depth, self.K, self.pose)                          # (N, 3)
         if points.shape[0] == 0:
             raise ValueError("depth of the first frame has no valid pixel")
         self.origin = volume_origin(points, self.config.volume, self.config.voxel_size)
@@ -228,9 +235,9 @@ class Reconstruction:
         if self.tsdf is None:
             raise ValueError("process_frame before first_frame: the canonical volume is empty")
         cfg, times = self.config, {}
-        depth = self._depth(depth)
+        depth = self._depth(depth)                     # checked here, once: what follows is made from checked inputs
         clock = _Clock(self.device)
-        live_cam = depth_to_points(depth, self.K, torch.eye(4, dtype=self.dtype, device=self.device))  # (N, 3)
+        live_cam = points_of_depth(depth, self.K, torch.eye(4, dtype=self.dtype, device=self.device))  # (N, 3)
         if self.sparse:
             points, normals = raycast_unchecked(self.tsdf, self.weight, self.K, self.pose, self.height, self.width,
                                        self.origin, cfg.voxel_size, self._active)  # (H, W, 3) each
@@ -247,7 +254,8 @@ class Reconstruction:
         times["icp"] = clock.lap()
         flow = torch.zeros_like(live_world) if flow_fn is None else flow_fn(live_world, canonical, self.pose)
         times["flow"] = clock.lap()
-        depth_n = synthetic_depth(warp_points(live_world, flow), self.K, self.pose, self.height, self.width)
+        warped = warp_points(live_world, flow)                                      # checks the flow source's output
+        depth_n = zbuffer(warped, self.K, self.pose, self.height, self.width)       # synthetic_depth, unchecked
         baseline = cfg.baseline if flow_fn is None else None
         if self.sparse:
             boxes = self._live_volume(depth_n)
@@ -277,8 +285,8 @@ class Reconstruction:
             self._live = empty_volume(cfg.shape, dtype=self.dtype, device=self.device)
         F, W = self._live
         self._blocks.reset(F, W, self._live_boxes)
-        args = integration_inputs(F, depth_n, self.K, self.pose, self.origin, cfg.voxel_size, cfg.trunc_voxels,
-                                   float("inf"))
+        args = integration_args(F, depth_n, self.K, self.pose, self.origin, cfg.voxel_size, cfg.trunc_voxels,
+                                float("inf"))                                       # integrate_tsdf's, unchecked
         self._live_boxes = integrate_unchecked(F, W, *args)
         return self._live_boxes
 
@@ -293,8 +301,7 @@ class Reconstruction:
         Fn, Wn, G, Wg = (t.view(-1) for t in (phi_n, w_n, phi_g, w_g))
         per_voxel = self._blocks.of_boxes(boxes, kinds=(FULL, BEHIND))
         V = torch.unique(self._blocks.voxels(per_voxel & self._active))       # sorted, as band_mask's nonzero
-        inside = (torch.maximum(Fn[V].abs(), G[V].abs()) - 1 < 0) & (torch.minimum(Wn[V], Wg[V]) > 0)
-        band = V[inside]                                                      # band_mask(phi_n, phi_g, w_n, w_g)
+        band = V[in_band(Fn[V], G[V], Wn[V], Wg[V])]                          # band_mask(phi_n, phi_g, w_n, w_g)
         _, Y, Z = phi_n.shape
         coords = torch.stack([band // (Y * Z), (band // Z) % Y, band % Z])    # (3, M)
         x = coords.to(self.dtype)
@@ -308,16 +315,14 @@ class Reconstruction:
             at_band = values
         else:                                                                 # observed_only, read through a sampler
             V = torch.unique(self._blocks.voxels(per_voxel | self._active))
-            live = torch.where(Wn[V] > 0, Fn[V], G[V])
-            canonical = torch.where(Wg[V] > 0, G[V], live)
-            flat = V[torch.minimum(live.abs(), canonical.abs()) < 1]          # solver_band(observed_only(...))
+            flat = V[in_union_band(*observed_only(Fn[V], Wn[V], G[V], Wg[V]))]  # solver_band(observed_only(...))
 
             def sample(index):
-                return torch.where(Wn[index] > 0, Fn[index], G[index])
+                return observed_live(Fn[index], Wn[index], G[index])
 
-            live_b = sample(flat)
+            _, canonical = observed_only(Fn[flat], Wn[flat], G[flat], Wg[flat])
             solve = {"killing": killing_fusion_band, "sobolev": sobolev_fusion_band}[baseline]
-            values, out = solve(phi_n.shape, flat, sample, torch.where(Wg[flat] > 0, G[flat], live_b),
+            values, out = solve(phi_n.shape, flat, sample, canonical,
                                 iterations=cfg.baseline_iterations, step=cfg.baseline_step,
                                 trunc_voxels=cfg.trunc_voxels)
             iterations = out["iterations"]

@@ -54,9 +54,7 @@ def _checked_band(phi_live, phi_global, weight_live=None, weight_global=None):
     """The band mask and the validated `(phi_live, phi_global)`, in one pass over the volumes.
 
     Slab by slab (each read once from memory, then worked on in cache) it takes each volume's extremes
-    (the finiteness check: NaN and inf reach them) and the band test in floating point:
-    max(|phi_l|, |phi_g|) - 1 < 0 and -min(w_l, w_g) < 0, folded into max(max|phi| - 1, -min w) < 0,
-    which is exact (t - 1 < 0 iff t < 1 for floats) and cheaper than boolean ops on the CPU."""
+    (the finiteness check: NaN and inf reach them) and the band test (`in_band`)."""
     names = ["phi_live", "phi_global"]
     vols = [check_volume_shape(phi_live, "phi_live"), check_volume_shape(phi_global, "phi_global")]
     if vols[1].shape != vols[0].shape:
@@ -78,16 +76,24 @@ def _checked_band(phi_live, phi_global, weight_live=None, weight_global=None):
     for i in range(0, X, slab):
         s = [v[i:i + slab] for v in vols]
         extremes.append(torch.stack([torch.stack(torch.aminmax(v)).to(torch.float64) for v in s]))  # (V, 2)
-        t = torch.maximum(s[0].abs(), s[1].abs()).sub_(1.0)                   # max |phi| - 1
-        if len(s) > 2:
-            w = torch.minimum(s[2], s[3]) if len(s) == 4 else s[2].clone()
-            t = torch.maximum(t, w.neg_().to(t.dtype))
-        torch.lt(t, 0, out=mask[i:i + slab])
+        in_band(*s, out=mask[i:i + slab])
     finite = torch.isfinite(torch.stack(extremes)).all(dim=0).all(dim=1).tolist()
     for ok, v, name in zip(finite, vols, names):
         if not ok:
             check_finite(v, name)                                             # names the first bad element
     return mask, vols[0], vols[1]
+
+
+def in_band(phi_live: torch.Tensor, phi_global: torch.Tensor, *weights: torch.Tensor, out=None) -> torch.Tensor:
+    """`band_mask`'s test, elementwise on tensors of any one shape and unchecked (for values a caller
+    gathered from checked volumes: `fast.pipeline.Reconstruction`): |phi_l| < 1 and |phi_g| < 1, and
+    every weight given > 0; computed as max(max(|phi_l|, |phi_g|) - 1, -min(weights)) < 0, which is
+    exact (t - 1 < 0 iff t < 1 for floats) and cheaper than boolean ops on the CPU."""
+    t = torch.maximum(phi_live.abs(), phi_global.abs()).sub_(1.0)                # max |phi| - 1
+    if weights:
+        w = torch.minimum(weights[0], weights[1]) if len(weights) == 2 else weights[0].clone()
+        t = torch.maximum(t, w.neg_().to(t.dtype))
+    return torch.lt(t, 0, out=out)
 
 
 def _band(mask: torch.Tensor):

@@ -328,12 +328,18 @@ def integrate_tsdf(tsdf, weight, depth, K, cam_to_world, origin, voxel_size, tru
 def integration_inputs(like, depth, K, cam_to_world, origin, voxel_size, trunc_voxels, max_weight):
     """`integrate_tsdf`'s checked inputs for `integrate_unchecked`: depth in the volume's dtype, K, T and origin
     in float64 on the CPU, mu = trunc_voxels * voxel_size."""
-    depth = check_depth(depth).to(like.device, like.dtype)
-    K = check_intrinsics(K).detach().to("cpu", torch.float64)
-    T = check_pose(cam_to_world).detach().to("cpu", torch.float64)
+    depth, K, T = check_depth(depth), check_intrinsics(K), check_pose(cam_to_world)
     origin, voxel_size = check_grid(origin, voxel_size, torch.zeros((), dtype=torch.float64))
-    mu = as_positive(trunc_voxels, "trunc_voxels") * voxel_size
-    return depth, K, T, origin, voxel_size, mu, check_max_weight(max_weight)
+    return integration_args(like, depth, K, T, origin, voxel_size, as_positive(trunc_voxels, "trunc_voxels"),
+                            check_max_weight(max_weight))
+
+
+def integration_args(like, depth, K, T, origin, voxel_size: float, trunc_voxels: float, max_weight: float):
+    """`integration_inputs` on inputs checked already (`fast.pipeline.Reconstruction`: its depth, camera,
+    pose and grid), converted the same way."""
+    return (depth.to(like.device, like.dtype), K.detach().to("cpu", torch.float64),
+            T.detach().to("cpu", torch.float64), origin.detach().to("cpu", torch.float64), float(voxel_size),
+            trunc_voxels * voxel_size, float(max_weight))
 
 
 def integrate_unchecked(tsdf, weight, depth, K, T, origin, voxel_size: float, mu: float, max_weight: float, cull: bool = True):

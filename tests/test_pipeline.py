@@ -90,6 +90,44 @@ def test_the_sparse_frames_equal_the_whole_volume_steps_bit_for_bit(arm, flow, v
         assert torch.equal(sparse._active, active_blocks(sparse.tsdf, sparse.weight, max_weight))  # kept up to date
 
 
+@pytest.mark.parametrize("flow", ["zero", "killing"])
+def test_a_frame_checks_its_inputs_once_at_the_boundary(arm, flow):
+    """`process_frame` validates the depth map once (`Reconstruction._depth`); what it makes from it
+    (the live cloud, the synthetic depth, the live volume, the band) goes through the unchecked kernels,
+    so no depth, volume or integration check runs again inside the frame (sparse path)."""
+    import sys
+
+    import fast.camera
+    import fast.refine
+    import fast.tsdf
+
+    watched = {f.__code__: name for name, f in (
+        ("check_depth", fast.camera.check_depth), ("check_volume", fast.tsdf.check_volume),
+        ("check_volume_shape", fast.tsdf.check_volume_shape), ("check_intrinsics", fast.camera.check_intrinsics),
+        ("integration_inputs", fast.tsdf.integration_inputs), ("band_mask", fast.refine.band_mask))}
+    d0, K, _ = _frame(arm, 0)
+    d1, _, _ = _frame(arm, 1)
+    cfg = rp.PipelineConfig(volume=24, voxel_size=0.016, baseline_iterations=2)
+    rec = fp.Reconstruction(K, *d0.shape, cfg, dtype=torch.float32)
+    rec.first_frame(d0)
+    calls = []
+
+    def profile(frame, event, arg):
+        if event == "call" and frame.f_code in watched:
+            calls.append(watched[frame.f_code])
+
+    flow_fn = (lambda live, canonical, pose: torch.zeros_like(live)) if flow == "zero" else None
+    sys.setprofile(profile)
+    try:
+        info = rec.process_frame(d1, flow_fn)
+    finally:
+        sys.setprofile(None)
+    assert calls == ["check_depth"], calls
+    assert info["band_voxels"] > 20
+    with pytest.raises(ValueError, match="depth"):                          # and that one check still refuses
+        rec.process_frame(np.full(d1.shape, np.nan), flow_fn)
+
+
 def test_model_flow_agrees_between_reference_and_fast(tmp_path):
     torch.manual_seed(0)
     small = FlowNet3DConfig(features="xyz", sa_npoints=(256, 128, 32, 8))  # fewer points: quick
