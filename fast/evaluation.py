@@ -143,11 +143,15 @@ def held_out_line(rows: list[tuple[str, dict[str, float]]], held_out: int, dry_r
 
 
 def verdict(rows: list[tuple[str, dict[str, float]]]) -> str:
-    """One line on the first protocol's rows of `summary_rows`: the model's EPE against zero flow's,
-    and, where it is not below it, what to expect (FlowNet3D needs far more steps than minutes give)."""
+    """One line on the first protocol's rows of `summary_rows`: the model's EPE against zero flow's and
+    its ACC(0.10) against zero flow's (the share of points it gets right, which a lower EPE alone does
+    not show), and, where the EPE is not below zero flow's, what to expect (FlowNet3D needs far more
+    steps than minutes give)."""
     (_, model), (_, zero) = rows[0], rows[1]
     ratio = model["epe"] / zero["epe"] if zero["epe"] > 0 else float("inf")
-    line = f"EPE {model['epe']:.4f} against {zero['epe']:.4f} for zero flow ({ratio:.2f} x)"
+    acc = lambda s: "n/a" if math.isnan(s["acc10"]) else f"{100 * s['acc10']:.1f} %"  # noqa: E731
+    line = (f"EPE {model['epe']:.4f} against {zero['epe']:.4f} for zero flow ({ratio:.2f} x), "
+            f"ACC(0.10) {acc(model)} against {acc(zero)}")
     if ratio < 1:
         return line + ": better than predicting no motion."
     return (line + ": not better than predicting no motion. FlowNet3D's recipe runs about 190k optimiser "

@@ -187,11 +187,13 @@ def test_schedules_follow_flownet3d():
 
 
 def test_the_verdict_compares_the_model_with_zero_flow():
-    rows = [("FlowNet3D (l2) [flownet3d]", {"epe": 0.2}), ("zero flow [flownet3d]", {"epe": 0.4}),
-            ("FlowNet3D (l2) [hpl]", {"epe": 9.0}), ("zero flow [hpl]", {"epe": 0.1})]  # first protocol only
-    assert verdict(rows) == "EPE 0.2000 against 0.4000 for zero flow (0.50 x): better than predicting no motion."
-    worse = verdict([("m", {"epe": 0.333}), ("z", {"epe": 0.319})])
-    assert worse.startswith("EPE 0.3330 against 0.3190 for zero flow (1.04 x): not better than predicting no motion.")
+    rows = [("FlowNet3D (l2) [flownet3d]", {"epe": 0.2, "acc10": 0.121}), ("zero flow [flownet3d]", {"epe": 0.4, "acc10": 0.039}),
+            ("FlowNet3D (l2) [hpl]", {"epe": 9.0, "acc10": 0.0}), ("zero flow [hpl]", {"epe": 0.1, "acc10": 1.0})]
+    assert verdict(rows) == ("EPE 0.2000 against 0.4000 for zero flow (0.50 x), ACC(0.10) 12.1 % against 3.9 %: "
+                             "better than predicting no motion.")              # the first protocol's rows only
+    worse = verdict([("m", {"epe": 0.333, "acc10": 0.02}), ("z", {"epe": 0.319, "acc10": math.nan})])
+    assert worse.startswith("EPE 0.3330 against 0.3190 for zero flow (1.04 x), ACC(0.10) 2.0 % against n/a: "
+                            "not better than predicting no motion.")
     assert "learnability.md" in worse
 
 
