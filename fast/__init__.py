@@ -11,6 +11,7 @@ from .metrics import scene_flow_metrics
 # --- the network
 from .flownet3d import FlowNet3D, FlowNet3DConfig, flownet3d_forward
 from .inference import load_model, predict_flow
+from .checkpoint import model_from_weights, save_weights
 
 # --- dynamic reconstruction
 from .camera import check_depth, check_intrinsics, check_pose, depth_to_points, project_to_depth

@@ -70,7 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="metric protocol: flownet3d (<= thresholds, FlowNet3D), hpl (< thresholds, "
                              "relative error over |gt| + 1e-4, HPLFlowNet and later), or both")
     parser.add_argument("--npoints", type=int, default=None,
-                        help="points per frame drawn from each file (default: the checkpoint's training npoints)")
+                        help="points per frame drawn from each file (default: the density the model was trained at, "
+                             "which weight files and checkpoints record; 2 x sa1's points for a file that does not)")
     parser.add_argument("--reorderings", type=int, default=1,
                         help="average predictions over this many random re-orderings of the input "
                              "(FlowNet3D used 10); 1 = the loader's order")

@@ -54,6 +54,7 @@ from ._files import check_output_folder, output_folder, write_atomic
 from .camera import depth_to_points
 from .data.frames import DepthFrames, open_frames
 from .figures import error_colours, write_error_figure, write_render
+from .inference import load_model
 from .pipeline import STEPS, PipelineConfig, Reconstruction, downsample, flownet_flow, oracle_flow
 from .tsdf import extract_mesh, mesh_error, raycast
 
@@ -101,7 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", type=float, nargs=3, metavar=("SX", "SY", "SZ"), default=None,
                    help="per-axis factors into the FlyingThings3D range (default: automatic, 8 m / object extent)")
     p.add_argument("--npoints", type=int, default=None,
-                   help=f"points per cloud for the network (default: the checkpoint's training npoints, else {d.npoints})")
+                   help=f"points per cloud for the network (default: the density the model was trained at, which weight "
+                        f"files and checkpoints record; {d.npoints} for a file that does not)")
     p.add_argument("--downsample", type=int, default=1, help="use every n-th pixel (default 1)")
     p.add_argument("--max-depth", type=float, default=None, help="ignore depth beyond this many metres")
     p.add_argument("--depth-scale", type=float, default=None,
@@ -129,15 +131,6 @@ def _oracle(frames: DepthFrames, i: int, depth: torch.Tensor, K: torch.Tensor, s
     rows, cols = torch.nonzero(depth > 0, as_tuple=True)
     eye = torch.eye(4, dtype=depth.dtype, device=depth.device)
     return oracle_flow(depth_to_points(depth, K, eye) + flow[rows, cols])
-
-
-def load_model(path, device, dtype):
-    """(model in eval mode, the npoints a frame it was trained with, or None where it does not say):
-    `fast.load_model` of a checkpoint, a ``.npz`` weights file or a shipped name."""
-    from .inference import load_model as load
-
-    model = load(str(path), device=device, dtype=dtype)
-    return model, model.trained_npoints
 
 
 def cropped_share(rec: Reconstruction, depth) -> float:
@@ -180,12 +173,13 @@ def run(args) -> dict:
     device = as_device(args.device)
     gt = frames.gt_mesh()  # read now: a bad file is found before the work, not after it
     dtype = getattr(torch, args.dtype)
-    model, trained_npoints = load_model(args.checkpoint, device, dtype) if args.flow == "model" else (None, None)
+    model = load_model(str(args.checkpoint), device=device, dtype=dtype) if args.flow == "model" else None
     if model is not None and model.config.features != "xyz":
         raise ValueError(f"--checkpoint {args.checkpoint}: a '{model.config.features}' model (colour input), but the "
                          f"pipeline has depth only and needs an 'xyz' model: the shipped {DEFAULT_MODEL}, or one "
                          f"trained with python -m fast.train --input xyz")
-    npoints = args.npoints if args.npoints is not None else trained_npoints or PipelineConfig.npoints  # trained density
+    trained = getattr(model, "trained_npoints", None)                   # the density it was trained at, if recorded
+    npoints = args.npoints if args.npoints is not None else trained or PipelineConfig.npoints
     cfg = PipelineConfig(volume=args.volume, voxel_size=args.voxel, trunc_voxels=args.trunc,
                          refine_iterations=args.refine_iterations, refine_step=args.refine_step, baseline=args.baseline,
                          baseline_iterations=args.baseline_iterations, baseline_step=args.baseline_step,

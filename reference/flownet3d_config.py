@@ -223,7 +223,7 @@ def dataclass_from_dict(cls, d: dict, what: str = "config"):
     """The dataclass `cls` from the plain dict its ``to_dict`` wrote: lists become tuples again,
     missing keys take the defaults, and an unknown key is a `ValueError` naming it, `what` and the
     known keys (a typo must not fall back to a default). A table of plain values like this module's
-    own (`fast.train.TrainConfig` reads its run configurations with it)."""
+    own (`fast.training.config.TrainConfig` reads its run configurations with it)."""
     if not isinstance(d, dict):
         raise ValueError(f"{what} must be a dict, got {type(d).__name__}")
     known = {f.name for f in dataclasses.fields(cls)}
