@@ -41,7 +41,7 @@ from ._files import reading, write_atomic
 from .flownet3d import EXTRA_STATE_KEY, FlowNet3D, load_params
 
 __all__ = ["TrainedAt", "save_weights", "model_from_weights", "load_checkpoint", "model_from_checkpoint",
-           "load_state_strict", "trained_at", "CHECKPOINT_KEYS", "CHECKPOINT_VERSION"]
+           "load_state_strict", "trained_at", "checkpoint_trained_at", "CHECKPOINT_KEYS", "CHECKPOINT_VERSION"]
 
 #: what a training checkpoint must hold to give a model (`load_checkpoint`)
 CHECKPOINT_KEYS = ("model", "model_config")

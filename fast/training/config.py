@@ -206,6 +206,7 @@ def describe(cfg: TrainConfig) -> str:
 
 
 def show(v) -> str:
+    """An option's value as a command line spells it (`--help`'s defaults, `config_differences`)."""
     if v is None:
         return "none"
     if isinstance(v, tuple):

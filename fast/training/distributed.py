@@ -1,13 +1,13 @@
 """The processes of a training run: this process's place (`Dist`, `init_distributed` under torchrun),
 its CPU threads and set-up (`set_up_process`), and what the processes share (`mean_over_processes`,
-`sync_buffers`). A single process is a world of one, and everything here is then a no-op."""
+`sync_buffers`). A single process is a world of one, where what the processes share is left as it is."""
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 
 import torch
 import torch.distributed as dist
-from dataclasses import dataclass
 
 from .._checks import as_device
 from .allocator import keep_freed_memory

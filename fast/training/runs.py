@@ -18,6 +18,7 @@ from .distributed import Dist
 from .rng import set_rng_state
 
 
+#: what a checkpoint must hold to be resumed
 RESUME_KEYS = ("model", "optimizer", "scheduler", "epoch", "step", "best_epe", "rng", "config")
 RUN_FILES = ("config.json", "metrics.csv", "curves.png", "last.pt", "best.pt", "tensorboard", "DRY_RUN")  # what a run writes
 
