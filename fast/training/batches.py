@@ -26,7 +26,8 @@ def data_root(cfg: TrainConfig, ctx: Dist) -> Path:
 
     def make():
         return builtin_dataset(n_train=cfg.synthetic_train, n_test=cfg.synthetic_test, seed=0,
-                               npoints=cfg.synthetic_points, progress=ctx.main, crop=cfg.synthetic_crop)
+                               npoints=cfg.synthetic_points, progress=ctx.main, crop=cfg.synthetic_crop,
+                               motion=cfg.synthetic_motion)
 
     root = make() if ctx.main else None  # rank 0 generates, the others then find it cached
     if ctx.world > 1:
@@ -43,7 +44,9 @@ def build_datasets(cfg: TrainConfig, ctx: Dist):
         train_set = HPLFlowNet(root, npoints=cfg.npoints, train=True, seed=cfg.seed)
         val_set = HPLFlowNet(root, npoints=cfg.npoints, train=False, seed=cfg.seed)
     else:
-        train_set = FlyingThings3D(root, npoints=cfg.npoints, train=True, seed=cfg.seed)
+        train_set = FlyingThings3D(root, npoints=cfg.npoints, train=True, seed=cfg.seed,
+                                   augment_rotation=cfg.augment_rotation, augment_scale=cfg.augment_scale,
+                                   augment_shift2=cfg.augment_shift2)
         val_set = FlyingThings3D(root, npoints=cfg.npoints, train=False, seed=cfg.seed)
     for dataset in (train_set, val_set):
         dataset.check()  # a bad file is found now, not when first drawn epochs later
