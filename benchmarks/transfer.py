@@ -1,10 +1,10 @@
 """What keeps a FlowNet3D trained on the built-in data from transferring: measurements for `transfer.md`.
 
-    python -m benchmarks.transfer stats  --kitti KITTI_NPZ_DIR                 # data statistics, what the layers see
-    python -m benchmarks.transfer models --kitti KITTI_NPZ_DIR --synthetic 16  # shipped models at 256 / 1024 / 2048 points
-    python -m benchmarks.transfer train base augment ...                       # the probe runs (PROBES), into runs/transfer
-    python -m benchmarks.transfer probe base augment ... --kitti KITTI_NPZ_DIR --synthetic 16   # evaluate them
-    python -m benchmarks.transfer probe --runs runs/ship --section retrained --kitti ...       # the retrained runs
+    python benchmarks/transfer.py stats  --kitti KITTI_NPZ_DIR                 # data statistics, what the layers see
+    python benchmarks/transfer.py models --kitti KITTI_NPZ_DIR --synthetic 16  # shipped models at 256 / 1024 / 2048 points
+    python benchmarks/transfer.py train base augment ...                       # the probe runs (PROBES), into runs/transfer
+    python benchmarks/transfer.py probe base augment ... --kitti KITTI_NPZ_DIR --synthetic 16   # evaluate them
+    python benchmarks/transfer.py probe --runs runs/ship --section retrained --kitti ...       # the retrained runs
 
 Each subcommand writes its section to `benchmarks/results/transfer.json` (merged with the others) and
 `benchmarks/results/transfer.md` is regenerated from that file, keeping its hand-written
@@ -31,10 +31,11 @@ import numpy as np
 import torch
 
 import fast
-from benchmarks._results import machine, write_keeping_findings
-from benchmarks.transfer_sets import deforming_pairs, kitti_pairs, synthetic_pairs, translated_pairs
 from fast.metrics import scene_flow_metrics
 from fast.neighbours import ball_query, farthest_point_sample, knn
+
+from _results import machine, write_keeping_findings  # benchmarks/_results.py, beside this script
+from transfer_sets import deforming_pairs, kitti_pairs, synthetic_pairs, translated_pairs  # likewise
 
 RESULTS = Path(__file__).resolve().parent / "results"
 JSON = RESULTS / "transfer.json"
@@ -190,7 +191,7 @@ def _update(section: str, value) -> None:
 
 def render(data: dict) -> None:
     lines = ["# Transfer: what keeps the model trained on the built-in data from working on real scenes", "",
-             f"Written by `python -m benchmarks.transfer {{stats,models,train,probe}}` (the commands in its "
+             f"Written by `python benchmarks/transfer.py {{stats,models,train,probe}}` (the commands in its "
              f"docstring; {JSON.name} holds the numbers, KITTI_NPZ_DIR is the KITTI sample converted by "
              f"`python -m fast.data.prepare_kitti`); machine: {data.get('machine', '?')}, shared with other work "
              f"(load average 5-12 while these ran).", ""]
