@@ -8,6 +8,9 @@ checkpoint of another configuration, untrained weights) fails here.
 """
 from __future__ import annotations
 
+import re
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -62,3 +65,34 @@ def test_shipped_model_beats_zero_flow_on_unseen_pairs(name, unseen_pairs):
         errors.append(np.linalg.norm(flow - gt, axis=1)[m].mean())
         zero.append(np.linalg.norm(gt, axis=1)[m].mean())
     assert np.mean(errors) < 0.8 * np.mean(zero), f"EPE {np.mean(errors):.4f} against zero flow's {np.mean(zero):.4f}"
+
+
+#: what the README's inference example prints for each model (its "It prints" block)
+README_FIGURES = {
+    "flownet3dpp-xyz": dict(epe=0.202, zero=0.261, within=0.07, mean=(0.164, -0.018, 0.102), shift_epe=0.101),
+    "flownet3d-xyz": dict(epe=0.213, zero=0.261, within=0.04, mean=(0.193, 0.009, 0.123), shift_epe=0.089),
+}
+
+
+def _readme_example() -> str:
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme[readme.index("## Predict scene flow on your clouds"):]
+    return section[section.index("```python\n") + 10:section.index("```\n", section.index("```python\n") + 10)]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_readme_example_prints_what_the_readme_says(name, capsys):
+    """The README's example run as written (the model swapped for `flownet3d-xyz`): its printed
+    figures are the README's, so text and code cannot drift apart, and each model is held to them."""
+    code = _readme_example()
+    assert 'fast.load_model("flownet3dpp-xyz")' in code
+    exec(compile(code.replace("flownet3dpp-xyz", name), "README.md", "exec"), {})
+    out = capsys.readouterr().out.splitlines()
+    want = README_FIGURES[name]
+    nums = [float(x) for x in re.findall(r"-?\d+\.\d+|\d+(?=%)", out[0])]
+    assert nums[0] == pytest.approx(want["epe"], abs=0.002) and nums[1] == pytest.approx(want["zero"], abs=0.0005)
+    assert nums[2] / 100 == pytest.approx(want["within"], abs=0.01)
+    mean = [float(x) for x in re.findall(r"-?\d+\.\d+", out[1].split("on average")[1])]
+    assert mean[:3] == pytest.approx(want["mean"], abs=0.002) and mean[3] == pytest.approx(want["shift_epe"], abs=0.002)
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert f"{want['epe']:.3f}" in readme and f"{want['shift_epe']:.3f} m" in readme
