@@ -120,6 +120,18 @@ print(f"largest L_cos on the L2 = 0.5 circle: {max_excess:.4f} at an angle of {a
 # $$ \mathcal L_{pp} = \frac{1}{|V|}\sum_{i} \big(n(x_j)^\top (w_i - x_j)\big)^2, \qquad w_i = x_i + v_i,
 #    \quad j = \text{nearest neighbour of } w_i \text{ in frame 2} $$
 #
+# The paper's Eq. 2 is written differently:
+#
+# $$ \mathcal L_{pp} = \sum_{\mathbf x_s \in \mathcal X_s}
+#    \big\|\mathbf n(\mathbf x_t)^\top (\mathbf x_s - \mathbf x_t)\big\|^2 , $$
+#
+# a *sum* over "source points" $\mathbf x_s$, $\mathbf x_t$ the closest target point. Two readings are
+# the project's, not the paper's: the source points are the *warped* frame-1 points
+# $w_i = x_i + v_i$ (only then does the loss depend on the prediction $v$), and the sum is a *mean*
+# over them, like $\mathcal L_2$ and $\mathcal L_{\cos}$, so that $\lambda_p = 1.3$ weighs the
+# same against them whatever the number of points (a sum over FlowNet3D's 2048 points would make
+# it 2048 times larger). `docs/SPECIFICATION.md` ("Losses") records both decisions.
+#
 # The warped frame-1 point $w_i$ is asked to lie on the tangent plane of frame 2 at its nearest
 # point; sliding *along* the surface costs nothing. On a plane $z = 0$ (normals $(0,0,1)$), the
 # point $x = (0.3, 0.2, 0.5)$ with the flow $(0, 0, -0.4)$ lands 0.1 above the plane: $\mathcal L_{pp}
@@ -190,3 +202,25 @@ save(fig, "03_terms_on_sphere")
 results = {"two": two, "cos_grad_dot_v": cos_grad_dot_v, "max_excess": max_excess, "max_angle": abs(max_angle),
            "pp_above": pp_above, "pp_on": pp_on, "terms": terms, "sigma": sigma}
 print(results)
+
+# %% [markdown]
+# ## Summary
+#
+# - $\mathcal L_2$ measures how far a predicted vector is from the truth, $\mathcal L_{\cos}$ only
+#   its direction (its gradient is perpendicular to $v$), $\mathcal L_{pp}$ only how far the warped
+#   point is from the target surface (blind to sliding along it).
+# - Fig. 3's contours come out of the code: the cosine term pulls the $\mathcal L_2$ circle in
+#   sideways, most at 30 degrees from the ground truth.
+# - The paper's Eq. 2 is a sum over source points; the project's loss is its mean over the warped
+#   points.
+#
+# ## Exercises
+#
+# 1. Set `lam_cos = 3`. You should see the blue contour pinch in much further sideways (the
+#    combined energy at $v_1$ rises from 0.595 to 0.817) while it still touches the red circle
+#    along the ground-truth direction, where $\mathcal L_{\cos} = 0$.
+# 2. Set `sigma = 0.2` on the sphere. You should see $\mathcal L_{pp}$ of the normal error grow
+#    about 18 times (0.0021 to 0.038 under `TUTORIAL_SMALL`: quadratic, $\sigma^2$ grows 16 times)
+#    and $\mathcal L_2$ 4 times.
+# 3. Flip the sign of `normals2`. You should see every value of $\mathcal L_{pp}$ unchanged: it
+#    squares the signed distance, so the normals' orientation does not matter.

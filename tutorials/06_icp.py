@@ -38,7 +38,7 @@ import numpy as np
 import matplotlib.pyplot as plt
 from scipy.spatial import cKDTree
 
-from _tutorial import pick, save, shared_data, table
+from _tutorial import check_quoted, pick, save, shared_data, table
 from fast.data.io import read_depth, read_intrinsics, read_pose
 from reference import depth_to_points, estimate_normals, point_to_plane_icp
 from reference.icp import rodrigues
@@ -111,9 +111,18 @@ rmse_mm = trace[-1][3]
 # %% [markdown]
 # The final point-to-plane RMSE is the Kinect's noise at these depths plus the few points without a
 # true counterpart (the frames do not see exactly the same surfaces): the median residual is far
-# below the RMSE. The remaining pose error, well under a millimetre and a tenth of a degree, is below
-# what the ground truth itself can vouch for: 7-Scenes' poses come from KinectFusion tracking, not
-# from a motion-capture system.
+# below the RMSE.
+#
+# Read the pose errors against the figure below. At full size (every 4th pixel) the translation
+# error falls from 81 mm to 0.3 mm at iteration 7 and then *rises* again, to settle at 1.3 mm
+# (0.04 deg) from iteration 9 on. The dip is not the answer being found and lost: ICP minimises
+# Eq. 1, not the distance to 7-Scenes' pose, and on its way from the far start to the minimum of
+# Eq. 1 its path crosses close to the recorded pose. The minimum it settles in lies 1.3 mm from
+# that pose, which is about what the ground truth itself can vouch for: 7-Scenes' poses come from
+# KinectFusion tracking, not from a motion-capture system, and the rmse has stopped changing, so
+# more iterations do not move it. (Under `TUTORIAL_SMALL`, every 8th pixel, a different sample of
+# the same frames, the path has no such dip and settles 0.49 mm and 0.024 deg from the recorded
+# pose; the last cell checks the numbers of both sizes.)
 #
 # One call with `iterations=n` gives the same transform as n chained calls (the loop carries
 # nothing but T):
@@ -160,22 +169,51 @@ rows, cols = np.nonzero(depth0[::stride, ::stride] > 0)        # the order of de
 image = np.full(depth0[::stride, ::stride].shape, np.nan)
 image[rows, cols] = 1000 * residual
 
-fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+fig, axes = plt.subplots(1, 2, figsize=(13, 4.2), gridspec_kw={"wspace": 0.3})
 it = [t[0] for t in trace]
 axes[0].semilogy(it, [t[1] for t in trace], "o-", label="rotation error (deg)")
 axes[0].semilogy(it, [t[2] for t in trace], "s-", label="translation error (mm)")
 axes[0].semilogy(it[1:], [t[3] for t in trace[1:]], "^-", label="point-to-plane rmse (mm)")
 axes[0].set_xlabel("iteration")
 axes[0].legend(fontsize=8)
-axes[0].set_title("Eq. 1 on 7-Scenes frames 0 -> 2, from 4 deg / 8 cm off")
+axes[0].set_title("Eq. 1 on 7-Scenes frames 0 -> 2,\nfrom 4 deg / 8 cm off", fontsize=11)
 im = axes[1].imshow(image, cmap="magma", vmin=0, vmax=10)
-axes[1].set_title("|point-to-plane residual| after ICP (mm), per source pixel")
+axes[1].set_title("|point-to-plane residual| after ICP (mm),\nper source pixel", fontsize=11)
 axes[1].axis("off")
 fig.colorbar(im, ax=axes[1], fraction=0.035)
 save(fig, "06_icp")
+
+# %%
+closest = min(t[2] for t in trace)                              # the closest the path came to the recorded pose
+measured = {"closest_mm": closest, "final_mm": trans_err, "final_deg": rot_err}
+# the numbers the text quotes, (value, +-): full size (the committed figure), and TUTORIAL_SMALL
+check_quoted(measured, pick({"closest_mm": (0.3, 0.1), "final_mm": (1.3, 0.1), "final_deg": (0.036, 0.005)},
+                            {"closest_mm": (0.49, 0.05), "final_mm": (0.49, 0.05), "final_deg": (0.024, 0.005)}))
 
 # %%
 results = {"n_src": len(src), "rot_err": rot_err, "trans_err": trans_err, "rmse_mm": rmse_mm,
            "start": trace[0][1:3], "chain_gap": chain_gap, "open3d_gap": open3d_gap,
            "fitness": trace[-1][4], "median_residual_mm": float(np.median(1000 * residual))}
 print(results)
+
+# %% [markdown]
+# ## Summary
+#
+# - `point_to_plane_icp` solves Eq. 1 by Gauss-Newton on a small motion, re-matching every
+#   iteration; from 4 deg and 8 cm off it is back within about a millimetre of the recorded pose in
+#   under ten iterations on real Kinect frames.
+# - ICP converges to the minimum of its energy, not to the ground truth: the pose error can dip
+#   below its final value on the way; judge convergence by the energy (the rmse), which flattens.
+# - Open3D's `registration_icp` from the same start lands on the same pose.
+#
+# ## Exercises
+#
+# 1. Set `max_distance = 0.03`. You should see ICP still come back (under `TUTORIAL_SMALL`: 0.75 mm
+#    off, against 0.49 mm): the nearest-neighbour matches of the rotated cloud are mostly within
+#    3 cm of their points even though the start is 8 cm off, and the rejected pairs are the worst.
+# 2. Replace `dst_normals` by normals estimated with `k=4`. You should see a larger rmse and a final
+#    pose further off (under `TUTORIAL_SMALL`: 7.26 against 7.12 mm rmse, 1.8 against 0.49 mm):
+#    noisier normals make a noisier Eq. 1.
+# 3. Start from 15 degrees instead of 4. You should see it fail to come back (it ends about 19 deg
+#    and 40 cm off): point-to-plane ICP is a local method, which is why the pipeline runs it frame to
+#    frame, where motions are small.

@@ -37,7 +37,7 @@ import numpy as np
 import matplotlib.pyplot as plt
 from scipy.spatial import cKDTree
 
-from _tutorial import pick, save, shared_data, table
+from _tutorial import check_quoted, pick, save, shared_data, table
 from fast.data.io import read_depth, read_intrinsics, read_mask
 from reference import depth_to_points, estimate_normals
 from reference.icp import rodrigues
@@ -77,8 +77,20 @@ print(f"observed voxels: {observed.sum()} of {observed.size}; weights {np.unique
 
 # %% [markdown]
 # Along the ray through the image centre of the object the TSDF reads the story of one measurement:
-# $F = 1$ (free space) until $\mu$ before the surface, a linear ramp through 0 at the measured depth,
-# $-1$ just behind it, and nothing (weight 0) more than $\mu$ behind, where the camera cannot know.
+# $F = 1$ (free space) until $\mu$ before the surface, a ramp through 0 at the measured depth, down
+# to $-1$ at $\mu$ behind it, and nothing (weight 0) further behind, where the camera cannot know.
+#
+# Sampled *between* voxel centres (trilinear interpolation, what ray casting and the refinement do)
+# the last part reads differently, and the profile below shows it. An unobserved voxel stores
+# $F = 1$ with $W = 0$; within a voxel of the truncation's far end the eight corners of a sample mix
+# observed voxels near $-1$ with unobserved ones holding $1$. So the sampled $F$ bottoms out near
+# $-0.65$ (full size; $-0.42$ at the small run's 6 mm voxels), not $-1$, and climbs back to $+1$
+# behind the surface: a second, *phantom* zero crossing,
+# from negative to positive, where no surface is. Two things keep it harmless: ray casting stops at
+# the first crossing from $+$ to $-$ and ignores crossings the other way, and the interpolated weight
+# there is below 1 (the dashed line), which marks samples that touch unobserved voxels. The profile
+# is solid where all eight corners were observed ($W = 1$) and faded where they were not. (The dips of
+# $W$ in front of the surface are voxels projecting onto pixels without a measurement.)
 
 # %%
 rows_o, cols_o = np.nonzero(depth)
@@ -160,21 +172,54 @@ for ax in axes:
     ax.axis("off")
 save(fig, "07_tsdf_raycast")
 
-fig, ax = plt.subplots(figsize=(6, 3))
-ax.plot(1000 * zs, profile_f, label="TSDF F")
-ax.plot(1000 * zs, profile_w, "--", label="weight W")
+fig, ax = plt.subplots(figsize=(7, 3.4))
+all_observed = profile_w >= 1.0 - 1e-9
+ax.plot(1000 * zs, profile_f, c="C0", alpha=0.3, label="TSDF F, sample touches unobserved voxels")
+ax.plot(1000 * zs, np.where(all_observed, profile_f, np.nan), c="C0", label="TSDF F, all 8 corners observed")
+ax.plot(1000 * zs, profile_w, "--", c="C1", label="weight W (interpolated)")
 ax.axvline(1000 * d0, c="k", lw=0.8, label="measured depth")
 ax.axvspan(1000 * (d0 - mu), 1000 * (d0 + mu), color="0.9", label=r"$\pm\mu$")
 ax.set_xlabel("depth along the ray (mm)")
-ax.legend(fontsize=8)
+ax.legend(fontsize=7, loc="lower left")
 ax.set_title(f"one ray through pixel ({u0}, {v0})")
 save(fig, "07_tsdf_profile")
 
 # %%
-results = {"shape": shape, "voxel": voxel, "mu": mu, "weights": np.unique(weight).tolist(),
+observed_min = float(np.nanmin(np.where(all_observed, profile_f, np.nan)))
+behind = zs > z_cross
+phantom = bool(np.any(behind[1:] & (profile_f[1:] > 0) & (profile_f[:-1] <= 0)))   # - to + behind the surface
+measured = {"sampled_min": float(profile_f.min()), "phantom_crossing": float(phantom)}
+# the numbers the text quotes, (value, +-): the full size (the committed figure) and TUTORIAL_SMALL
+check_quoted(measured, pick({"sampled_min": (-0.65, 0.05), "phantom_crossing": (1.0, 0.0)},
+                            {"sampled_min": (-0.42, 0.05), "phantom_crossing": (1.0, 0.0)}))
+
+# %%
+results = {"observed_min": observed_min, "phantom": phantom, "shape": shape, "voxel": voxel, "mu": mu,
+           "weights": np.unique(weight).tolist(),
            "tsdf_range": (float(tsdf.min()), float(tsdf.max())), "d0": float(d0), "z_cross": z_cross,
            "profile_front": float(profile_f[0]), "profile_back_weight": float(profile_w[-1]),
            "hits": int(hit.sum()), "object_pixels": int(object_pixels),
            "median_dist": float(np.median(dist)), "p95_dist": float(np.percentile(dist, 95)),
            "median_normal_deg": float(np.degrees(np.arccos(np.median(cos_normals)))), "hits_side": int(hit_side.sum())}
 print(results)
+
+# %% [markdown]
+# ## Summary
+#
+# - `integrate_tsdf` turns one depth map into a truncated signed distance on a grid: 1 in front,
+#   a ramp through 0 at the measurement, -1 at $\mu$ behind, unobserved (weight 0) beyond.
+# - `raycast` finds the first $+\to-$ crossing along each ray and returns the surface and its
+#   normal, within a fraction of a voxel of the measured cloud at the measuring camera.
+# - Interpolated values near the truncation's far end mix in unobserved voxels: the weight says
+#   which samples to trust.
+#
+# ## Exercises
+#
+# 1. Set `trunc_voxels = 2`. You should see the ramp of the profile half as long, the ray-cast
+#    surface where it was (median distance about 1 mm either way) and a few fewer rays hit (950
+#    against 1051 under `TUTORIAL_SMALL`): a narrower band is easier to step over at the edges.
+# 2. Integrate the second frame, `snoopy_depth_000051.png` (with its mask), into the same volume.
+#    You should see weights of 2 where both frames observed a voxel, and there the TSDF the mean of
+#    the two frames' values.
+# 3. Turn the camera by 60 degrees instead of 25. You should see about half as many hits (469
+#    against 918 under `TUTORIAL_SMALL`): more of what that camera looks at was never observed.

@@ -30,7 +30,10 @@
 # $$ E'(\mathbf v) = \big(\phi_n(\mathbf x + \mathbf v) - \phi_{global}(\mathbf x)\big)\, \nabla\phi_n(\mathbf x + \mathbf v)
 #    \quad (8), $$
 #
-# with $\alpha = 0.1$ and a fixed 30 iterations (the paper's benchmark setting). The code:
+# with $\alpha = 0.1$ and a fixed 30 iterations (the paper's benchmark setting; the paper's range
+# is 3 to 70). The paper does not say in what unit $\phi$ is measured when $\alpha = 0.1$ applies;
+# descending on TSDFs in voxel distances (below) is this project's choice
+# (`docs/SPECIFICATION.md`, section 10), made to match the baselines' units. The code:
 # `reference.project_to_depth`, `integrate_tsdf`, `refine_energy` (Eq. 6), `refine_energy_grad`
 # (Eq. 8), `refine_field` (Eq. 7), `warp_volume`.
 #
@@ -43,7 +46,7 @@ import numpy as np
 import matplotlib.pyplot as plt
 import trimesh
 
-from _tutorial import pick, save, table
+from _tutorial import check_quoted, pick, save, table
 from fast.data.sequences import SequenceSpec, intrinsics, render_frame, rest_shape
 from reference import (
     band_mask, depth_to_points, empty_volume, extract_mesh, integrate_tsdf, mesh_error, project_to_depth,
@@ -109,10 +112,10 @@ for name, (synthetic, _) in live_volumes.items():
 # Refinement runs over the voxels inside both truncation bands (where both volumes carry distance
 # information), from $\mathbf v = 0$: the scene flow's work is already in $\phi_n$. We call
 # `refine_field` one iteration at a time to record Eq. 6 after each; one call with 30 iterations
-# gives the same field. The descent runs on the TSDFs in voxel distances, $\psi = s\,\phi$ with
-# $s$ = `trunc_voxels` = 4, the units of the KillingFusion and SobolevFusion baselines, so the paper's
-# $\alpha = 0.1$ is a rate of $\alpha s^2 = 1.6$ on the normalised $\phi$ (`trunc_voxels=1` descends
-# on $\phi$ as given, 16 times more slowly).
+# gives the same field. The project's choice of unit: the descent runs on the TSDFs in voxel
+# distances, $\psi = s\,\phi$ with $s$ = `trunc_voxels` = 4, the units of the KillingFusion and
+# SobolevFusion baselines, so the paper's $\alpha = 0.1$ is a rate of $\alpha s^2 = 1.6$ on the
+# normalised $\phi$ (`trunc_voxels=1` descends on $\phi$ as given, 16 times more slowly).
 
 # %%
 iterations, step = pick(30, 30), 0.1
@@ -158,17 +161,26 @@ print(f"dE along -E': finite difference {slope_fd:.4f}, Eq. 8 {slope_eq8:.4f}")
 # surface (`mesh_error`: distances from the reconstructed vertices to the true surface), with and
 # without refinement.
 #
-# Reading the numbers (8 mm voxels under `TUTORIAL_SMALL`, 4 mm at full size). The flow starts the
-# refinement from an energy one to two orders of magnitude lower than no flow. At the paper's step
-# on voxel distances the descent is strong: from no flow it moves voxels by up to a few voxels and
-# lowers the surface error several times over (under `TUTORIAL_SMALL`: 4.4 mm to 0.7 mm), more than
-# it gains after an imperfect flow. It is not monotone everywhere: with the exact flow, Eq. 6 *rises*
-# over the 30 steps (1.3 to 5.5 under `TUTORIAL_SMALL`) while the surface error stays where it was.
-# The voxels that overshoot lie at the band's edge, where the central-difference gradient of
-# $\phi_n$ reads an unobserved neighbour (TSDF 1) and reaches a voxel's worth of TSDF per voxel, so
-# that $\alpha s^2 |\nabla\phi_n|^2$ approaches the descent's stability limit of 2. The old units
-# (`trunc_voxels=1`, 16 times slower) lower Eq. 6 in all three cases but leave most of a
-# several-voxel deformation in place.
+# Reading the numbers (full size, 4 mm voxels: the committed figure; the last cell checks them, and
+# the small run's, 8 mm voxels, separately). The flow starts the refinement from an energy one to
+# two orders of magnitude lower than no flow: Eq. 6 over the band is 762 with no flow, 98 with the
+# erroneous flow, 13.5 with the exact one. At the paper's step on voxel distances the descent is
+# strong: from no flow it moves voxels by up to three voxels and lowers the surface error four
+# times over, 4.4 to 1.0 mm; after the erroneous flow, 1.2 to 0.30 mm. It is not monotone
+# everywhere: with the exact flow, Eq. 6 *rises* over the 30 steps (13.5 to 25.9) while the surface
+# error stays where it was (0.29 to 0.27 mm). The voxels that overshoot lie at the band's edge, where
+# the central-difference gradient of $\phi_n$ reads an unobserved neighbour (TSDF 1) and reaches a
+# voxel's worth of TSDF per voxel, so that $\alpha s^2 |\nabla\phi_n|^2$ approaches the descent's
+# stability limit of 2. The old units (`trunc_voxels=1`, 16 times slower) lower Eq. 6 in all three
+# cases but leave most of a several-voxel deformation in place.
+#
+# **The no-flow panel recovers the bend**, which seems to contradict the paper's argument that the
+# refinement alone, like KillingFusion, gets trapped in local minima when the motion is large.
+# Here the motion is not large: one frame, a bend of at most 24 mm, six voxels at full size and
+# three under `TUTORIAL_SMALL`, within reach of a descent whose band is four voxels deep on either
+# side. The argument is about larger motions and about errors that accumulate over a sequence; on
+# the 12-frame sequences of `benchmarks/results/reconstruction.md` the refinement without flow ends
+# behind both flow models (2.38 mm mean against 1.84 and 1.59 mm).
 
 # %%
 errors = {}
@@ -206,6 +218,48 @@ for ax, name in zip(axes[1:], ("no flow", "flow with error")):
 save(fig, "08_refinement")
 
 # %%
+# the numbers the text quotes, (value, +-): full size (the committed figure), and TUTORIAL_SMALL
+measured = {"E0_no_flow": energy["no flow"][0], "E0_error": energy["flow with error"][0],
+            "E0_exact": energy["exact flow"][0], "E30_exact": energy["exact flow"][-1],
+            "mm_no_flow_before": 1000 * errors["no flow", "before"], "mm_no_flow_after": 1000 * errors["no flow", "after"],
+            "mm_error_before": 1000 * errors["flow with error", "before"],
+            "mm_error_after": 1000 * errors["flow with error", "after"],
+            "mm_exact_before": 1000 * errors["exact flow", "before"], "mm_exact_after": 1000 * errors["exact flow", "after"]}
+check_quoted(measured, pick({"E0_no_flow": (762, 5), "E0_error": (98, 1), "E0_exact": (13.5, 0.2), "E30_exact": (25.9, 0.3),
+                             "mm_no_flow_before": (4.4, 0.05), "mm_no_flow_after": (1.0, 0.05),
+                             "mm_error_before": (1.2, 0.05), "mm_error_after": (0.30, 0.01),
+                             "mm_exact_before": (0.29, 0.01), "mm_exact_after": (0.27, 0.01)},
+                            {"E0_no_flow": (66.1, 0.5), "E0_error": (6.25, 0.05), "E0_exact": (1.34, 0.02),
+                             "E30_exact": (5.50, 0.05),
+                             "mm_no_flow_before": (4.42, 0.05), "mm_no_flow_after": (0.42, 0.02),
+                             "mm_error_before": (1.21, 0.02), "mm_error_after": (0.39, 0.02),
+                             "mm_exact_before": (0.33, 0.01), "mm_exact_after": (0.30, 0.01)}))
+
+# %%
 results = {"energy": energy, "errors": {f"{a}|{b}": e for (a, b), e in errors.items()}, "chain_gap": chain_gap,
            "slope_fd": slope_fd, "slope_eq8": slope_eq8, "band_voxels": {n: int(b.sum()) for n, b in bands.items()}}
 print({k: v for k, v in results.items() if k != "energy"})
+
+# %% [markdown]
+# ## Summary
+#
+# - The scene-flow integrator carries a flow on points into a volume: warp (Eq. 5), z-buffer into a
+#   synthetic depth map, integrate it into an empty live volume $\phi_n$.
+# - The refinement (Eq. 6-8) descends on $\frac12(\phi_n(\mathbf x + \mathbf v) - \phi_{global})^2$
+#   with the gradient of Eq. 8, a descent direction rather than the exact derivative.
+# - A good flow starts it far lower and leaves it little to do; from no flow, small motions are still
+#   within its reach.
+#
+# ## Exercises
+#
+# 1. Set `iterations` to 3, then to 70 (the ends of the paper's range). You should see, under
+#    `TUTORIAL_SMALL`, 3 iterations leave the no-flow surface 2.2 mm off (from 4.4) and the
+#    erroneous flow's 0.71 mm (from 1.2), and 70 iterations reach 0.42 and 0.37 mm, hardly better
+#    than 30: with a good flow a few iterations do most of the work.
+# 2. Pass `trunc_voxels=1` to `refine_field` (the descent on the normalised TSDF, 16 times slower).
+#    You should see, under `TUTORIAL_SMALL`, Eq. 6 from no flow end at 28.6 instead of 9.8 and the
+#    no-flow surface 2.9 mm off instead of 0.42 mm: most of the bend left in place.
+# 3. Double the error field (`0.006 * np.sin(...)`). You should see the erroneous flow's energy
+#    before refinement triple (20.4 against 6.2 under `TUTORIAL_SMALL`, towards no flow's 66) and
+#    its surface error after 30 iterations hardly change (0.42 against 0.39 mm): a smooth error
+#    of a few millimetres is within the refinement's reach.

@@ -32,15 +32,16 @@
 # * **rigid only**: ICP, no flow, no refinement: the deformation is fused as it is (blurred in);
 # * **KillingFusion** (the paper's baseline): no point flow; the variational solver of
 #   `reference.killing_fusion` aligns the volumes (data + Killing + level-set terms);
-# * **scene flow**: the exact live $\to$ canonical flow (an oracle, the upper bound a network
-#   approaches), then the 30 refinement iterations.
+# * **ground-truth flow**: the sequence's exact live $\to$ canonical flow (an oracle, the bound a
+#   network's flow approaches; no network runs here: tutorial 10 and `python -m fast.reconstruct
+#   --flow model` use the shipped ones), then the 30 refinement iterations.
 
 # %%
 import numpy as np
 import matplotlib.pyplot as plt
 import trimesh
 
-from _tutorial import pick, save, table
+from _tutorial import SMALL, check_quoted, pick, save, table
 from fast.data.sequences import SequenceSpec, intrinsics, render_frame, rest_shape
 from fast.reconstruct import error_colorbar, error_image, grey_image, object_camera
 from reference import depth_to_points, extract_mesh, mesh_error
@@ -83,7 +84,7 @@ config = PipelineConfig(volume=pick(96, 48), voxel_size=pick(0.004, 0.008), refi
 variants = {"rigid only": dict(config=PipelineConfig(**{**config.__dict__, "refine_iterations": 0}),
                                flow=lambda t: (lambda live, canonical, pose: np.zeros_like(live))),
             "KillingFusion": dict(config=config, flow=lambda t: None),
-            "scene flow": dict(config=config, flow=lambda t: oracle_flow(targets[t]))}
+            "ground-truth flow": dict(config=config, flow=lambda t: oracle_flow(targets[t]))}
 logs, models = {}, {}
 for name, variant in variants.items():
     rec = Reconstruction(K, height, width, variant["config"])
@@ -112,11 +113,34 @@ print(table([(name, 1000 * e["mean"], 1000 * e["median"], 1000 * e["rmse"], len(
 energy = {name: [(r["energy_before"], r["energy_after"]) for r in log] for name, log in logs.items()}
 
 # %% [markdown]
-# The scene flow model is the closest to the true surface: the flow brings each live frame into the
-# canonical shape before it is fused, and the refinement only has to remove what is left. Rigid
-# fusion averages the bent frames into the model; KillingFusion, starting from a zero field, has to
-# find a centimetre-scale deformation by gradient descent on the volumes alone and stops short (the
-# local minima the paper points at).
+# The ground-truth flow gives the model closest to the true surface: the flow brings each live
+# frame into the canonical shape before it is fused, and the refinement only has to remove what is
+# left. Rigid fusion averages the bent frames into the model.
+#
+# KillingFusion ends *behind* rigid fusion here (the committed figure, the small run of two live
+# frames: 1.7 against 1.4 mm). Started from a zero field, with no correspondences, its solver has
+# to find a centimetre-scale deformation by gradient descent on the volumes alone; within its
+# iteration cap it moves parts of the level set part of the way, and where it moves them wrongly
+# the fused model is worse than the blur of rigid averaging (the local minima the paper points
+# at). We did not take its failure apart further; on the 12-frame sequences of
+# `benchmarks/results/reconstruction.md` it is the worst row too.
+#
+# The mean above is one-sided: from the reconstruction's vertices to the true surface. A surface the
+# reconstruction lacks costs nothing. The true arm is a closed capsule; every mesh below is only the
+# half the camera sees (its back, up to 5 cm further away, is never observed), and its rounded
+# caps, seen at grazing angles, come out cut off; the one-sided mean sees neither. The symmetric
+# mean (`symmetric_mean`: the average of both directions, the true surface's points to the
+# reconstruction included) does, and is several times larger for every row:
+
+# %%
+print(table([(name, 1000 * e["mean"], 1000 * e["symmetric_mean"]) for name, e in errors.items()],
+            ("model", "reconstruction -> truth (mm)", "symmetric (mm)")))
+# the numbers the text quotes, (value, +-): the small run (the committed figure); the full run's order
+if SMALL:
+    check_quoted({"rigid_mm": 1000 * errors["rigid only"]["mean"], "kf_mm": 1000 * errors["KillingFusion"]["mean"],
+                  "gt_flow_mm": 1000 * errors["ground-truth flow"]["mean"]},
+                 {"rigid_mm": (1.4, 0.05), "kf_mm": (1.7, 0.05), "gt_flow_mm": (0.9, 0.05)})
+assert all(e["symmetric_mean"] > 2 * e["mean"] for e in errors.values())
 
 # %%
 # The pictures are `fast.reconstruct`'s (its `error.png`): each mesh rendered from the first camera
@@ -140,3 +164,23 @@ save(fig, "09_error_meshes")
 results = {"errors": errors, "energy": energy, "icp_rmse": {n: [r["icp_rmse"] for r in log] for n, log in logs.items()},
            "n_frames": n_frames, "vertices": {n: len(m[0]) for n, m in meshes.items()}}
 print({n: round(1000 * e["mean"], 3) for n, e in errors.items()})
+
+# %% [markdown]
+# ## Summary
+#
+# - `Reconstruction.process_frame` is the paper's per-frame pipeline: ICP, flow, warp, synthetic
+#   depth, live volume, Eq. 6-8, fusion.
+# - A good flow is what makes the model right: the ground-truth flow's model lies within a voxel of
+#   the truth, rigid fusion blurs the deformation in, and KillingFusion from a zero field can do
+#   worse than both.
+# - The benchmark's one-sided error does not see missing surface; read the symmetric mean, or the
+#   pictures, beside it.
+#
+# ## Exercises
+#
+# 1. Set `refine_iterations=0` for the ground-truth flow. You should see its error rise only a
+#    little: with an exact flow the refinement has little left to do.
+# 2. Give KillingFusion `baseline_iterations=200`. You should see its error change little: it
+#    stops at a local minimum, not for lack of iterations.
+# 3. Add the flow of tutorial 8's error field (a smooth few-millimetre error) to the ground-truth
+#    flow. You should see the error grow towards rigid fusion's as the error field grows.

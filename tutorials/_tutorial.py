@@ -59,10 +59,21 @@ def save(fig, name: str) -> Path:
 def shared_data(*parts: str) -> Path:
     """A path under ``../shared/data`` (the real sensor samples next to the project). When it is
     absent (a clone without them) the tutorial says so and stops cleanly."""
+    path = optional_shared_data(*parts)
+    if path is None:
+        print("This tutorial reads a real sample that is not here; nothing to show.")
+        raise SystemExit(0)
+    return path
+
+
+def optional_shared_data(*parts: str) -> Path | None:
+    """A path under ``../shared/data``, or None (with a printed note) when it is absent: for a
+    tutorial that goes on without that section."""
     path = SHARED_DATA.joinpath(*parts)
     if not path.exists():
-        print(f"This tutorial reads the real sample {path}, which is not here; nothing to show.")
-        raise SystemExit(0)
+        print(f"The real sample {path} is not here (a clone without the project's data samples): "
+              "this section is skipped.")
+        return None
     return path
 
 
@@ -74,3 +85,21 @@ def table(rows: list[tuple], header: tuple) -> str:
     lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in cells]
     lines.insert(1, "  ".join("-" * w for w in widths))
     return "\n".join(lines)
+
+
+def check_quoted(measured: dict, quoted: dict) -> str:
+    """Check the numbers a tutorial's text quotes: ``quoted`` maps a name to ``(value, tolerance)``
+    as the text states it, ``measured`` the name to what this run computed. Prints them side by
+    side and raises ``AssertionError`` naming every one further than its tolerance from the text."""
+    missing = sorted(set(quoted) - set(measured))
+    if missing:
+        raise ValueError(f"quoted: no measured value for {missing}")
+    rows = [(name, float(value), float(tol), float(measured[name]),
+             "ok" if abs(float(measured[name]) - value) <= tol else "DIFFERS")
+            for name, (value, tol) in quoted.items()]
+    text = table(rows, ("quoted", "text says", "+-", "this run", ""))
+    print(text)
+    off = [f"{name}: the text says {value:g} +- {tol:g}, this run {got:.4g}" for name, value, tol, got, flag in rows
+           if flag != "ok"]
+    assert not off, "the text and the run disagree: " + "; ".join(off)
+    return text
