@@ -219,18 +219,19 @@ def test_05_training(tmp_path, monkeypatch):
     ns = run_tutorial("05_training.py", tmp_path, monkeypatch)
     r = ns["results"]
     epochs = r["sizes"]["epochs"]
-    for loss in ("l2", "l2+pp+cos"):
-        h = r["history"][loss]
+    for unit in (1.0, 0.1):                                   # the same network in metres and decimetres
+        h = r["history"][unit]
         assert [row["epoch"] for row in h] == list(range(1, epochs + 1))
-        csv_rows = r["csv_rows"][loss]
+        csv_rows = r["csv_rows"][unit]
         assert len(csv_rows) == epochs
         for row, logged in zip(h, csv_rows):                  # metrics.csv holds what train returned
             assert float(logged["val_epe"]) == pytest.approx(row["val_epe"], rel=1e-6)
             assert float(logged["train_loss"]) == pytest.approx(row["train_loss"], rel=1e-6)
         assert all(math.isfinite(row["train_loss"]) and row["val_epe"] > 0 for row in h)
-    for a, b in zip(r["history"]["l2"], r["history"]["l2+pp+cos"]):
+    for a, b in zip(r["history"][1.0], r["history"][0.1]):
         assert a["val_epe_zero"] == b["val_epe_zero"]         # the same held-out pairs
-    assert all(row["train_loss"] == pytest.approx(row["train_l2"], rel=1e-12) for row in r["history"]["l2"])
+        assert a["val_epe"] != b["val_epe"]                   # the unit changes what the network does
+    assert r["sizes"]["loss"] == "l2+pp+cos" and r["sizes"]["input"] == "xyz"
     assert r["sum_gap"] < 1e-5                                # total = L2 + 1.3 L_pp + 0.9 L_cos
     assert r["ref_total"] == pytest.approx(r["fast_total"], rel=1e-4)   # fast.losses == reference, one pair
     assert 0 < r["ref_metrics"]["epe"] < 100 and 0 <= r["ref_metrics"]["acc10"] <= 1
@@ -288,10 +289,30 @@ def test_09_dynamic_reconstruction(tmp_path, monkeypatch):
     ns = run_tutorial("09_dynamic_reconstruction.py", tmp_path, monkeypatch)
     r = ns["results"]
     mean = {name: e["mean"] for name, e in r["errors"].items()}
-    assert mean["scene flow"] < mean["rigid only"] and mean["scene flow"] < mean["KillingFusion"]
-    assert mean["scene flow"] < ns["config"].voxel_size       # sub-voxel on average
-    for before, after in r["energy"]["scene flow"]:
+    assert mean["ground-truth flow"] < mean["rigid only"] and mean["ground-truth flow"] < mean["KillingFusion"]
+    assert mean["ground-truth flow"] < ns["config"].voxel_size   # sub-voxel on average
+    assert mean["KillingFusion"] > mean["rigid only"]         # what the text says of the small run
+    for before, after in r["energy"]["ground-truth flow"]:
         assert after < before                                 # the refinement lowers Eq. 6 every frame
     assert all(len(v) == r["n_frames"] - 1 for v in r["icp_rmse"].values())
     assert all(rmse < 0.005 for v in r["icp_rmse"].values() for rmse in v)
     assert_figures(tmp_path, "09_error_meshes.png")
+
+
+def test_10_flownet3d_vs_flownet3dpp(tmp_path, monkeypatch, shared_data):
+    shared_data("kitti_sf2015", "disp_occ_0", "000002_10.png")
+    ns = run_tutorial("10_flownet3d_vs_flownet3dpp.py", tmp_path, monkeypatch)
+    r = ns["results"]
+    zero = r["synthetic"]["zero flow"]["flownet3d"]["epe"]
+    for label in ("FlowNet3D", "FlowNet3D++"):
+        m = r["synthetic"][label]
+        assert m["flownet3d"]["epe"] < 0.8 * zero             # both shipped models beat zero flow
+        assert m["flownet3d"]["epe"] == m["hpl"]["epe"]       # EPE does not depend on the protocol
+        assert r["kitti"][label]["epe"] < r["kitti"]["zero flow"]["epe"]
+    assert r["parity"] < 1e-9                                 # fast.metrics == reference.metrics
+    a = r["ablation"]
+    assert a["epe_l2pp"] < a["epe_l2"] < a["epe_l2ppcos"]     # the reading the prose gives
+    assert a["welch_t_ppcos_vs_l2"] > 2.5
+    assert r["recon_order"] is True
+    assert r["n_pairs"] == 16
+    assert_figures(tmp_path, "10_flow_pictures.png", "10_ablation.png")

@@ -178,3 +178,21 @@ results = {"fps_line": fps_line.tolist(), "ball_line": ball_line.tolist(), "ball
            "knn_idx": knn_idx[0].tolist(), "f_interp": float(f_interp[0, 0]),
            "cover_fps": cover_fps, "cover_rand": cover_rand, "distinct_min": int(distinct.min())}
 print(results)
+
+# %% [markdown]
+# ## Summary
+#
+# - FPS picks each next centre farthest from those chosen (ties to the lower index); the ball query
+#   keeps the first points inside a strict radius, in index order, padded with the first; kNN and
+#   three-NN interpolation rank by distance, inverse squared distances weighting the three.
+# - FPS covers an unevenly dense cloud evenly; random sampling follows the density.
+# - A set-abstraction layer sees only relative coordinates inside each ball.
+#
+# ## Exercises
+#
+# 1. Add a sixth point at $x = 6$ to `line`. You should see FPS order `[0, 4, 5, 3, 1, 2]`: after
+#    $x = 0$ and $x = 10$, $x = 6$ is 4 from both; then $x = 3$ (3 from $x = 0$ and $x = 6$).
+# 2. Ask the ball of radius 1.5 around $x = 2$ for `nsample=2`. You should see `[1, 2]`: the first two
+#    inside in index order, not the two nearest ($x = 2$ itself, then $x = 1$ or $x = 3$).
+# 3. Take four times as many centres (`n_centres`). You should see both covering radii shrink and
+#    FPS's lead grow (under `TUTORIAL_SMALL`: 0.42 against 1.03, then 0.17 against 0.57).

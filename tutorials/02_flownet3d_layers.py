@@ -176,3 +176,24 @@ save(fig, "02_levels")
 results = {"rows": rows, "diff_layers": diff_layers, "diff_fast": diff_fast, "diff_shift": diff_shift,
            "n_weights": n_weights, "flow_shape": list(flow_ref.shape)}
 print({k: v for k, v in results.items() if k != "rows"})
+
+# %% [markdown]
+# ## Summary
+#
+# - FlowNet3D is four set-abstraction levels (shared by both frames up to the flow embedding), a flow
+#   embedding that groups frame-2 neighbours around each frame-1 centre, set upconvs and feature
+#   propagation back to every input point, and a per-point head.
+# - The layers chained by hand, `reference.flownet3d_forward` and the torch model give one answer.
+# - Every layer sees coordinate differences: a common translation does not change the flow.
+#
+# ## Exercises
+#
+# 1. Rotate both clouds by 90 degrees about the vertical axis and rotate the flow back. You should
+#    see it differ from the original flow by as much as the flow itself is large (under
+#    `TUTORIAL_SMALL`: 0.11 against a largest component of 0.14): translation invariance is built
+#    in, rotation invariance is not.
+# 2. Swap `rgb1` and `rgb2`. You should see the flow change (by up to 0.06 under `TUTORIAL_SMALL`):
+#    colours are features the layers mix, not just labels.
+# 3. Print `shapes` for `FlowNet3DConfig()` and for `FlowNet3DConfig.small()`. You should see the
+#    same tensors with the same shapes: the small configuration keeps every layer width and changes
+#    only how many centres each level samples, so weights carry over between the two.

@@ -143,3 +143,22 @@ results = {"m4": {k: float(m4[k]) for k in KEYS}, "m_a": {k: float(m_a[k]) for k
            "m_b": {k: float(m_b[k]) for k in KEYS}, "ade_b_closed_form": ade_b_closed_form,
            "mean_angle_b": mean_angle_b, "acc_fn3d": float(acc_fn3d), "acc_hpl": float(acc_hpl)}
 print(results)
+
+# %% [markdown]
+# ## Summary
+#
+# - EPE is the mean error length; ACC(t) the share of points within $t$ absolutely or relatively;
+#   outliers the share beyond 0.3 m or 10 %; ADE the angle of the mean cosine.
+# - Predictions can tie on every length-based metric and differ only in ADE.
+# - FlowNet3D's and HPLFlowNet's protocols differ on ties and static points: compare a number only
+#   with numbers of the same protocol.
+#
+# ## Exercises
+#
+# 1. Set `err = 0.04`. You should see ACC(0.05) and ACC(0.10) of both predictions reach 1.0 (every
+#    error under both thresholds) and B's ADE fall to about 5.2 degrees from about 10.
+# 2. Score `-gt` against `gt`, and zeros against `gt`. You should see ADE 180 and 90 degrees: a flow
+#    reversed is as wrong in angle as it gets, and zero flow counts as perpendicular (cosine 0).
+# 3. Move the static points of the last cell by 0.049 instead of 0.05. You should see both protocols
+#    give ACC(0.05) = 1.0: they disagree only on errors exactly at the threshold (and relative errors
+#    of static points).

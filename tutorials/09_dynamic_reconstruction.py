@@ -178,9 +178,15 @@ print({n: round(1000 * e["mean"], 3) for n, e in errors.items()})
 #
 # ## Exercises
 #
-# 1. Set `refine_iterations=0` for the ground-truth flow. You should see its error rise only a
-#    little: with an exact flow the refinement has little left to do.
-# 2. Give KillingFusion `baseline_iterations=200`. You should see its error change little: it
-#    stops at a local minimum, not for lack of iterations.
-# 3. Add the flow of tutorial 8's error field (a smooth few-millimetre error) to the ground-truth
-#    flow. You should see the error grow towards rigid fusion's as the error field grows.
+# 1. Print `errors[name]["symmetric_mean"]` beside `errors[name]["mean"]` for the three rows. You
+#    should see every symmetric mean several times the one-sided one (the cell after the table checks
+#    more than twice): the unseen back of the arm counts only in the symmetric figure.
+# 2. Run the same pipeline from the command line on a 6-frame sequence with no flow at all:
+#    `python -m fast.data.sequences arm --frames 6`, then `python -m fast.reconstruct arm --flow zero
+#    --volume 80 --voxel 0.006 --downsample 2 --out rec`. You should see in `rec/error.png` the bent
+#    middle of the arm 2-3 mm off and its ends, which moved least, within 1 mm (the picture in the
+#    project's README).
+# 3. Run that command again with `--flow oracle` (the sequence's ground-truth flow). You should see
+#    the printed mean error fall to a fraction of the `--flow zero` run's, as in
+#    `benchmarks/results/reconstruction.md` (arm-bend, 12 frames at 128^3: 0.64 against 1.63 mm):
+#    the flow, not the refinement, is what brings a large deformation back.
