@@ -199,8 +199,9 @@ save(fig, "10_flow_pictures")
 # %% [markdown]
 # ## Where the paper's claim holds here
 #
-# The verdicts on the shipped models, computed from the figures above (one training seed each,
-# 3750 and 4000 steps of 256 points: a difference between two such runs is not yet a finding):
+# The verdicts on the shipped models, computed from the figures above (one training seed each, a
+# few thousand CPU steps: `fast/models/README.md`; a difference between two such runs is not yet a
+# finding):
 
 # %%
 verdicts = []
