@@ -157,9 +157,14 @@ def test_the_stopping_rule_takes_the_largest_update_over_the_band(impl, fn):
 @pytest.mark.parametrize("fn", SOLVERS)
 @pytest.mark.parametrize("impl", ["reference", "fast"])
 def test_an_empty_band_moves_nothing(impl, fn):
-    live = np.ones((6, 6, 6))
-    canon = -np.ones((6, 6, 6))
-    v0 = np.full((6, 6, 6, 3), 0.25)
+    """Both TSDFs at least 1 everywhere in magnitude but sloped, and a random v0: every gradient is
+    non-zero (the whole-volume solver moves every voxel far), yet B is empty, so nothing moves."""
+    ramp = np.indices((6, 6, 6)).astype(float)
+    live, canon = 1.0 + 0.3 * ramp.sum(axis=0), -1.0 - 0.2 * ramp[0]
+    v0 = np.random.default_rng(3).uniform(-0.3, 0.3, size=(6, 6, 6, 3))
+    assert not reference.solver_band(live, canon).any()
+    whole, _ = _call(impl, fn, live, canon, v0=v0, iterations=5, return_info=True, band_union_only=False)
+    assert np.linalg.norm(whole - v0, axis=-1).min() > 1e-3      # the fields do pull: a band is needed to stop it
     u, info = _call(impl, fn, live, canon, v0=v0, iterations=5, return_info=True)
     np.testing.assert_array_equal(u, v0)
     assert info == {"iterations": 1, "max_update": 0.0}

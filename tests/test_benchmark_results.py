@@ -40,9 +40,20 @@ def test_stack_figures_stacks_pictures_and_names_a_missing_one(tmp_path):
     from benchmarks.stack_figures import main
 
     a, b = tmp_path / "a.png", tmp_path / "b.png"
-    mpimg.imsave(a, np.zeros((40, 60, 3)))
-    mpimg.imsave(b, np.ones((30, 60, 3)))
+    mpimg.imsave(a, np.tile([1.0, 0.0, 0.0], (40, 60, 1)))          # red, 40 x 60
+    mpimg.imsave(b, np.tile([0.0, 0.0, 1.0], (30, 60, 1)))          # blue, 30 x 60
     assert main([str(tmp_path / "s.png"), "title", str(a), "first", str(b), "second"]) == 0
-    assert mpimg.imread(tmp_path / "s.png").shape[0] > 70           # both pictures, one above the other
+    out = mpimg.imread(tmp_path / "s.png")[..., :3]
+    assert out.shape[0] > 70                                        # room for both pictures
+    boxes = []
+    for colour in ([1.0, 0.0, 0.0], [0.0, 0.0, 1.0]):               # each picture is there, whole
+        rows, cols = np.nonzero(np.abs(out - colour).max(axis=-1) < 0.1)
+        assert len(rows), f"no pixel of colour {colour}"
+        height, width = rows.max() - rows.min() + 1, cols.max() - cols.min() + 1
+        assert len(rows) == height * width                          # one solid rectangle
+        boxes.append((rows.min(), rows.max(), height, width))
+    (top_a, bottom_a, h_a, w_a), (top_b, _, h_b, w_b) = boxes
+    assert bottom_a < top_b                                         # the first above the second
+    assert abs(w_a / h_a - 60 / 40) < 0.1 and abs(w_b / h_b - 60 / 30) < 0.1   # neither distorted
     with pytest.raises(SystemExit, match="missing.png"):
         main([str(tmp_path / "t.png"), "title", str(tmp_path / "missing.png"), "x"])

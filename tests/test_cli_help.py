@@ -56,11 +56,26 @@ def option_help(text: str, option: str) -> str:
     return " ".join(m.group(1).split())
 
 
+#: a default printed as Python's None (or JSON's null), however it is spelled: argparse's "(default: None)",
+#: a hand-written "(default None)", "default=None", "defaults to None", "[Default: None]"; the English
+#: word ("default: none", explained in the help as what no value means) is not one
+NONE_DEFAULT = re.compile(r"\b[Dd]efaults?(?: to| is)?\s*[:=]?\s*['\"]?(?:None|null)\b")
+
+
+def test_the_none_default_pattern_catches_every_spelling():
+    for shown in ("(default: None)", "(default None)", "default=None", "defaults to None", "[Default: None]",
+                  "(default: 'None')", "(default is None)", "(default: null)"):
+        assert NONE_DEFAULT.search(f"--x X  the thing {shown}"), shown
+    for fine in ("(default 0)", "(default: none)", "(default: 8)", "None of the above (default 3)"):
+        assert not NONE_DEFAULT.search(f"--x X  {fine}"), fine
+
+
 @pytest.mark.parametrize("prog", CLIS)
 def test_help_shows_no_none_default_and_no_machine_path(prog, tmp_path, capsys):
     text = help_text(CLIS[prog], capsys)
     assert prog in text
-    assert "(default: None)" not in text
+    shown = NONE_DEFAULT.search(" ".join(text.split()))
+    assert shown is None, (prog, shown and shown.group(0))
     for path in (str(tmp_path), "/root/", "/home/"):
         assert path not in text, (prog, path)
 

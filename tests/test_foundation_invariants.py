@@ -169,6 +169,17 @@ def test_interpolation_reproduces_known_values_and_constants(path):
     np.testing.assert_allclose(got, feats, atol=1e-9)
     const = as_np(mod.interpolate_three_nn(known, np.ones((20, 2)) * 3.5, rng.uniform(size=(7, 3))))
     np.testing.assert_allclose(const, 3.5, rtol=1e-12)
+    # between known values: known points 1, 2 and 4 away from the query (and a fourth, farther, left
+    # out); by default the weights are 1/d^2 (TF FlowNet3D's), f = (10 + 20/4 + 40/16) / (1 + 1/4 + 1/16);
+    # `power` p gives 1/d^p
+    known = np.array([[1.0, 0, 0], [0, 2.0, 0], [0, 0, -4.0], [5.0, 5, 5]])
+    feats = np.array([[10.0], [20.0], [40.0], [1000.0]])
+    q = np.zeros((1, 3))
+    want = lambda p: np.dot(np.array([1, 2, 4.0]) ** -p, [10, 20, 40]) / np.sum(np.array([1, 2, 4.0]) ** -p)  # noqa: E731
+    np.testing.assert_allclose(as_np(mod.interpolate_three_nn(known, feats, q))[0, 0], want(2), rtol=1e-12)
+    for p in (1.0, 3.0):
+        np.testing.assert_allclose(as_np(mod.interpolate_three_nn(known, feats, q, power=p))[0, 0], want(p),
+                                   rtol=1e-12)
 
 
 @pytest.mark.parametrize("path", PATHS)

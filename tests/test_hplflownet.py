@@ -4,7 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from scipy.spatial import cKDTree
 
+from fast.data import FlyingThings3D
 from fast.data.hplflownet import HPLFlowNet, hpl_variant, is_hpl_folder, load_hpl_pair
 from fast.evaluate import detect_format, main as evaluate_main
 from fast.flownet3d import FlowNet3D, FlowNet3DConfig
@@ -48,12 +50,44 @@ def test_conventions_of_the_two_variants(hpl):
     assert (k1[:, 1] > -1.4).all() and (k1[:, 2] < 35).all()
 
 
-def test_samples_match_flyingthings3d_samples(hpl):
+def test_samples_match_flyingthings3d_samples(hpl, tmp_path):
+    """One pair written both ways, HPLFlowNet's folder and FlowNet3D's `.npz` (built here from the raw
+    arrays with HPLFlowNet's convention, x and z negated): every HPLFlowNet sample point is a point of
+    the FlyingThings3D sample with the same flow (a rotation: each point's own), the same frame-2 normal,
+    zero features, the same centring, keys and dtypes."""
+    rng = np.random.default_rng(7)
+    raw1 = np.column_stack([rng.uniform(-5, 5, N), rng.uniform(-1.3, 3, N), rng.uniform(-30, -2, N)])
+    c, s_ = np.cos(0.1), np.sin(0.1)
+    raw2 = raw1 @ np.array([[c, 0, s_], [0, 1, 0], [-s_, 0, c]]).T + rng.normal(scale=0.02, size=(N, 3))
+    raw1, raw2 = raw1.astype(np.float32), raw2.astype(np.float32)
+    (tmp_path / "hpl" / "val" / "0000000").mkdir(parents=True)
+    np.save(tmp_path / "hpl" / "val" / "0000000" / "pc1.npy", raw1)
+    np.save(tmp_path / "hpl" / "val" / "0000000" / "pc2.npy", raw2)
+    p1, p2 = raw1.astype(np.float64) * [-1, 1, -1], raw2.astype(np.float64) * [-1, 1, -1]
+    (tmp_path / "ft3d").mkdir()
+    np.savez(tmp_path / "ft3d" / "TEST_0.npz", points1=p1, points2=p2, color1=np.zeros((N, 3)),
+             color2=np.zeros((N, 3)), flow=p2 - p1, valid_mask1=np.ones(N, bool))
+    hs = HPLFlowNet(tmp_path / "hpl", npoints=N, train=False, cache_dir=tmp_path / "cache")[0]
+    fs = FlyingThings3D(tmp_path / "ft3d", npoints=N, train=False, cache_dir=tmp_path / "cache")[0]
+    assert set(hs) == set(fs) == {"pc1", "pc2", "feat1", "feat2", "flow", "mask", "normals2", "offset", "index"}
+    for key in set(hs) - {"index"}:
+        assert (hs[key].dtype, hs[key].shape) == (fs[key].dtype, fs[key].shape), key
+    assert hs["mask"].all() and not hs["feat1"].any() and not hs["feat2"].any()
+    torch.testing.assert_close(hs["offset"], fs["offset"], rtol=0, atol=1e-5)
+    j1 = cKDTree(fs["pc1"].numpy()).query(hs["pc1"].numpy())[1]         # each HPL point in the FT3D sample
+    j2 = cKDTree(fs["pc2"].numpy()).query(hs["pc2"].numpy())[1]
+    assert len(set(j1)) == len(set(j2)) == N                            # a permutation of all the points
+    torch.testing.assert_close(hs["pc1"], fs["pc1"][j1], rtol=0, atol=1e-5)
+    torch.testing.assert_close(hs["flow"], fs["flow"][j1], rtol=0, atol=1e-5)  # each point's own flow
+    torch.testing.assert_close(hs["normals2"], fs["normals2"][j2], rtol=0, atol=1e-5)
+    assert fs["flow"].std(dim=0).max() > 0.1                            # the flows differ point to point
+
+
+def test_samples_draw_subsets(hpl):
     test = HPLFlowNet(hpl / "ft3d", npoints=256, train=False)
     train = HPLFlowNet(hpl / "ft3d", npoints=256, train=True)
     assert (len(train), len(test)) == (4, 2)
     s = test[0]
-    assert set(s) == {"pc1", "pc2", "feat1", "feat2", "flow", "mask", "normals2", "offset", "index"}
     assert s["pc1"].shape == s["pc2"].shape == s["flow"].shape == (256, 3) and s["mask"].all()
     torch.testing.assert_close(s["flow"], torch.tensor([-0.3, 0.0, 0.2]).expand(256, 3), atol=1e-5, rtol=0)
     assert torch.equal(test[0]["pc1"], s["pc1"])                        # evaluation: one fixed draw

@@ -452,9 +452,17 @@ def test_bad_input_raises_naming_the_argument(case):
 
 
 def test_reference_module_exports():
-    for name in ("flownet3d_forward", "set_abstraction", "flow_embedding", "set_upconv",
-                 "feature_propagation", "shared_mlp", "batch_norm", "flow_head", "FlowNet3DConfig"):
-        assert callable(getattr(reference, name))
+    """`reference.<name>` is the network's own function of that name (the lazy loader hands out the right
+    object, not just something callable), and is listed in `reference.__all__`."""
+    import reference.flownet3d_config as rc
+
+    for module, names in ((rf, ("flownet3d_forward", "set_abstraction", "flow_embedding", "set_upconv",
+                                "feature_propagation", "shared_mlp", "batch_norm", "flow_head", "conv1x1")),
+                          (rc, ("FlowNet3DConfig", "parameter_shapes"))):
+        for name in names:
+            got = getattr(reference, name)
+            assert got is getattr(module, name), f"reference.{name} is {got!r}, not {module.__name__}.{name}"
+            assert got.__name__ == name and got.__module__ == module.__name__ and name in reference.__all__
 
 
 def test_frames_share_the_neighbour_search_but_not_batchnorm_statistics():

@@ -1,6 +1,8 @@
 """`python -m fast.data.prepare_ft3d`: FlyingThings3D's PFM files to FlowNet3D's `.npz`, on files the test writes."""
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 import pytest
 from PIL import Image
@@ -32,6 +34,32 @@ def write_pair(raw, split="TRAIN", abc="A", scene="0000", cam="left", v=6, occlu
     for key in ("rgb1", "rgb2"):
         Image.fromarray(rgb).save(files[key])
     return files
+
+
+def _pfm_bytes(rows: np.ndarray, byte_order: str) -> bytes:
+    """A PFM file made here, by the format's definition, not by `write_pfm`: ``Pf`` (grey) or ``PF`` (RGB),
+    ``width height``, the scale (negative: little-endian), then the rows as given, the file's first row
+    being the image's bottom one, each pixel's channels together, one float32 per value."""
+    h, w = rows.shape[:2]
+    header = (b"PF" if rows.ndim == 3 else b"Pf") + f"\n{w} {h}\n{-1.0 if byte_order == '<' else 1.0}\n".encode()
+    return header + struct.pack(f"{byte_order}{rows.size}f", *rows.ravel().tolist())
+
+
+@pytest.mark.parametrize("byte_order", ["<", ">"], ids=["little-endian", "big-endian"])
+def test_pfm_reads_files_written_by_the_format_definition(tmp_path, byte_order):
+    """Rows come back in the file's order (bottom row first: row 0 is the first row stored), width and
+    height not swapped, both byte orders, grey and RGB; `write_pfm` writes exactly the bytes of the
+    definition (little-endian)."""
+    grey = np.arange(12, dtype=np.float32).reshape(3, 4) * 1.5 - 4     # 3 rows of 4, all values distinct
+    rgb = np.random.default_rng(0).normal(size=(2, 5, 3)).astype(np.float32)
+    for name, rows in (("grey", grey), ("rgb", rgb)):
+        (tmp_path / f"{name}.pfm").write_bytes(_pfm_bytes(rows, byte_order))
+        got = read_pfm(tmp_path / f"{name}.pfm")
+        assert got.dtype == np.float32 and got.shape == rows.shape
+        np.testing.assert_array_equal(got, rows)
+        np.testing.assert_array_equal(got[0], rows[0])                  # the first row stored: the bottom row
+        write_pfm(tmp_path / "w.pfm", rows)
+        assert (tmp_path / "w.pfm").read_bytes() == _pfm_bytes(rows, "<")
 
 
 def test_pfm_round_trip_keeps_the_stored_row_order(tmp_path):

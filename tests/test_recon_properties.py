@@ -217,16 +217,22 @@ def test_mesh_of_a_single_negative_corner_voxel(impl, corner):
 
 @path
 def test_raycast_points_lie_on_the_surface_and_give_back_the_depth(impl):
+    """Bounds from the errors measured on this scene (both paths, in voxels: radial max 0.246, median
+    0.038; depth max 0.567, median 0.049; normals' smallest cosine to the true one 0.953, median
+    0.99934; 720 of 952 pixels hit), each with a margin of 25 % of the error: a ray cast that skips
+    the linear refinement of the crossing (hit at the mid-step) exceeds them (radial median 0.10)."""
     call = PATHS[impl]
     K, T, H, W, centre, radius, origin, vs, depth, F, Wt = integrated_sphere(call)
     points, normals = call("raycast", F, Wt, K, T, H, W, origin, vs)
     hit = np.isfinite(points[..., 0])
-    assert hit.sum() > 0.7 * (depth > 0).sum() and not (hit & (depth == 0)).any()
-    radial = np.linalg.norm(points[hit] - centre, axis=1) - radius
-    assert np.abs(radial).max() < 0.5 * vs                        # on the input surface, within half a voxel
-    assert np.abs(points[hit][:, 2] - depth[hit]).max() < vs      # the depth map comes back within a voxel
+    assert hit.sum() >= 0.74 * (depth > 0).sum() and not (hit & (depth == 0)).any()
+    radial = np.abs(np.linalg.norm(points[hit] - centre, axis=1) - radius) / vs      # on the input surface
+    assert radial.max() < 0.31 and np.median(radial) < 0.047
+    dz = np.abs(points[hit][:, 2] - depth[hit]) / vs                                 # the depth map comes back
+    assert dz.max() < 0.71 and np.median(dz) < 0.062
     outward = (points[hit] - centre) / np.linalg.norm(points[hit] - centre, axis=1, keepdims=True)
-    assert np.einsum("ij,ij->i", normals[hit], outward).min() > 0.9
+    cos = np.einsum("ij,ij->i", normals[hit], outward)
+    assert 1 - cos.min() < 1.25 * 0.0473 and 1 - np.median(cos) < 1.25 * 0.00066
 
 
 @path

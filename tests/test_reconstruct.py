@@ -85,11 +85,16 @@ def test_without_a_ground_truth_mesh_canonical_ply_has_no_colours(bar, tmp_path)
 
 
 def test_the_error_scale_tells_1_5_mm_from_3_mm():
+    """Reversed viridis over 0-5 mm, red beyond: the five colours pinned to viridis's published table
+    (#fde725 at its top, #44bf70 at 0.7, #2a788e at 0.4, #440154 at its bottom), opaque."""
     c = reconstruct.error_colours(np.array([0.0, 1.5, 3.0, 5.0, 7.0])).astype(int)
     assert c.dtype == int and c.shape == (5, 4)
     assert np.abs(c[1, :3] - c[2, :3]).sum() > 100                   # green against teal on the 0-5 mm scale
-    assert len({tuple(x) for x in c[:4, :3]}) == 4
-    assert tuple(c[4, :3]) == (214, 39, 40)                           # beyond 5 mm: red, off the scale
+    assert [tuple(x) for x in c] == [(253, 231, 37, 255),             # 0 mm: yellow, on the surface
+                                     (68, 191, 112, 255),             # 1.5 mm: green
+                                     (42, 120, 142, 255),             # 3 mm: teal
+                                     (68, 1, 84, 255),                # 5 mm: purple, the top of the scale
+                                     (214, 39, 40, 255)]              # beyond 5 mm: red, off the scale
 
 
 def test_render_mesh_shades_and_interpolates_over_the_nearest_triangle():

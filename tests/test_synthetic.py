@@ -77,6 +77,26 @@ def test_flow_moves_visible_frame1_points_onto_the_frame2_surfaces():
     assert np.median(_distance_to_frame2_surfaces(scene, p1[mask])) > 1e-3   # without the flow: off the surface
 
 
+def _first_hit(scene: synthetic.Scene, frame: int, dirs: np.ndarray) -> np.ndarray:
+    """The smallest t > 0 at which camera `frame`'s ray centre + t dirs (`dirs` in that camera's
+    coordinates) meets a surface of the scene at that frame, inf where none: the planes' closed form and
+    trimesh's own (independent) ray/mesh intersector, not the generator's caster. (M,)"""
+    rot, origin = (np.eye(3), np.zeros(3)) if frame == 1 else scene.camera2
+    d = dirs @ rot.T                                                  # world directions
+    first = np.full(len(d), np.inf)
+    for plane in scene.planes:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (plane.offset - origin @ plane.normal) / (d @ plane.normal)
+        first = np.where((t > 0) & (t < first), t, first)
+    for mesh in scene.meshes:
+        r, tr = mesh.poses[frame - 1]
+        world = trimesh.Trimesh(mesh.vertices @ r.T + tr, mesh.faces, process=False)
+        locs, ray, _ = world.ray.intersects_location(np.tile(origin, (len(d), 1)), d, multiple_hits=True)
+        t = np.einsum("ij,ij->i", np.reshape(locs, (-1, 3)) - origin, d[ray]) / np.einsum("ij,ij->i", d[ray], d[ray])
+        np.minimum.at(first, ray[t > 0], t[t > 0])
+    return first
+
+
 def _random_rays(rng, n):
     u, v = rng.uniform(0, synthetic.WIDTH - 1, n), rng.uniform(0, synthetic.HEIGHT - 1, n)
     return synthetic._pixel_rays(u, v)
@@ -90,19 +110,7 @@ def test_cast_agrees_with_trimesh_ray_intersection(seed, frame):
     scene = synthetic.random_scene(rng)
     dirs = _random_rays(rng, 200)
     ours = synthetic.cast(scene, frame, dirs)
-    rot, origin = (np.eye(3), np.zeros(3)) if frame == 1 else scene.camera2
-    d_w = dirs @ rot.T
-    want = np.full(len(dirs), np.inf)
-    for plane in scene.planes:
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = (plane.offset - origin @ plane.normal) / (d_w @ plane.normal)
-        want = np.where((t > 0) & (t < want), t, want)
-    for mesh in scene.meshes:
-        r, tr = mesh.poses[frame - 1]
-        world = trimesh.Trimesh(mesh.vertices @ r.T + tr, mesh.faces, process=False)
-        locs, ray_idx, _ = world.ray.intersects_location(np.tile(origin, (len(dirs), 1)), d_w, multiple_hits=True)
-        t = ((np.reshape(locs, (-1, 3)) - origin) @ rot)[:, 2]                                # depth in the camera of `frame`
-        np.minimum.at(want, ray_idx, t)
+    want = _first_hit(scene, frame, dirs)          # the rays have depth 1 in the camera: t is the depth
     np.testing.assert_allclose(ours["t"], want, rtol=1e-7)
 
 
@@ -193,19 +201,31 @@ def _pixels(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return synthetic.CX + synthetic.FOCAL * points[:, 0] / z, synthetic.CY - synthetic.FOCAL * points[:, 1] / z
 
 
+def _hidden_in_frame2(scene: synthetic.Scene, moved: np.ndarray) -> np.ndarray:
+    """Whether something lies between camera 2 and each point `moved` (camera-2 coordinates) at frame 2:
+    a hit on the segment short of the point by more than 1e-6 of its length. (M,) bool."""
+    return _first_hit(scene, 2, moved) < 1 - 1e-6                   # t = 1 at the point itself
+
+
 def test_crop_keeps_the_central_window_of_both_frames_and_its_mask():
     u0, v0, w, h = synthetic.crop_window(0.5)
     assert (u0, v0, w, h) == (240, 135, 480, 270)
     assert synthetic.crop_window(1.0) == (0, 0, synthetic.WIDTH, synthetic.HEIGHT)
-    pair = synthetic.make_pair(np.random.default_rng(3), 2000, crop=0.5)
+    rng = np.random.default_rng(3)
+    scene = synthetic.random_scene(rng, 0.5)
+    pair = synthetic.make_pair(rng, 2000, scene=scene, crop=0.5)
     for key in ("points1", "points2"):
         u, v = _pixels(pair[key])
         assert (u > u0 - 0.5).all() and (u < u0 + w - 0.5).all()
         assert (v > v0 - 0.5).all() and (v < v0 + h - 0.5).all()
-    # Valid points land inside the window at frame 2; points that leave it are invalid.
-    u, v = _pixels(pair["points1"] + pair["flow"])
-    inside = (u >= u0 - 0.5) & (u < u0 + w - 0.5) & (v >= v0 - 0.5) & (v < v0 + h - 0.5)
-    assert not (pair["valid_mask1"] & ~inside).any()
+    # The mask both ways: a point is valid exactly when, at frame 2, it is in front of camera 2, inside
+    # the window, and nothing hides it; each invalid point is out of the window, behind the camera or hidden.
+    moved = pair["points1"] + pair["flow"]
+    u, v = _pixels(moved)
+    inside = (moved[:, 2] > 0) & (u >= u0 - 0.5) & (u < u0 + w - 0.5) & (v >= v0 - 0.5) & (v < v0 + h - 0.5)
+    hidden = _hidden_in_frame2(scene, moved)
+    assert (inside & hidden).sum() > 20 and (~inside).sum() > 20      # both reasons occur in this scene
+    np.testing.assert_array_equal(pair["valid_mask1"], inside & ~hidden)
     assert 0.3 < pair["valid_mask1"].mean() < 1.0
     # A narrower view samples the scene more densely: nearest-neighbour spacing shrinks.
     from scipy.spatial import cKDTree

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import builtins
 import errno
-import fcntl
 import io
 import json
 import os
@@ -981,16 +980,35 @@ def test_a_second_process_on_a_run_folder_is_refused(runs, tmp_path, capsys):
 
 
 def test_the_lock_goes_with_the_process(runs, tmp_path):
-    """A killed process's lock is released: the folder can be opened again."""
+    """A killed process's lock is released: a child process takes the folder's lock (its pid written
+    in, as a run does) and is killed with SIGKILL, no clean-up; the folder then opens again, its lock
+    file now naming this process."""
     import shutil
+    import signal
 
     run = Path(shutil.copytree(runs["done"], tmp_path / "run"))
-    fd = os.open(run / ".lock", os.O_RDWR | os.O_CREAT)
-    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    os.close(fd)  # as the kernel does when the holder dies
-    cfg = TrainConfig.from_dict(json.loads((run / "config.json").read_text()))
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import fcntl, os, time
+        fd = os.open({str(run / ".lock")!r}, os.O_RDWR | os.O_CREAT)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        print("locked", flush=True)
+        time.sleep(600)
+    """)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        cfg = TrainConfig.from_dict(json.loads((run / "config.json").read_text()))
+        with pytest.raises(ValueError, match="in use by another process"):
+            open_run_folder(cfg, run, False)                          # alive: refused
+    finally:
+        holder.kill()
+        holder.wait()
+    assert holder.returncode == -signal.SIGKILL
+    assert (run / ".lock").read_text().strip() == str(holder.pid)     # the dead holder's pid is still there
     with open_run_folder(cfg, run, False) as folder:
         assert folder.path == run
+        assert (run / ".lock").read_text().strip() == str(os.getpid())
 
 
 def test_a_start_that_never_finished_an_epoch_is_started_afresh(runs, ft3d, tmp_path):
