@@ -11,10 +11,19 @@ those are not bad input here (PROTOCOL.md, "Bad input").
 """
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
 from .cases import GRADIENTS, flows, lattice, rng_for, unit_rows
 from .store import load_weights
+
+
+def naming(arg: str) -> str:
+    """The regular expression of a message that names `arg`: the name whole, not inside a longer one
+    (``k`` names the argument in "k must be at least 1", not in "kind" or "pick k_max"; ``--npoints``
+    not in "--npoints-max"). For ``pytest.raises(ValueError, match=naming(arg))`` and `re.search`."""
+    return rf"(?<![\w-]){re.escape(arg)}(?![\w-])"
 
 
 def _valid() -> dict[str, dict]:

@@ -10,7 +10,7 @@ import re
 import pytest
 
 from . import port
-from .bad_inputs import bad_inputs
+from .bad_inputs import bad_inputs, naming
 
 
 @pytest.mark.parametrize("fn, label, kwargs, arg", [
@@ -21,7 +21,7 @@ def test_bad_input_raises_value_error(fn, label, kwargs, arg):
     try:
         out = f(**kwargs)
     except ValueError as exc:
-        if not re.search(rf"\b{re.escape(arg)}\b", str(exc)):
+        if not re.search(naming(arg), str(exc)):
             pytest.fail(f"{fn}({label}): raised ValueError {str(exc)!r}, which does not name the argument {arg!r}",
                         pytrace=False)
         return

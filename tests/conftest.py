@@ -6,10 +6,15 @@ examples, so CI is repeatable on a noisy 2-core machine; `dev` (the default) exp
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, settings
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:          # `pytest tests/FILE` (the console script) does not put the root there,
+    sys.path.insert(0, str(ROOT))      # `python -m pytest` does: both can then import `conformance` and `benchmarks`
 
 settings.register_profile(
     "ci", derandomize=True, deadline=None, max_examples=20, print_blob=True,
@@ -18,7 +23,6 @@ settings.register_profile(
 settings.register_profile("dev", deadline=None, max_examples=40, suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "dev"))
 
-ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
 
 
@@ -34,9 +38,11 @@ def shared_data_path(*parts: str) -> Path:
     return path
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def shared_data():
-    """The `shared_data_path` helper as a fixture: ``shared_data("7scenes", "frame-000000.depth.png")``."""
+    """The `shared_data_path` helper as a fixture: ``shared_data("7scenes", "frame-000000.depth.png")``.
+    Test files take it as this fixture and import nothing from conftest (``from tests.conftest import``
+    fails under ``pytest FILE`` without the root on sys.path, and loads this file a second time with it)."""
     return shared_data_path
 
 

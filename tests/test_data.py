@@ -10,6 +10,7 @@ from hypothesis import given, settings, strategies as st
 
 import fast
 import fast.data.datasets
+from conformance.bad_inputs import naming
 from fast.data.datasets import KITTI, FlyingThings3D, cached_normals, full_cloud_normals, load_pair
 
 
@@ -151,11 +152,11 @@ def test_split_layouts(tmp_path):
     assert len(FlyingThings3D(flat, npoints=50, split="all", cache_dir=tmp_path)) == 3
     files = sorted(flat.glob("*.npz"))[:1]
     assert FlyingThings3D(files, npoints=50, cache_dir=tmp_path).files == files
-    with pytest.raises(ValueError, match="root"):
+    with pytest.raises(ValueError, match=naming("root")):
         FlyingThings3D(tmp_path / "missing", npoints=50)
-    with pytest.raises(ValueError, match="split"):
+    with pytest.raises(ValueError, match=naming("split")):
         FlyingThings3D(flat, split="val")
-    with pytest.raises(ValueError, match="npoints"):
+    with pytest.raises(ValueError, match=naming("npoints")):
         FlyingThings3D(flat, npoints=0)
 
 
@@ -271,7 +272,7 @@ def test_check_files_leaves_out_bad_files_with_one_warning(ft3d_dir, tmp_path):
 
 def test_index_out_of_range(ft3d_dir, tmp_path):
     ds = FlyingThings3D(ft3d_dir, npoints=10, cache_dir=tmp_path, split="all")
-    with pytest.raises(ValueError, match="index"):
+    with pytest.raises(ValueError, match=naming("index")):
         ds[3]
     assert ds[-1]["index"] == 2
 

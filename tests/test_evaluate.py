@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from conformance.bad_inputs import naming
 from fast.evaluate import detect_format, load_state_strict, main
 from fast.flownet3d import FlowNet3D, FlowNet3DConfig
 from fast.inference import predict_flow
@@ -157,7 +158,7 @@ def test_scale_multiplies_inputs_and_divides_the_flow():
     assert torch.allclose(out, torch.tensor([0.5, 0.25, 2.0], dtype=torch.float64).expand(2, 50, 3))
     # a model that is equivariant to scaling gives the same flow at any scale
     assert torch.allclose(predict_flow(Relative(), pc1, pc2, scale=(3.0, 0.2, 7.0)), predict_flow(Relative(), pc1, pc2))
-    with pytest.raises(ValueError, match="scale"):
+    with pytest.raises(ValueError, match=naming("scale")):
         predict_flow(Relative(), pc1, pc2, scale=(1.0, -1.0, 1.0))
 
 

@@ -6,6 +6,7 @@ import pytest
 
 import fast
 import reference
+from conformance.bad_inputs import naming
 
 PATHS = {"reference": reference, "fast": fast}
 rng = np.random.default_rng(0)
@@ -85,15 +86,15 @@ def test_bad_input_raises_value_error_naming_the_argument(path, case):
     name, good, arg, bad, word = case
     fn = getattr(PATHS[path], name)
     fn(**good)                                        # the good call works
-    with pytest.raises(ValueError, match=word):
+    with pytest.raises(ValueError, match=naming(word)):
         fn(**{**good, arg: bad})
 
 
 def test_fast_rejects_mismatched_batches():
     import torch
-    with pytest.raises(ValueError, match="gt"):
+    with pytest.raises(ValueError, match=naming("gt")):
         fast.l2_loss(torch.zeros(2, 5, 3), torch.zeros(3, 5, 3))
-    with pytest.raises(ValueError, match="queries"):
+    with pytest.raises(ValueError, match=naming("queries")):
         fast.knn(torch.zeros(2, 5, 3), torch.zeros(3, 4, 3), 2)
-    with pytest.raises(ValueError, match="mask"):
+    with pytest.raises(ValueError, match=naming("mask")):
         fast.l2_loss(torch.zeros(2, 5, 3), torch.zeros(2, 5, 3), torch.ones(3, 5, dtype=torch.bool))

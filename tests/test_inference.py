@@ -9,6 +9,7 @@ import pytest
 import torch
 
 import fast
+from conformance.bad_inputs import naming
 from fast.flownet3d import FlowNet3D, FlowNet3DConfig, save_weights
 from fast.inference import default_npoints, load_model, predict_flow
 from reference.flownet3d_config import read_weights_npz
@@ -189,7 +190,7 @@ def test_scale_is_undone_on_the_flow():
     got = predict_flow(model, pc, pc, scale=0.5)                   # one factor = all three axes
     np.testing.assert_allclose(got, np.sin(pc * 0.5) * [0.5, -1.0, 2.0] / 0.5, rtol=1e-6)
     np.testing.assert_allclose(predict_flow(model, pc, pc, scale=(0.5, 0.5, 0.5)), got)
-    with pytest.raises(ValueError, match="scale"):
+    with pytest.raises(ValueError, match=naming("scale")):
         predict_flow(model, pc, pc, scale=(1.0, 2.0))
 
 

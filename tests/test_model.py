@@ -17,6 +17,7 @@ from hypothesis import given, settings, strategies as st
 
 import reference
 import reference.flownet3d as rf
+from conformance.bad_inputs import naming
 from fast.flownet3d import (
     FeaturePropagation, FlowEmbedding, FlowHead, FlowNet3D, FlowNet3DConfig, Grouped, SetAbstraction, SetUpConv,
     SharedMLP,
@@ -315,7 +316,7 @@ def test_bn_momentum_schedule_is_flownet3d_s():
     model = FlowNet3D(FlowNet3DConfig.small("xyz"))
     model.set_bn_momentum(0.25)
     assert {m.momentum for m in model.modules() if isinstance(m, torch.nn.BatchNorm1d)} == {0.25}
-    with pytest.raises(ValueError, match="samples_seen"):
+    with pytest.raises(ValueError, match=naming("samples_seen")):
         bn_momentum_at(-1)
 
 
@@ -406,7 +407,7 @@ def test_config_defaults_are_the_papers_and_round_trip():
     (dict(sa_npoints=(2, 2, 2, 2), embedding_k=1, upconv_k=1), "sa_npoints"),
 ])
 def test_bad_config_raises_naming_the_field(change, field):
-    with pytest.raises(ValueError, match=field):
+    with pytest.raises(ValueError, match=naming(field)):
         dataclasses.replace(FlowNet3DConfig.small(), **change)
 
 

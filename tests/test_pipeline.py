@@ -10,11 +10,11 @@ from hypothesis import strategies as st
 
 import fast.pipeline as fp
 import reference.pipeline as rp
+from conformance.bad_inputs import naming
 from fast.data.frames import open_frames
 from fast.flownet3d import FlowNet3D, FlowNet3DConfig, save_weights
 from fast.data.sequences import generate_sequence
 from reference.flownet3d_config import read_weights_npz
-from tests.conftest import shared_data_path
 
 SMALL = rp.PipelineConfig(volume=24, voxel_size=0.016, baseline_iterations=2, npoints=1024)
 STEP = 8  # 80 x 60 pixels
@@ -155,8 +155,8 @@ def test_automatic_scale_gives_the_object_an_8_m_extent():
     ("deepdeform_seq017", "300:600", rp.PipelineConfig(volume=24, voxel_size=0.1, baseline_iterations=3,
                                                         baseline_step=0.01, icp_max_distance=0.2), 16),
 ])
-def test_runs_on_real_data_and_the_refinement_energy_falls(name, ids, config, step):
-    frames = open_frames(shared_data_path(name), frames=ids)
+def test_runs_on_real_data_and_the_refinement_energy_falls(name, ids, config, step, shared_data):
+    frames = open_frames(shared_data(name), frames=ids)
     d0, K = fp.downsample(torch.from_numpy(frames.masked_depth(frames.ids[0])), torch.from_numpy(frames.K), step)
     d1, _ = fp.downsample(torch.from_numpy(frames.masked_depth(frames.ids[1])), torch.from_numpy(frames.K), step)
     rec = fp.Reconstruction(K.numpy(), *d0.shape, config)
@@ -177,18 +177,18 @@ def test_bad_input_names_the_argument(arm):
     for kwargs, name in (({"volume": 1}, "volume"), ({"baseline": "dynamicfusion"}, "baseline"),
                          ({"scale": (1, -2, 3)}, "scale"), ({"scale": (1, 2)}, "scale"),
                          ({"refine_iterations": -1}, "refine_iterations"), ({"voxel_size": 0}, "voxel_size")):
-        with pytest.raises(ValueError, match=name):
+        with pytest.raises(ValueError, match=naming(name)):
             rp.PipelineConfig(**kwargs)
     d0, K, _ = _frame(arm, 0)
     for mod in (rp, fp):
         rec = mod.Reconstruction(K, *d0.shape, SMALL)
         with pytest.raises(ValueError, match="before first_frame"):
             rec.process_frame(d0)
-        with pytest.raises(ValueError, match="depth"):
+        with pytest.raises(ValueError, match=naming("depth")):
             rec.first_frame(d0[:-1])
-        with pytest.raises(ValueError, match="depth"):
+        with pytest.raises(ValueError, match=naming("depth")):
             rec.first_frame(np.full(d0.shape, np.nan))
         with pytest.raises(ValueError, match="no valid pixel"):
             rec.first_frame(np.zeros(d0.shape))
-    with pytest.raises(ValueError, match="canonical_targets"):
+    with pytest.raises(ValueError, match=naming("canonical_targets")):
         rp.oracle_flow(np.zeros((3, 3)))(np.zeros((4, 3)), None, None)

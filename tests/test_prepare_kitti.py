@@ -6,7 +6,6 @@ import png
 import pytest
 from PIL import Image
 
-from conftest import shared_data_path
 from fast.data import KITTI
 from fast.data import prepare_kitti as pk
 from fast.data.io import read_png
@@ -122,8 +121,8 @@ def test_fit_ground_plane_finds_a_tilted_road():
 
 
 @pytest.fixture(scope="module")
-def kitti_sample():
-    return shared_data_path("kitti_sf2015")
+def kitti_sample(shared_data):
+    return shared_data("kitti_sf2015")
 
 
 def test_16bit_rgb_flow_png_keeps_all_bits(kitti_sample):

@@ -12,6 +12,7 @@ import torch
 import fast
 import reference
 from recon_scenes import camera, sphere_tsdf
+from conformance.bad_inputs import naming
 
 K = camera(8, 10)
 DEPTH = np.full((8, 10), 0.5)
@@ -111,7 +112,7 @@ def test_bad_input_names_the_argument(impl, name, good, arg, bad):
             kwargs[arg] = torch.from_numpy(bad)                        # integer tensors must fail too
         kwargs = {k: _fast_arg(v) for k, v in kwargs.items()}
     fn = getattr(reference if impl == "reference" else fast, name)
-    with pytest.raises(ValueError, match=arg):
+    with pytest.raises(ValueError, match=naming(arg)):
         fn(**kwargs)
 
 

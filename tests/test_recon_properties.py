@@ -17,6 +17,7 @@ from hypothesis import given, settings, strategies as st
 import fast
 import reference
 from recon_scenes import camera, plane_depth, pose, sphere_depth, sphere_tsdf, sphere_volume_setup
+from conformance.bad_inputs import naming
 
 PATHS = {
     "reference": lambda f, *a, **k: getattr(reference, f)(*a, **k),
@@ -132,9 +133,9 @@ def test_integration_flags_are_checked():
     F, W = fast.empty_volume((4, 4, 4))
     K = camera(8, 8, f=8.0)
     for name, bad in (("inplace", 1), ("cull", "yes")):
-        with pytest.raises(ValueError, match=name):
+        with pytest.raises(ValueError, match=naming(name)):
             fast.integrate_tsdf(F, W, torch.ones(8, 8), K, np.eye(4), np.zeros(3), 0.1, **{name: bad})
-    with pytest.raises(ValueError, match="inplace"):
+    with pytest.raises(ValueError, match=naming("inplace")):
         fast.integrate_tsdf(F, F, torch.ones(8, 8), K, np.eye(4), np.zeros(3), 0.1, inplace=True)
 
 
@@ -296,7 +297,7 @@ def test_icp_recovers_a_known_rigid_motion(impl, seed, angle, shift):
 @path
 def test_icp_with_too_few_matches_is_an_error(impl):
     dst, normals = _icp_scene(0)
-    with pytest.raises(ValueError, match="max_distance"):
+    with pytest.raises(ValueError, match=naming("max_distance")):
         PATHS[impl]("point_to_plane_icp", dst + 5.0, dst, normals, max_distance=0.1)
 
 

@@ -12,14 +12,14 @@ import torch
 
 import fast
 import reference
-from conftest import shared_data_path
+from conformance.bad_inputs import naming
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def seven_scenes():
-    root = shared_data_path("7scenes")
+def seven_scenes(shared_data):
+    root = shared_data("7scenes")
     K = fast.read_intrinsics(root / "camera-intrinsics.txt")
     depths = [fast.read_depth(root / f"frame-00000{i}.depth.png") for i in range(3)]
     poses = [fast.read_pose(root / f"frame-00000{i}.pose.txt") for i in range(3)]
@@ -44,16 +44,16 @@ def subsampled_cloud(depth, K, stride=6):
     return reference.depth_to_points(sparse, K, np.eye(4))
 
 
-def test_readers_on_the_shared_layouts():
-    K, depths, poses = seven_scenes()
+def test_readers_on_the_shared_layouts(shared_data):
+    K, depths, poses = seven_scenes(shared_data)
     assert np.allclose(K, [[585, 0, 320], [0, 585, 240], [0, 0, 1]])
     assert depths[0].shape == (480, 640) and 0.3 < np.median(depths[0][depths[0] > 0]) < 5.0   # metres
-    snoopy = shared_data_path("snoopy")
+    snoopy = shared_data("snoopy")
     assert np.allclose(fast.read_intrinsics(snoopy / "snoopy_calib.txt"), [[517, 0, 320], [0, 517, 240], [0, 0, 1]])
     mask = fast.read_mask(snoopy / "snoopy_omask_000050.png")
     depth = fast.read_depth(snoopy / "snoopy_depth_000050.png")
     assert mask.dtype == bool and mask.shape == depth.shape and 0 < mask.mean() < 0.5
-    deform = shared_data_path("deepdeform_seq017")
+    deform = shared_data("deepdeform_seq017")
     assert np.allclose(fast.read_intrinsics(deform / "intrinsics.txt"),
                        [[575.548, 0, 323.172], [0, 577.46, 236.417], [0, 0, 1]])
 
@@ -63,14 +63,14 @@ def test_depth_png_round_trip(tmp_path):
     depth[0, 0] = 0.0
     fast.write_depth(tmp_path / "d.png", depth)
     np.testing.assert_allclose(fast.read_depth(tmp_path / "d.png"), depth, atol=1e-12)
-    with pytest.raises(ValueError, match="depth"):
+    with pytest.raises(ValueError, match=naming("depth")):
         fast.write_depth(tmp_path / "bad.png", -depth - 1)
 
 
 @pytest.mark.parametrize("frame", [1, 2])
-def test_icp_recovers_the_ground_truth_relative_pose_as_well_as_open3d(frame, record_property):
+def test_icp_recovers_the_ground_truth_relative_pose_as_well_as_open3d(frame, record_property, shared_data):
     o3d = pytest.importorskip("open3d")
-    K, depths, poses = seven_scenes()
+    K, depths, poses = seven_scenes(shared_data)
     dst = subsampled_cloud(depths[0], K)
     src = subsampled_cloud(depths[frame], K)
     normals = reference.estimate_normals(dst, k=16)
@@ -99,9 +99,9 @@ def test_icp_recovers_the_ground_truth_relative_pose_as_well_as_open3d(frame, re
     assert np.abs(T_fast - T_ref).max() < 1e-9
 
 
-def test_tsdf_fusion_mesh_is_within_a_voxel_of_open3d():
+def test_tsdf_fusion_mesh_is_within_a_voxel_of_open3d(shared_data):
     o3d = pytest.importorskip("open3d")
-    K, depths, poses = seven_scenes()
+    K, depths, poses = seven_scenes(shared_data)
     n, vs = 64, 0.03
     origin = poses[0][:3, :3] @ np.array([0.0, 0.0, 1.6]) + poses[0][:3, 3] - (n - 1) / 2 * vs
     F, W = reference.empty_volume((n, n, n))

@@ -15,7 +15,6 @@ import trimesh
 from fast import reconstruct
 from fast.flownet3d import FlowNet3D, FlowNet3DConfig, save_weights
 from fast.data.sequences import generate_sequence
-from tests.conftest import shared_data_path
 
 SMALL = ["--volume", "24", "--voxel", "0.016", "--downsample", "8", "--no-progress", "--baseline-iterations", "2"]
 
@@ -163,7 +162,7 @@ def test_bad_requests_are_reported(bar, tmp_path, capsys, argv, message):
     assert message in capsys.readouterr().err
 
 
-def test_oracle_on_data_without_flow_is_an_error(tmp_path, capsys):
-    snoopy = shared_data_path("snoopy")
+def test_oracle_on_data_without_flow_is_an_error(tmp_path, capsys, shared_data):
+    snoopy = shared_data("snoopy")
     assert reconstruct.main([str(snoopy), "--flow", "oracle", "--out", str(tmp_path), *SMALL]) == 2
     assert "no flow/ folder" in capsys.readouterr().err

@@ -11,10 +11,10 @@ from hypothesis import given
 from hypothesis import strategies as st
 from PIL import Image
 
+from conformance.bad_inputs import naming
 from fast.data import frames as fr
 from fast.data import sequences as sq
 from fast.data.io import read_calibration, read_depth, write_depth
-from tests.conftest import shared_data_path
 
 
 @pytest.fixture(scope="module")
@@ -94,13 +94,13 @@ def test_cast_mesh_matches_the_analytic_plane_depth(tilt, z0, shift):
 
 
 def test_bad_generator_arguments_name_the_argument(tmp_path):
-    with pytest.raises(ValueError, match="shape"):
+    with pytest.raises(ValueError, match=naming("shape")):
         sq.generate_sequence(tmp_path, "teapot", "bend")
-    with pytest.raises(ValueError, match="motion"):
+    with pytest.raises(ValueError, match=naming("motion")):
         sq.generate_sequence(tmp_path, "arm", "jump")
-    with pytest.raises(ValueError, match="frames"):
+    with pytest.raises(ValueError, match=naming("frames")):
         sq.generate_sequence(tmp_path, "arm", "bend", frames=1)
-    with pytest.raises(ValueError, match="noise_std"):
+    with pytest.raises(ValueError, match=naming("noise_std")):
         sq.generate_sequence(tmp_path, "arm", "bend", noise_std=-1.0)
 
 
@@ -111,12 +111,12 @@ def test_depth_png_round_trip_keeps_millimetres(tmp_path):
     d = np.random.default_rng(0).integers(0, 65535, (5, 7)) / 1000.0
     write_depth(tmp_path / "d.png", d)
     np.testing.assert_array_equal(read_depth(tmp_path / "d.png"), d)
-    with pytest.raises(ValueError, match="depth"):
+    with pytest.raises(ValueError, match=naming("depth")):
         write_depth(tmp_path / "e.png", np.full((2, 2), np.nan))
 
 
-def test_reads_the_killingfusion_snoopy_layout():
-    frames = fr.open_frames(shared_data_path("snoopy"))
+def test_reads_the_killingfusion_snoopy_layout(shared_data):
+    frames = fr.open_frames(shared_data("snoopy"))
     assert frames.layout == "killingfusion" and frames.ids == [50, 51] and frames.has_masks
     np.testing.assert_array_equal(frames.K, [[517, 0, 320], [0, 517, 240], [0, 0, 1]])
     d, m = frames.depth(50), frames.mask(50)
@@ -125,12 +125,12 @@ def test_reads_the_killingfusion_snoopy_layout():
     assert np.all(frames.masked_depth(50)[~m] == 0)
 
 
-def test_reads_the_deepdeform_layout_with_a_4x4_matrix():
-    frames = fr.open_frames(shared_data_path("deepdeform_seq017"), frames="300:600")
+def test_reads_the_deepdeform_layout_with_a_4x4_matrix(shared_data):
+    frames = fr.open_frames(shared_data("deepdeform_seq017"), frames="300:600")
     assert frames.layout == "folder" and frames.ids == [300, 600] and not frames.has_masks
     np.testing.assert_allclose(frames.K[[0, 1, 0, 1], [0, 1, 2, 2]], [575.548, 577.46, 323.172, 236.417])
     assert frames.color(300).shape == (480, 640, 3)
-    assert fr.open_frames(shared_data_path("deepdeform_seq017"), frames="301:").ids == [600]
+    assert fr.open_frames(shared_data("deepdeform_seq017"), frames="301:").ids == [600]
 
 
 def test_infinitam_calibration_gives_the_depth_camera_size_and_k(tmp_path):
@@ -159,7 +159,7 @@ def test_frame_ranges_are_inclusive_ids():
     assert fr.parse_frame_range("50:51") == (50, 51, 1)
     assert fr.parse_frame_range(":9:2") == (None, 9, 2)
     for bad in ("5", "a:b", "9:3", "1:5:0"):
-        with pytest.raises(ValueError, match="frames"):
+        with pytest.raises(ValueError, match=naming("frames")):
             fr.parse_frame_range(bad)
 
 

@@ -8,6 +8,7 @@ import pytest
 import trimesh
 from hypothesis import given, settings, strategies as st
 
+from conformance.bad_inputs import naming
 from fast.data import synthetic
 from fast.data import FlyingThings3D, load_pair
 
@@ -192,7 +193,7 @@ def test_cli_writes_the_set_and_rejects_bad_arguments(tmp_path, capsys):
                                           ({"npoints": 10**7}, "npoints")])
 def test_generate_rejects_bad_arguments(tmp_path, kwargs, name):
     args = {"n_train": 1, "n_test": 0, "seed": 0, "npoints": 100} | kwargs
-    with pytest.raises(ValueError, match=name):
+    with pytest.raises(ValueError, match=naming(name)):
         synthetic.generate(tmp_path, **args)
 
 
@@ -237,5 +238,5 @@ def test_crop_keeps_the_central_window_of_both_frames_and_its_mask():
 
 @pytest.mark.parametrize("crop", [0.0, -0.5, 1.5, "half", True])
 def test_crop_out_of_range_is_a_value_error(crop):
-    with pytest.raises(ValueError, match="crop"):
+    with pytest.raises(ValueError, match=naming("crop")):
         synthetic.make_pair(np.random.default_rng(0), 100, crop=crop)

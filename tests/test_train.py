@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from conformance.bad_inputs import naming
 from fast.flownet3d import FlowNet3D
 from fast.train import QUICK, TrainConfig, bn_momentum, lr_factor, main, verdict
 
@@ -162,7 +163,7 @@ def test_bad_options_are_errors_naming_the_option(args, option, tmp_path, capsys
 
 
 def test_config_validation_and_round_trip():
-    with pytest.raises(ValueError, match="--lr-min"):
+    with pytest.raises(ValueError, match=naming("--lr-min")):
         TrainConfig(lr=1e-4, lr_min=1e-3)
     with pytest.raises(ValueError, match="training config has unknown keys \\['lerning_rate'\\]"):
         TrainConfig.from_dict({"lerning_rate": 1e-3})

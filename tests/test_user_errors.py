@@ -27,6 +27,7 @@ import torch
 
 import fast
 import reference
+from conformance.bad_inputs import naming
 from fast import _files
 from fast.data import datasets, frames, prepare_kitti, sequences, synthetic
 from fast.data import io as fio
@@ -252,7 +253,7 @@ def test_float16_normals_are_computed_as_knn_accepts_them():
 
 @pytest.mark.parametrize("scale", [float("inf"), 0.0, -1.0, float("nan")])
 def test_read_depth_refuses_a_depth_scale(frames_dir, scale):
-    with pytest.raises(ValueError, match="depth_scale"):
+    with pytest.raises(ValueError, match=naming("depth_scale")):
         fio.read_depth(frames_dir / "depth" / "000000.png", depth_scale=scale)
 
 
