@@ -1,14 +1,9 @@
 """Results-file helpers: regeneration keeps the hand-written `## Findings` part; plot_runs reads run CSVs."""
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from benchmarks._results import write_keeping_findings  # noqa: E402
+from benchmarks._results import write_keeping_findings
 
 
 def test_regeneration_replaces_the_measured_part_and_keeps_the_findings(tmp_path):

@@ -6,19 +6,14 @@ that the suite's failure message names that convention.
 """
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import reference  # noqa: E402
-from conformance import diagnose  # noqa: E402
-from conformance.compare import compare  # noqa: E402
-from conformance.store import load_all  # noqa: E402
-from conformance.tolerances import tolerance  # noqa: E402
+import reference
+from conformance import diagnose
+from conformance.compare import compare
+from conformance.store import load_all
+from conformance.tolerances import tolerance
 
 CASES = {(c.function, c.name): c for c in load_all()}
 
@@ -41,7 +36,8 @@ def test_integration_half_a_voxel_off_is_named():
 
 
 def test_integration_along_the_ray_is_named():
-    o3d_port = pytest.importorskip("conformance.ports.open3d_port")
+    pytest.importorskip("open3d", exc_type=ImportError)   # the test-only library, absent or unusable; the port is ours
+    from conformance.ports import open3d_port as o3d_port
     kw = CASES[("integrate_tsdf", "narrow_band")].kwargs
     msg = _message("integrate_tsdf", "narrow_band", o3d_port.integrate_tsdf(**kw))
     assert "it matches the TSDF measured along the ray" in msg and "(on every voxel)" in msg, msg
@@ -58,7 +54,7 @@ def test_mesh_half_a_voxel_off_and_reversed_winding_are_named():
 
 
 def test_mesh_of_the_cubes_below_the_observed_ones_is_named():
-    broken = pytest.importorskip("conformance.broken_ports.mesh_mask_lower_corner")
+    from conformance.broken_ports import mesh_mask_lower_corner as broken
     kw = CASES[("extract_mesh", "sphere")].kwargs
     msg = _message("extract_mesh", "sphere", broken.extract_mesh(**kw))
     assert "the cubes one voxel below the observed ones" in msg, msg

@@ -11,10 +11,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from conformance.ports import PORTS, table
 
-from conformance.ports import PORTS, table  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_committed_table_lists_every_adapter_and_every_cause():
