@@ -8,6 +8,7 @@ from hypothesis import given, strategies as st
 
 import fast
 import reference
+from inputs import clouds, masks, vectors
 
 H = 1e-6
 
@@ -67,10 +68,26 @@ def test_reference_grad_equals_finite_differences(name, seed, n):
     np.testing.assert_allclose(grad(**args), central_fd(f, args["pred"]), rtol=1e-5, atol=1e-7)
 
 
+@st.composite
+def grid_flows(draw):
+    """`flows`' arguments built structurally (tests/inputs.py): flows on a grid (zero ground truth,
+    exact predictions, repeated rows on purpose), clouds on a grid (a warped point equidistant from two
+    frame-2 points: both paths take the lower index)."""
+    n = draw(st.integers(1, 30))
+    n2 = n + draw(st.integers(0, 5))
+    gt = draw(vectors(n))
+    normals2 = draw(vectors(n2, limit=4, step=1.0).filter(lambda v: np.all(np.abs(v).sum(axis=1) > 0)))
+    return dict(pc1=draw(clouds(n=n)), pred=0.05 * (gt + draw(vectors(n, limit=16))), gt=0.05 * gt,
+                pc2=draw(clouds(n=n2)), normals2=normals2 / np.linalg.norm(normals2, axis=1, keepdims=True),
+                mask=draw(masks(n)))
+
+
 @pytest.mark.parametrize("name", list(LOSSES))
-@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 40))
-def test_fast_autograd_equals_reference_grad(name, seed, n):
-    base, args = call_args(name, flows(seed, n))
+@given(kw=grid_flows())
+def test_fast_autograd_equals_reference_grad(name, kw):
+    """Away from finite differences' need for smooth inputs, on structured ones: autograd of the fast
+    path == the reference's hand-written gradient."""
+    base, args = call_args(name, kw)
     targs = {k: (torch.from_numpy(v) if isinstance(v, np.ndarray) else v) for k, v in args.items()}
     targs["pred"] = targs["pred"].clone().requires_grad_(True)
     value = getattr(fast, base)(**targs)

@@ -4,10 +4,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, strategies as st
+from hypothesis import given, settings, strategies as st
 
 import fast
 import reference
+from inputs import clouds
 
 PATHS = {"reference": reference, "fast": fast}
 
@@ -139,11 +140,14 @@ def test_ball_query_indices_within_radius_in_index_order(path, seed, radius, nsa
 
 
 @pytest.mark.parametrize("path", PATHS)
-@given(seed=st.integers(0, 2**32 - 1), k=st.integers(1, 30))
-def test_knn_distances_ascend_and_are_true_distances(path, seed, k):
-    mod, rng = PATHS[path], np.random.default_rng(seed)
-    pts, q = rng.uniform(size=(30, 3)), rng.uniform(size=(8, 3))
+@settings(max_examples=60)                     # cheap: a few ms an example
+@given(pts=clouds(1, 30), q=clouds(1, 8, span=1.25), data=st.data())
+def test_knn_distances_ascend_and_are_true_distances(path, pts, q, data):
+    """On grid clouds (duplicates and equidistant points on purpose): ascending, true distances, the
+    k-th is the k-th smallest, and the indices are k distinct points."""
+    mod, k = PATHS[path], data.draw(st.integers(1, len(pts)), label="k")
     dist, idx = as_np(mod.knn(pts, q, k))
+    assert all(len(set(row)) == k for row in idx.tolist())
     assert np.all(np.diff(dist, axis=1) >= 0)
     np.testing.assert_allclose(dist, np.linalg.norm(pts[idx] - q[:, None], axis=-1), rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(dist[:, -1], np.sort(np.linalg.norm(q[:, None] - pts[None], axis=-1))[:, k - 1],

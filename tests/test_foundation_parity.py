@@ -19,62 +19,50 @@ from hypothesis import given, strategies as st
 
 import fast
 import reference
+from inputs import clouds, masks, vectors
 
 TOL = {torch.float64: 1e-9, torch.float32: 2e-4}   # relative/absolute tolerance per dtype
 
 
 # ---------------------------------------------------------------------------------------------- inputs
-def cloud(rng: np.random.Generator, n: int, scale: float = 1.0) -> np.ndarray:
-    """n distinct points: a jittered lattice, shuffled (no duplicates, ties improbable)."""
-    side = int(np.ceil(n ** (1 / 3))) + 1
-    grid = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3).astype(float)
-    pts = grid[rng.permutation(len(grid))[:n]] + rng.uniform(-0.35, 0.35, size=(n, 3))
-    return pts * scale / side
-
-
-seeds = st.integers(0, 2**32 - 1)
-
-
+# Built structurally (tests/inputs.py): sizes and grid coordinates drawn one by one, so a failure
+# shrinks to a small cloud; ties and duplicates on purpose (exact on the grid).
 @st.composite
 def fps_inputs(draw):
-    rng = np.random.default_rng(draw(seeds))
-    n = draw(st.integers(2, 80))
+    n = draw(st.integers(2, 60))
     npoint = draw(st.integers(1, n))
-    return [dict(points=cloud(rng, n), npoint=npoint) for _ in range(2)]
+    return [dict(points=draw(clouds(n=n)), npoint=npoint) for _ in range(2)]
 
 
 @st.composite
 def ball_inputs(draw):
-    rng = np.random.default_rng(draw(seeds))
-    n, m = draw(st.integers(1, 80)), draw(st.integers(1, 20))
-    radius, nsample = draw(st.floats(0.05, 0.8)), draw(st.integers(1, 12))
-    out = []
-    for _ in range(2):
-        pts = cloud(rng, n)
-        out.append(dict(points=pts, centers=rng.uniform(-0.1, 1.1, size=(m, 3)), radius=radius, nsample=nsample))
-    return out
+    n, m = draw(st.integers(1, 60)), draw(st.integers(1, 12))
+    radius = draw(st.integers(1, 16)) / 16                   # on the grid: points at exactly the radius
+    nsample = draw(st.integers(1, 12))
+    return [dict(points=draw(clouds(n=n)), centers=draw(clouds(n=m, span=1.25)), radius=radius, nsample=nsample)
+            for _ in range(2)]
 
 
 @st.composite
 def knn_inputs(draw):
-    rng = np.random.default_rng(draw(seeds))
-    n, m = draw(st.integers(1, 80)), draw(st.integers(1, 20))
+    n, m = draw(st.integers(1, 60)), draw(st.integers(1, 12))
     k = draw(st.integers(1, n))
-    return [dict(points=cloud(rng, n), queries=rng.uniform(0, 1, size=(m, 3)), k=k) for _ in range(2)]
+    return [dict(points=draw(clouds(n=n)), queries=draw(clouds(n=m, span=1.25)), k=k) for _ in range(2)]
 
 
 @st.composite
 def interp_inputs(draw):
-    rng = np.random.default_rng(draw(seeds))
-    n, m, c = draw(st.integers(3, 60)), draw(st.integers(1, 20)), draw(st.integers(1, 5))
+    n, m, c = draw(st.integers(3, 40)), draw(st.integers(1, 12)), draw(st.integers(1, 4))
     power = draw(st.sampled_from([1.0, 2.0, 3.0]))
-    return [dict(known=cloud(rng, n), known_feats=rng.normal(size=(n, c)), unknown=rng.uniform(0, 1, size=(m, 3)),
-                 power=power) for _ in range(2)]
+    return [dict(known=draw(clouds(n=n, distinct=True)), known_feats=draw(st.lists(
+                 st.lists(st.integers(-8, 8), min_size=c, max_size=c), min_size=n, max_size=n).map(
+                 lambda rows: np.array(rows, dtype=np.float64) / 4)),
+                 unknown=draw(clouds(n=m, span=1.25)), power=power) for _ in range(2)]
 
 
 @st.composite
 def normals_inputs(draw):
-    rng = np.random.default_rng(draw(seeds))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     n = draw(st.integers(8, 80))
     k = draw(st.integers(3, min(n, 20)))
     out = []
@@ -85,33 +73,28 @@ def normals_inputs(draw):
     return out
 
 
-def _flows(rng, n, zero_frac=0.0):
-    gt = rng.normal(size=(n, 3))
-    gt[rng.uniform(size=n) < zero_frac] = 0.0
-    pred = gt + rng.normal(scale=0.5, size=(n, 3))
-    mask = rng.uniform(size=n) < 0.8
-    mask[0] = True
-    return pred, gt, mask
+@st.composite
+def _flows(draw, n):
+    """pred, gt, mask: gt on the grid (zero rows and repeats on purpose), pred = gt + an error on it."""
+    gt = draw(vectors(n))
+    return gt + draw(vectors(n, limit=16)), gt, draw(masks(n))
 
 
 @st.composite
 def flow_pair_inputs(draw):
-    rng = np.random.default_rng(draw(seeds))
-    pred, gt, mask = _flows(rng, draw(st.integers(1, 60)), zero_frac=draw(st.sampled_from([0.0, 0.2])))
+    pred, gt, mask = draw(_flows(draw(st.integers(1, 40))))
     return [dict(pred=pred, gt=gt, mask=mask if draw(st.booleans()) else None)]
 
 
 @st.composite
 def pp_inputs(draw):
-    rng = np.random.default_rng(draw(seeds))
-    n, n2 = draw(st.integers(1, 60)), draw(st.integers(1, 60))
-    pred, gt, mask = _flows(rng, n)
-    pc2 = cloud(rng, n2)
-    normals2 = rng.normal(size=(n2, 3))
+    n, n2 = draw(st.integers(1, 40)), draw(st.integers(1, 40))
+    pred, gt, mask = draw(_flows(n))
+    normals2 = draw(vectors(n2, limit=4, step=1.0).filter(lambda v: np.all(np.abs(v).sum(axis=1) > 0)))
     normals2 /= np.linalg.norm(normals2, axis=1, keepdims=True)
     anchor = draw(st.sampled_from(["pred", "gt"]))
-    return [dict(pc1=cloud(rng, n), pred=0.1 * pred, pc2=pc2, normals2=normals2, mask=mask, anchor=anchor,
-                 gt=0.1 * gt)]
+    return [dict(pc1=draw(clouds(n=n)), pred=0.1 * pred, pc2=draw(clouds(n=n2)), normals2=normals2, mask=mask,
+                 anchor=anchor, gt=0.1 * gt)]
 
 
 @st.composite
@@ -124,16 +107,11 @@ def combined_inputs(draw):
 
 @st.composite
 def metric_inputs(draw):
-    rng = np.random.default_rng(draw(seeds))
-    out = []
     protocol = draw(st.sampled_from(["flownet3d", "hpl"]))
-    n = draw(st.integers(1, 60))
+    n = draw(st.integers(1, 40))
+    out = []
     for _ in range(2):
-        gt = rng.normal(scale=0.3, size=(n, 3))
-        gt[rng.uniform(size=n) < 0.1] = 0.0
-        pred = gt + rng.normal(scale=draw(st.sampled_from([0.02, 0.1, 0.5])), size=(n, 3))
-        mask = rng.uniform(size=n) < 0.9
-        mask[0] = True
+        pred, gt, mask = draw(_flows(n))
         out.append(dict(pred=pred, gt=gt, mask=mask, protocol=protocol))
     return out
 
@@ -161,6 +139,9 @@ def cmp_fps(got, want, kw, tol):
 
 
 def cmp_ball(got, want, kw, tol):
+    if tol == TOL[torch.float64]:          # grid inputs: every squared distance and r^2 exact, ties true ones
+        np.testing.assert_array_equal(got, want)
+        return
     x, c, r = kw["points"], kw["centers"], kw["radius"]
     d2 = np.sum((c[:, None] - x[None]) ** 2, -1)
     sure = ~np.any(np.abs(d2 - r * r) < 10 * tol, axis=1)          # no point near the sphere
@@ -174,6 +155,9 @@ def cmp_knn(got, want, kw, tol):
     close(gd, wd, tol, "knn distances")
     d_all = np.sort(np.linalg.norm(kw["queries"][:, None] - kw["points"][None], axis=-1), axis=1)
     k = kw["k"]
+    if tol == TOL[torch.float64]:          # exact on the grid: ties to the lower index, as the reference
+        np.testing.assert_array_equal(gi, wi)
+        return
     gaps = np.diff(d_all[:, : k + 1], axis=1) if d_all.shape[1] > k else np.diff(d_all, axis=1)
     for row in range(len(wi)):
         if np.all(gaps[row] > 10 * tol):                                  # unambiguous order
@@ -205,11 +189,28 @@ def cmp_scalar(got, want, kw, tol):
     close(float(got), want, tol)
 
 
+def _at_a_threshold(kw, tol) -> int:
+    """How many valid points have an error or relative error within `tol` (relative) of a threshold of
+    ACC or the outliers (0.05, 0.1, 0.3): on grid inputs exact ties happen (error 1/32 on a flow of
+    norm 20/32 is a relative error of exactly 0.05), and either side of the threshold is then right."""
+    m = kw["mask"]
+    err = np.linalg.norm(kw["pred"] - kw["gt"], axis=1)[m]
+    norm = np.linalg.norm(kw["gt"], axis=1)[m]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.r_[err / norm, err / (norm + 1e-4)]
+    values = np.r_[err, rel]
+    near = np.zeros(len(values), dtype=bool)
+    for t in (0.05, 0.1, 0.3):
+        near |= np.abs(values - t) <= 10 * max(tol, 1e-12) * t
+    return int(near.reshape(-1, len(err)).any(axis=0).sum())
+
+
 def cmp_metrics(got, want, kw, tol):
     n = int(np.sum(kw["mask"]))
+    ties = _at_a_threshold(kw, tol)
     for key, w in want.items():
         g = float(got[key])
-        slack = 1.5 / n if key in ("acc05", "acc10", "outliers") and tol > 1e-6 else 0.0
+        slack = (ties + (1.5 if tol > 1e-6 else 0.0)) / n if key in ("acc05", "acc10", "outliers") else 0.0
         if key == "ade_deg" and not np.isnan(w):
             slack = 1e-2          # arccos near 0 amplifies float32 rounding
         assert abs(g - w) <= tol * (1 + abs(w)) + slack or (np.isnan(g) and np.isnan(w)), f"{key}: {g} vs {w}"

@@ -1,7 +1,9 @@
 """fast == reference for every reconstruction function, from one table (small volumes, 8^3-16^3).
 
 Each row: a function name (looked up in both packages), a builder of random valid inputs from a
-seed, and the tolerance. fast runs in float64 (must agree to ~1e-9) and, for the interpolation and
+seed, and the tolerance; the cheap functions also run on inputs built structurally
+(`STRUCTURED`: grid values, coordinates on cell faces and outside the volume, depth maps with
+holes), whose failures shrink to a tiny volume or image. fast runs in float64 (must agree to ~1e-9) and, for the interpolation and
 volume functions, in float32 as well. Functions that round to pixels (integration, z-buffer, ray
 casting) are compared in float64 only: float32 legitimately moves a voxel or ray across a pixel or
 sample boundary.
@@ -15,6 +17,7 @@ from hypothesis import example, given, settings, strategies as st
 
 import fast
 import reference
+from inputs import depth_maps, volumes
 from recon_scenes import camera, pose, sphere_depth, sphere_tsdf
 
 TOL = {torch.float64: 1e-8, torch.float32: 2e-4}
@@ -179,6 +182,76 @@ TABLE = [
     ("sobolev_fusion", solver_inputs, True),
     ("point_to_plane_icp", icp_inputs, True),
 ]
+
+
+# --- structured inputs (tests/inputs.py) for the cheap functions: grid values, coordinates on a quarter-voxel
+# grid (voxel centres, cell faces, the border and outside it on purpose), depth maps of whole millimetres
+# with holes; a failure shrinks to a tiny volume or image
+@st.composite
+def sample_structured(draw):
+    vol = draw(volumes(channels=None))
+    m = draw(st.integers(1, 30))
+    axes = [st.integers(-6, 4 * (side - 1) + 2) for side in vol.shape[:3]]
+    coords = np.array(draw(st.lists(st.tuples(*axes), min_size=m, max_size=m)), dtype=np.float64) / 4
+    return dict(volume=vol, coords_vox=coords), {}
+
+
+@st.composite
+def gradient_structured(draw):
+    return dict(volume=draw(volumes())), {}
+
+
+@st.composite
+def _pose_structured(draw):
+    axis = draw(st.tuples(*[st.integers(-2, 2)] * 3).filter(any))
+    t = np.array(draw(st.tuples(*[st.integers(-8, 8)] * 3)), dtype=np.float64) / 64
+    return pose(axis, draw(st.integers(-4, 4)) * 0.05, t)
+
+
+@st.composite
+def camera_structured(draw):
+    h, w = draw(st.integers(1, 7)), draw(st.integers(1, 9))
+    K = np.array([[draw(st.integers(4, 40)), 0.0, draw(st.integers(0, w)) / 2],
+                  [0.0, draw(st.integers(4, 40)), draw(st.integers(0, h)) / 2], [0.0, 0.0, 1.0]])
+    return dict(depth=draw(depth_maps(h, w)), K=K, cam_to_world=draw(_pose_structured())), {}
+
+
+@st.composite
+def fuse_structured(draw):
+    a = draw(volumes(limit=8))
+    b = draw(volumes(limit=8, shape=a.shape))
+    weights = st.lists(st.integers(0, 3), min_size=a.size, max_size=a.size).map(
+        lambda w: np.array(w, dtype=np.float64).reshape(a.shape))
+    return dict(phi_g=a, w_g=draw(weights), phi_l=b, w_l=draw(weights)), dict(max_weight=3.0)
+
+
+@st.composite
+def warp_structured(draw):
+    phi = draw(volumes(limit=8))
+    comps = st.lists(st.integers(-8, 8), min_size=phi.size * 3, max_size=phi.size * 3)
+    v = np.array(draw(comps), dtype=np.float64).reshape(phi.shape + (3,)) / 4   # whole quarters of a voxel
+    return dict(phi=phi, v=v), {}
+
+
+STRUCTURED = [                                 # name, inputs: fast in float64 and float32
+    ("trilinear_sample", sample_structured()),
+    ("trilinear_derivative", sample_structured()),
+    ("sdf_gradient", gradient_structured()),
+    ("depth_to_points", camera_structured()),
+    ("fuse", fuse_structured()),
+    ("warp_volume", warp_structured()),
+]
+
+
+@pytest.mark.parametrize("name, build", STRUCTURED, ids=[row[0] for row in STRUCTURED])
+@settings(max_examples=30)                     # a few ms an example
+@given(data=st.data())
+def test_fast_matches_reference_on_structured_inputs(name, build, data):
+    args, kwargs = data.draw(build, label="inputs")
+    want = getattr(reference, name)(**args, **kwargs)
+    for dtype in (torch.float64, torch.float32):
+        got = getattr(fast, name)(**{k: _to_fast(v, dtype) for k, v in args.items()}, **kwargs)
+        _compare(name, got, want, TOL[dtype])
 
 
 def _to_fast(x, dtype):
