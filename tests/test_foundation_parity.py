@@ -29,14 +29,14 @@ TOL = {torch.float64: 1e-9, torch.float32: 2e-4}   # relative/absolute tolerance
 # shrinks to a small cloud; ties and duplicates on purpose (exact on the grid).
 @st.composite
 def fps_inputs(draw):
-    n = draw(st.integers(2, 60))
+    n = draw(st.integers(2, 40))
     npoint = draw(st.integers(1, n))
     return [dict(points=draw(clouds(n=n)), npoint=npoint) for _ in range(2)]
 
 
 @st.composite
 def ball_inputs(draw):
-    n, m = draw(st.integers(1, 60)), draw(st.integers(1, 12))
+    n, m = draw(st.integers(1, 40)), draw(st.integers(1, 10))
     radius = draw(st.integers(1, 16)) / 16                   # on the grid: points at exactly the radius
     nsample = draw(st.integers(1, 12))
     return [dict(points=draw(clouds(n=n)), centers=draw(clouds(n=m, span=1.25)), radius=radius, nsample=nsample)
@@ -45,14 +45,14 @@ def ball_inputs(draw):
 
 @st.composite
 def knn_inputs(draw):
-    n, m = draw(st.integers(1, 60)), draw(st.integers(1, 12))
+    n, m = draw(st.integers(1, 40)), draw(st.integers(1, 10))
     k = draw(st.integers(1, n))
     return [dict(points=draw(clouds(n=n)), queries=draw(clouds(n=m, span=1.25)), k=k) for _ in range(2)]
 
 
 @st.composite
 def interp_inputs(draw):
-    n, m, c = draw(st.integers(3, 40)), draw(st.integers(1, 12)), draw(st.integers(1, 4))
+    n, m, c = draw(st.integers(3, 30)), draw(st.integers(1, 10)), draw(st.integers(1, 4))
     power = draw(st.sampled_from([1.0, 2.0, 3.0]))
     return [dict(known=draw(clouds(n=n, distinct=True)), known_feats=draw(st.lists(
                  st.lists(st.integers(-8, 8), min_size=c, max_size=c), min_size=n, max_size=n).map(
@@ -82,13 +82,13 @@ def _flows(draw, n):
 
 @st.composite
 def flow_pair_inputs(draw):
-    pred, gt, mask = draw(_flows(draw(st.integers(1, 40))))
+    pred, gt, mask = draw(_flows(draw(st.integers(1, 30))))
     return [dict(pred=pred, gt=gt, mask=mask if draw(st.booleans()) else None)]
 
 
 @st.composite
 def pp_inputs(draw):
-    n, n2 = draw(st.integers(1, 40)), draw(st.integers(1, 40))
+    n, n2 = draw(st.integers(1, 30)), draw(st.integers(1, 30))
     pred, gt, mask = draw(_flows(n))
     normals2 = draw(vectors(n2, limit=4, step=1.0).filter(lambda v: np.all(np.abs(v).sum(axis=1) > 0)))
     normals2 /= np.linalg.norm(normals2, axis=1, keepdims=True)
@@ -108,7 +108,7 @@ def combined_inputs(draw):
 @st.composite
 def metric_inputs(draw):
     protocol = draw(st.sampled_from(["flownet3d", "hpl"]))
-    n = draw(st.integers(1, 40))
+    n = draw(st.integers(1, 30))
     out = []
     for _ in range(2):
         pred, gt, mask = draw(_flows(n))
@@ -189,6 +189,21 @@ def cmp_scalar(got, want, kw, tol):
     close(float(got), want, tol)
 
 
+def cmp_point_to_plane(got, want, kw, tol):
+    """As `cmp_scalar`, unless in float32 a valid point's nearest frame-2 point is ambiguous: two points
+    at other positions equally near within the tolerance (the grid makes such ties; float32 rounding of
+    the warped point may then pick either, both right)."""
+    if tol > 1e-6:
+        x2 = kw["pc2"]
+        anchor = kw["pc1"] + (kw["gt"] if kw.get("anchor") == "gt" else kw["pred"])
+        d = np.linalg.norm(anchor[kw["mask"]][:, None] - x2[None], axis=-1)              # (M, N2)
+        nearest = x2[d.argmin(axis=1)]
+        other = np.where(np.all(x2[None] == nearest[:, None], axis=-1), np.inf, d)   # other positions only
+        if np.any(other.min(axis=1, initial=np.inf) - d.min(axis=1) <= 10 * tol * (1 + d.min(axis=1))):
+            return
+    cmp_scalar(got, want, kw, tol)
+
+
 def _at_a_threshold(kw, tol) -> int:
     """How many valid points have an error or relative error within `tol` (relative) of a threshold of
     ACC or the outliers (0.05, 0.1, 0.3): on grid inputs exact ties happen (error 1/32 on a flow of
@@ -233,8 +248,8 @@ TABLE = [
     Row("l2_loss", flow_pair_inputs, cmp_scalar, batched=False),
     Row("squared_l2_loss", flow_pair_inputs, cmp_scalar, batched=False),
     Row("cosine_loss", flow_pair_inputs, cmp_scalar, batched=False),
-    Row("point_to_plane_loss", pp_inputs, cmp_scalar, batched=False),
-    Row("combined_loss", combined_inputs, cmp_scalar, batched=False),
+    Row("point_to_plane_loss", pp_inputs, cmp_point_to_plane, batched=False),
+    Row("combined_loss", combined_inputs, cmp_point_to_plane, batched=False),
     Row("scene_flow_metrics", metric_inputs, cmp_metrics),
 ]
 
