@@ -401,7 +401,7 @@ def test_config_defaults_are_the_papers_and_round_trip():
     (dict(features="depth"), "features"), (dict(sa_npoints=(128, 64, 16)), "sa_npoints"),
     (dict(sa_npoints=(64, 128, 16, 8)), "sa_npoints"), (dict(sa_radii=(0.5, -1.0, 2.0, 4.0)), "sa_radii"),
     (dict(sa_nsamples=(16, 0, 8, 8)), "sa_nsamples"), (dict(embedding_k=65), "embedding_k"),
-    (dict(upconv_k=9), "upconv_k"), (dict(sa_mlps=((32,), (64,), (), (256,))), r"sa_mlps\[2\]"),
+    (dict(upconv_k=9), "upconv_k"), (dict(sa_mlps=((32,), (64,), (), (256,))), "sa_mlps[2]"),
     (dict(fp_mlp=()), "fp_mlp"), (dict(bn_eps=0.0), "bn_eps"), (dict(bn_momentum=1.5), "bn_momentum"),
     (dict(length_unit=0.0), "length_unit"), (dict(length_unit=float("inf")), "length_unit"),
     (dict(sa_npoints=(2, 2, 2, 2), embedding_k=1, upconv_k=1), "sa_npoints"),
