@@ -4,10 +4,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, strategies as st
+from hypothesis import given, settings, strategies as st
 
 import fast
 import reference
+from inputs import clouds
 
 PATHS = {"reference": reference, "fast": fast}
 
@@ -139,11 +140,14 @@ def test_ball_query_indices_within_radius_in_index_order(path, seed, radius, nsa
 
 
 @pytest.mark.parametrize("path", PATHS)
-@given(seed=st.integers(0, 2**32 - 1), k=st.integers(1, 30))
-def test_knn_distances_ascend_and_are_true_distances(path, seed, k):
-    mod, rng = PATHS[path], np.random.default_rng(seed)
-    pts, q = rng.uniform(size=(30, 3)), rng.uniform(size=(8, 3))
+@settings(max_examples=60)                     # cheap: a few ms an example
+@given(pts=clouds(1, 30), q=clouds(1, 8, span=1.25), data=st.data())
+def test_knn_distances_ascend_and_are_true_distances(path, pts, q, data):
+    """On grid clouds (duplicates and equidistant points on purpose): ascending, true distances, the
+    k-th is the k-th smallest, and the indices are k distinct points."""
+    mod, k = PATHS[path], data.draw(st.integers(1, len(pts)), label="k")
     dist, idx = as_np(mod.knn(pts, q, k))
+    assert all(len(set(row)) == k for row in idx.tolist())
     assert np.all(np.diff(dist, axis=1) >= 0)
     np.testing.assert_allclose(dist, np.linalg.norm(pts[idx] - q[:, None], axis=-1), rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(dist[:, -1], np.sort(np.linalg.norm(q[:, None] - pts[None], axis=-1))[:, k - 1],
@@ -169,6 +173,17 @@ def test_interpolation_reproduces_known_values_and_constants(path):
     np.testing.assert_allclose(got, feats, atol=1e-9)
     const = as_np(mod.interpolate_three_nn(known, np.ones((20, 2)) * 3.5, rng.uniform(size=(7, 3))))
     np.testing.assert_allclose(const, 3.5, rtol=1e-12)
+    # between known values: known points 1, 2 and 4 away from the query (and a fourth, farther, left
+    # out); by default the weights are 1/d^2 (TF FlowNet3D's), f = (10 + 20/4 + 40/16) / (1 + 1/4 + 1/16);
+    # `power` p gives 1/d^p
+    known = np.array([[1.0, 0, 0], [0, 2.0, 0], [0, 0, -4.0], [5.0, 5, 5]])
+    feats = np.array([[10.0], [20.0], [40.0], [1000.0]])
+    q = np.zeros((1, 3))
+    want = lambda p: np.dot(np.array([1, 2, 4.0]) ** -p, [10, 20, 40]) / np.sum(np.array([1, 2, 4.0]) ** -p)  # noqa: E731
+    np.testing.assert_allclose(as_np(mod.interpolate_three_nn(known, feats, q))[0, 0], want(2), rtol=1e-12)
+    for p in (1.0, 3.0):
+        np.testing.assert_allclose(as_np(mod.interpolate_three_nn(known, feats, q, power=p))[0, 0], want(p),
+                                   rtol=1e-12)
 
 
 @pytest.mark.parametrize("path", PATHS)

@@ -17,6 +17,7 @@ from hypothesis import given, settings, strategies as st
 
 import reference
 import reference.flownet3d as rf
+from conformance.bad_inputs import naming
 from fast.flownet3d import (
     FeaturePropagation, FlowEmbedding, FlowHead, FlowNet3D, FlowNet3DConfig, Grouped, SetAbstraction, SetUpConv,
     SharedMLP,
@@ -316,7 +317,7 @@ def test_bn_momentum_schedule_is_flownet3d_s():
     model = FlowNet3D(FlowNet3DConfig.small("xyz"))
     model.set_bn_momentum(0.25)
     assert {m.momentum for m in model.modules() if isinstance(m, torch.nn.BatchNorm1d)} == {0.25}
-    with pytest.raises(ValueError, match="samples_seen"):
+    with pytest.raises(ValueError, match=naming("samples_seen")):
         bn_momentum_at(-1)
 
 
@@ -401,13 +402,13 @@ def test_config_defaults_are_the_papers_and_round_trip():
     (dict(features="depth"), "features"), (dict(sa_npoints=(128, 64, 16)), "sa_npoints"),
     (dict(sa_npoints=(64, 128, 16, 8)), "sa_npoints"), (dict(sa_radii=(0.5, -1.0, 2.0, 4.0)), "sa_radii"),
     (dict(sa_nsamples=(16, 0, 8, 8)), "sa_nsamples"), (dict(embedding_k=65), "embedding_k"),
-    (dict(upconv_k=9), "upconv_k"), (dict(sa_mlps=((32,), (64,), (), (256,))), r"sa_mlps\[2\]"),
+    (dict(upconv_k=9), "upconv_k"), (dict(sa_mlps=((32,), (64,), (), (256,))), "sa_mlps[2]"),
     (dict(fp_mlp=()), "fp_mlp"), (dict(bn_eps=0.0), "bn_eps"), (dict(bn_momentum=1.5), "bn_momentum"),
     (dict(length_unit=0.0), "length_unit"), (dict(length_unit=float("inf")), "length_unit"),
     (dict(sa_npoints=(2, 2, 2, 2), embedding_k=1, upconv_k=1), "sa_npoints"),
 ])
 def test_bad_config_raises_naming_the_field(change, field):
-    with pytest.raises(ValueError, match=field):
+    with pytest.raises(ValueError, match=naming(field)):
         dataclasses.replace(FlowNet3DConfig.small(), **change)
 
 
@@ -453,9 +454,17 @@ def test_bad_input_raises_naming_the_argument(case):
 
 
 def test_reference_module_exports():
-    for name in ("flownet3d_forward", "set_abstraction", "flow_embedding", "set_upconv",
-                 "feature_propagation", "shared_mlp", "batch_norm", "flow_head", "FlowNet3DConfig"):
-        assert callable(getattr(reference, name))
+    """`reference.<name>` is the network's own function of that name (the lazy loader hands out the right
+    object, not just something callable), and is listed in `reference.__all__`."""
+    import reference.flownet3d_config as rc
+
+    for module, names in ((rf, ("flownet3d_forward", "set_abstraction", "flow_embedding", "set_upconv",
+                                "feature_propagation", "shared_mlp", "batch_norm", "flow_head", "conv1x1")),
+                          (rc, ("FlowNet3DConfig", "parameter_shapes"))):
+        for name in names:
+            got = getattr(reference, name)
+            assert got is getattr(module, name), f"reference.{name} is {got!r}, not {module.__name__}.{name}"
+            assert got.__name__ == name and got.__module__ == module.__name__ and name in reference.__all__
 
 
 def test_frames_share_the_neighbour_search_but_not_batchnorm_statistics():

@@ -17,6 +17,7 @@ from hypothesis import given, settings, strategies as st
 import fast
 import reference
 from recon_scenes import camera, plane_depth, pose, sphere_depth, sphere_tsdf, sphere_volume_setup
+from conformance.bad_inputs import naming
 
 PATHS = {
     "reference": lambda f, *a, **k: getattr(reference, f)(*a, **k),
@@ -132,9 +133,9 @@ def test_integration_flags_are_checked():
     F, W = fast.empty_volume((4, 4, 4))
     K = camera(8, 8, f=8.0)
     for name, bad in (("inplace", 1), ("cull", "yes")):
-        with pytest.raises(ValueError, match=name):
+        with pytest.raises(ValueError, match=naming(name)):
             fast.integrate_tsdf(F, W, torch.ones(8, 8), K, np.eye(4), np.zeros(3), 0.1, **{name: bad})
-    with pytest.raises(ValueError, match="inplace"):
+    with pytest.raises(ValueError, match=naming("inplace")):
         fast.integrate_tsdf(F, F, torch.ones(8, 8), K, np.eye(4), np.zeros(3), 0.1, inplace=True)
 
 
@@ -217,16 +218,22 @@ def test_mesh_of_a_single_negative_corner_voxel(impl, corner):
 
 @path
 def test_raycast_points_lie_on_the_surface_and_give_back_the_depth(impl):
+    """Bounds from the errors measured on this scene (both paths, in voxels: radial max 0.246, median
+    0.038; depth max 0.567, median 0.049; normals' smallest cosine to the true one 0.953, median
+    0.99934; 720 of 952 pixels hit), each with a margin of 25 % of the error: a ray cast that skips
+    the linear refinement of the crossing (hit at the mid-step) exceeds them (radial median 0.10)."""
     call = PATHS[impl]
     K, T, H, W, centre, radius, origin, vs, depth, F, Wt = integrated_sphere(call)
     points, normals = call("raycast", F, Wt, K, T, H, W, origin, vs)
     hit = np.isfinite(points[..., 0])
-    assert hit.sum() > 0.7 * (depth > 0).sum() and not (hit & (depth == 0)).any()
-    radial = np.linalg.norm(points[hit] - centre, axis=1) - radius
-    assert np.abs(radial).max() < 0.5 * vs                        # on the input surface, within half a voxel
-    assert np.abs(points[hit][:, 2] - depth[hit]).max() < vs      # the depth map comes back within a voxel
+    assert hit.sum() >= 0.74 * (depth > 0).sum() and not (hit & (depth == 0)).any()
+    radial = np.abs(np.linalg.norm(points[hit] - centre, axis=1) - radius) / vs      # on the input surface
+    assert radial.max() < 0.31 and np.median(radial) < 0.047
+    dz = np.abs(points[hit][:, 2] - depth[hit]) / vs                                 # the depth map comes back
+    assert dz.max() < 0.71 and np.median(dz) < 0.062
     outward = (points[hit] - centre) / np.linalg.norm(points[hit] - centre, axis=1, keepdims=True)
-    assert np.einsum("ij,ij->i", normals[hit], outward).min() > 0.9
+    cos = np.einsum("ij,ij->i", normals[hit], outward)
+    assert 1 - cos.min() < 1.25 * 0.0473 and 1 - np.median(cos) < 1.25 * 0.00066
 
 
 @path
@@ -290,7 +297,7 @@ def test_icp_recovers_a_known_rigid_motion(impl, seed, angle, shift):
 @path
 def test_icp_with_too_few_matches_is_an_error(impl):
     dst, normals = _icp_scene(0)
-    with pytest.raises(ValueError, match="max_distance"):
+    with pytest.raises(ValueError, match=naming("max_distance")):
         PATHS[impl]("point_to_plane_icp", dst + 5.0, dst, normals, max_distance=0.1)
 
 
