@@ -46,7 +46,7 @@ from _tutorial import HERE, check_quoted, optional_shared_data, pick, save, tabl
 from fast.data import KITTI, FlyingThings3D
 from fast.data.prepare_kitti import prepare
 from fast.data.synthetic import generate
-from fast.evaluate import evaluate_model, summarise
+from fast.evaluation import evaluate_model, summarise
 from reference import scene_flow_metrics as reference_metrics
 
 MODELS = {"FlowNet3D": "flownet3d-xyz", "FlowNet3D++": "flownet3dpp-xyz"}
