@@ -30,10 +30,17 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import functools
+import importlib
+import io
 import os
 import platform
+import re
+import subprocess
 import sys
+import tarfile
+import tempfile
 import time
 from pathlib import Path
 
@@ -82,6 +89,69 @@ def timed_steps(step, steps: int, device) -> tuple[float, float]:
         _sync(device)
         times.append(time.perf_counter() - t)
     return float(np.median(times)), float(np.median(rates))
+
+
+def old_flownet3d(rev: str):
+    """`fast.flownet3d` as it was at commit ``rev``: that commit's `fast/` (``git archive``) imported
+    from a temporary folder as the package ``fast_<rev>``, beside today's `fast`."""
+    name = "fast_" + re.sub(r"\W", "_", rev)
+    if name not in sys.modules:
+        try:
+            tar = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "fast"], check=True,
+                                 capture_output=True).stdout
+        except (OSError, subprocess.CalledProcessError) as exc:
+            raise SystemExit(f"--compare {rev}: cannot read that commit's fast/ with git archive ({exc})") from None
+        folder = Path(tempfile.mkdtemp(prefix="fast_old_"))
+        with tarfile.open(fileobj=io.BytesIO(tar)) as t:
+            t.extractall(folder, filter="data")
+        (folder / "fast").rename(folder / name)
+        sys.path.insert(0, str(folder))
+    return importlib.import_module(name + ".flownet3d")
+
+
+def compare_old_new(rev: str, cfg, batch, loss_fn, pairs: int, device) -> dict:
+    """Old (``rev``'s `fast.flownet3d`) against new training steps in this process: the same initial
+    weights, batch, loss and thread count, each with its own Adam; first one forward + backward each,
+    compared (largest difference of the flow and of every gradient, relative to the largest entry),
+    then one warm-up step each and ``pairs`` rounds of one old and one new step, the order alternating."""
+    old_fm = old_flownet3d(rev)
+    torch.manual_seed(0)
+    new = FlowNet3D(cfg).to(device).train()
+    old = old_fm.FlowNet3D(cfg).to(device).train()
+    old.load_state_dict(copy.deepcopy(new.state_dict()))
+    arms = {"old": old, "new": new}
+    outs, grads = {}, {}
+    for name, model in arms.items():
+        pred = model(*batch["inputs"])
+        loss_fn(batch, pred).backward()
+        outs[name] = pred.detach()
+        grads[name] = {k: p.grad.detach().clone() for k, p in model.named_parameters()}
+        model.zero_grad(set_to_none=True)
+    rel = lambda a, b: float((a - b).abs().max() / b.abs().max().clamp_min(1e-30))  # noqa: E731
+    flow_diff = rel(outs["new"], outs["old"])
+    # every gradient but those of the conv biases a BatchNorm follows (exactly zero: rounding noise)
+    before_bn = {f"{name}.conv.bias" for name, m in new.named_modules() if isinstance(m, fm.ConvBNReLU)}
+    grad_diff = max(rel(grads["new"][k], grads["old"][k]) for k in grads["old"] if k not in before_bn)
+    opts = {name: torch.optim.Adam(model.parameters(), lr=1e-3) for name, model in arms.items()}
+
+    def step(name):
+        opts[name].zero_grad(set_to_none=True)
+        loss_fn(batch, arms[name](*batch["inputs"])).backward()
+        opts[name].step()
+        _sync(device)
+
+    times = {"old": [], "new": []}
+    cpu = {"old": [], "new": []}
+    for name in arms:
+        step(name)
+    for i in range(pairs):
+        for name in (("old", "new") if i % 2 == 0 else ("new", "old")):
+            t, c = time.perf_counter(), time.process_time()
+            step(name)
+            times[name].append(time.perf_counter() - t)
+            cpu[name].append(time.process_time() - c)
+    ratios = [o / n for o, n in zip(times["old"], times["new"])]
+    return {"times": times, "cpu": cpu, "ratios": ratios, "flow_diff": flow_diff, "grad_diff": grad_diff}
 
 
 def _sync(device) -> None:
@@ -213,6 +283,28 @@ def machine() -> str:
     return f"{cpu}, {cores} usable cores{gpu}; Python {platform.python_version()}, torch {torch.__version__}"
 
 
+def comparison_lines(rev: str, cmp: dict, batch_size: int) -> list[str]:
+    """The old-against-new section of the results file."""
+    old_s, new_s = (float(np.median(cmp["times"][k])) for k in ("old", "new"))
+    fmt = lambda ts: ", ".join(f"{t:.2f}" for t in ts)  # noqa: E731
+    return [
+        f"## Old (commit {rev}) against new, one process, steps alternating",
+        "",
+        f"Both models from the same initial weights, on the batch above, with `keep_freed_memory` on (as "
+        f"`python -m fast.train` runs on CPU), one warm-up step each, then {len(cmp['ratios'])} rounds of one "
+        f"step of each, the order alternating. Before that, one forward + backward of each on the same "
+        f"batch: largest difference of the flow {cmp['flow_diff']:.1e} and of any parameter's gradient "
+        f"{cmp['grad_diff']:.1e}, relative to that tensor's largest entry.",
+        "",
+        "| code | step times (s) | median step | samples/s |",
+        "| --- | --- | --- | --- |",
+        f"| old ({rev}) | {fmt(cmp['times']['old'])} | {old_s:.3f} s | {batch_size / old_s:.2f} |",
+        f"| new (this commit) | {fmt(cmp['times']['new'])} | {new_s:.3f} s | {batch_size / new_s:.2f} |",
+        f"| **ratio old / new** | {fmt(cmp['ratios'])} (per round) | **{old_s / new_s:.2f}x** | |",
+        "",
+    ]
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -224,6 +316,10 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=3, help="timed optimiser steps (after one warm-up step)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = usable cores)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--compare", metavar="REV", default=None,
+                        help="also time this commit's fast.flownet3d against today's, steps alternating in "
+                             "this process (git archive REV fast), and write the ratio table")
+    parser.add_argument("--pairs", type=int, default=4, help="--compare: rounds of one old and one new step")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "train.md")
     args = parser.parse_args(argv)
 
@@ -262,6 +358,11 @@ def main(argv=None) -> int:
     if device.type == "cpu" and keep_freed_memory():
         kept_s, kept_rate = timed_steps(step, args.steps, device)
         kept = (kept_s, args.batch_size / kept_s, per_sample * args.batch_size / kept_s / (kept_rate * 1e9))
+    cmp = None
+    if args.compare:
+        cmp = compare_old_new(args.compare, cfg, batch, loss_fn, args.pairs, device)
+        print(f"old {args.compare} against new: median step {np.median(cmp['times']['old']):.2f} s vs "
+              f"{np.median(cmp['times']['new']):.2f} s, ratio {np.median(cmp['ratios']):.2f}", flush=True)
     print(f"step {step_s:.2f} s (median of {args.steps}): {sps:.2f} samples/s, {per_sample / 1e9:.2f} GFLOP/sample "
           f"-> {frac:.1%} of the matmul rate", flush=True)
     if kept:
@@ -317,6 +418,7 @@ def main(argv=None) -> int:
         "| --- | --- | --- |",
         *(f"| `{name}` | {t:.3f} s | {pct(t)} |" for t, name in prof["others"]),
         "",
+        *(comparison_lines(args.compare, cmp, args.batch_size) if cmp else []),
     ]
     write_keeping_findings(args.out, lines)
     print(f"wrote {args.out}")

@@ -279,6 +279,8 @@ class _GatherSum(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, p, idx, q, x, w):
+        x, w = x.to(p.dtype), w.to(p.dtype)                          # one dtype under torch.autocast
+        q = None if q is None else q.to(p.dtype)
         b, m, k = idx.shape
         flat = idx.reshape(b, -1, 1).expand(-1, -1, p.shape[-1])     # (B, M K, C)
         y = p.gather(1, flat)                                        # (B, M K, C)
@@ -304,7 +306,7 @@ class _GatherSum(torch.autograd.Function):
         if ctx.needs_input_grad[3]:
             d_x = (g2 @ w).view(x.shape)                             # (B, M, K, C_x)
         if ctx.needs_input_grad[4]:
-            d_w = g2.T @ x.reshape(-1, x.shape[-1])                  # (C, C_x)
+            d_w = (x.reshape(-1, x.shape[-1]).T @ g2).T              # (C, C_x); g2.T @ x: ~5x slower on CPU
         return d_p, None, d_q, d_x, d_w
 
 

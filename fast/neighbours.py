@@ -20,6 +20,8 @@ more than skipping most of them, `ball_query` and `knn` take the Z-order block s
 """
 from __future__ import annotations
 
+import functools
+
 import torch
 
 from ._checks import as_batched, as_int, as_positive, same_batch
@@ -28,6 +30,18 @@ from .neighbours_blocks import ball_query_blocks, knn_blocks, left_align
 _CHUNK_ELEMENTS = 1 << 19  # distances per chunk: 2 MiB in float32, fits in L2 with its scratch buffer
 _FEAT_ELEMENTS = 1 << 18  # three-NN interpolation: gathered features per chunk (1 MiB in float32)
 _FPS_GROUP = 256  # FPS argmax in two levels: groups of this many points
+
+
+def _exact(fn):
+    """Run ``fn`` with `torch.autocast` off (CPU and CUDA): its matrix-product prefilter is certified
+    for the inputs' own dtype, so a mixed-precision caller must not hand it a float16 product."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        if not (torch.is_autocast_enabled("cpu") or torch.is_autocast_enabled("cuda")):
+            return fn(*args, **kwargs)
+        with torch.autocast("cpu", enabled=False), torch.autocast("cuda", enabled=False):
+            return fn(*args, **kwargs)
+    return wrapper
 
 
 def _like(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
@@ -115,6 +129,7 @@ def _first_argmax(values: torch.Tensor, group: int) -> torch.Tensor:
     return g.squeeze(1) * group + inner.argmax(dim=-1)  # (B,)
 
 
+@_exact
 @torch.no_grad()
 def farthest_point_sample(points, npoint):
     """Farthest point sampling: `(B, N, 3)` -> `(B, npoint)` int64 (or `(N, 3)` -> `(npoint,)`).
@@ -154,6 +169,7 @@ def farthest_point_sample(points, npoint):
     return out[0] if unbatched else out
 
 
+@_exact
 @torch.no_grad()
 def ball_query(points, centers, radius, nsample):
     """Ball query: `(B, N, 3)` points, `(B, M, 3)` centres -> `(B, M, nsample)` int64.
@@ -245,6 +261,7 @@ def knn(points, queries, k):
     return dist, idx
 
 
+@_exact
 def knn_unchecked(points: torch.Tensor, queries: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """`knn` without its checks, for callers that have made them: `(B, N, 3)` / `(B, M, 3)` tensors
     of one dtype and device, `1 <= k <= N`; returns the batched `(dist, idx)`.
@@ -300,6 +317,7 @@ def knn_chunked(points: torch.Tensor, queries: torch.Tensor, k: int) -> tuple[to
     return dist, index
 
 
+@_exact
 def interpolate_three_nn(known, known_feats, unknown, power=2.0):
     """Inverse-distance interpolation of `known_feats (B, N, C)` onto `unknown (B, M, 3)` -> `(B, M, C)`.
 
