@@ -25,6 +25,7 @@ from its "## Findings" heading on (written by hand). The reached fraction is
 
     python benchmarks/train.py                        # the paper's configuration, batch 16, 2048 points
     python benchmarks/train.py --steps 2 --out /tmp/t.md --config quick
+    python benchmarks/train.py --steps 2 --threads 1 --compare 181e055   # + old (that commit) against new
 """
 from __future__ import annotations
 
@@ -284,9 +285,11 @@ def machine() -> str:
 
 
 def comparison_lines(rev: str, cmp: dict, batch_size: int) -> list[str]:
-    """The old-against-new section of the results file."""
-    old_s, new_s = (float(np.median(cmp["times"][k])) for k in ("old", "new"))
+    """The old-against-new section of the results file: wall and CPU time (this process's, 1 thread:
+    the measure that other jobs on the machine disturb least) per step and their ratios."""
+    med = {f"{k}_{arm}": float(np.median(cmp[k][arm])) for k in ("times", "cpu") for arm in ("old", "new")}
     fmt = lambda ts: ", ".join(f"{t:.2f}" for t in ts)  # noqa: E731
+    cpu_ratios = [o / n for o, n in zip(cmp["cpu"]["old"], cmp["cpu"]["new"])]
     return [
         f"## Old (commit {rev}) against new, one process, steps alternating",
         "",
@@ -294,13 +297,16 @@ def comparison_lines(rev: str, cmp: dict, batch_size: int) -> list[str]:
         f"`python -m fast.train` runs on CPU), one warm-up step each, then {len(cmp['ratios'])} rounds of one "
         f"step of each, the order alternating. Before that, one forward + backward of each on the same "
         f"batch: largest difference of the flow {cmp['flow_diff']:.1e} and of any parameter's gradient "
-        f"{cmp['grad_diff']:.1e}, relative to that tensor's largest entry.",
+        f"{cmp['grad_diff']:.1e}, relative to that tensor's largest entry (the conv biases that a BatchNorm "
+        f"follows have a gradient of exactly zero, so rounding noise; they are left out).",
         "",
-        "| code | step times (s) | median step | samples/s |",
-        "| --- | --- | --- | --- |",
-        f"| old ({rev}) | {fmt(cmp['times']['old'])} | {old_s:.3f} s | {batch_size / old_s:.2f} |",
-        f"| new (this commit) | {fmt(cmp['times']['new'])} | {new_s:.3f} s | {batch_size / new_s:.2f} |",
-        f"| **ratio old / new** | {fmt(cmp['ratios'])} (per round) | **{old_s / new_s:.2f}x** | |",
+        "| code | wall time a step (s) | median | CPU time a step (s) | median | samples/s (wall) |",
+        "| --- | --- | --- | --- | --- | --- |",
+        *(f"| {label} | {fmt(cmp['times'][arm])} | {med['times_' + arm]:.3f} s | {fmt(cmp['cpu'][arm])} | "
+          f"{med['cpu_' + arm]:.3f} s | {batch_size / med['times_' + arm]:.2f} |"
+          for arm, label in (("old", f"old ({rev})"), ("new", "new (this commit)"))),
+        f"| **ratio old / new** | {fmt(cmp['ratios'])} | **{med['times_old'] / med['times_new']:.2f}x** | "
+        f"{fmt(cpu_ratios)} | **{med['cpu_old'] / med['cpu_new']:.2f}x** | |",
         "",
     ]
 
@@ -362,7 +368,8 @@ def main(argv=None) -> int:
     if args.compare:
         cmp = compare_old_new(args.compare, cfg, batch, loss_fn, args.pairs, device)
         print(f"old {args.compare} against new: median step {np.median(cmp['times']['old']):.2f} s vs "
-              f"{np.median(cmp['times']['new']):.2f} s, ratio {np.median(cmp['ratios']):.2f}", flush=True)
+              f"{np.median(cmp['times']['new']):.2f} s (CPU {np.median(cmp['cpu']['old']):.2f} s vs "
+              f"{np.median(cmp['cpu']['new']):.2f} s)", flush=True)
     print(f"step {step_s:.2f} s (median of {args.steps}): {sps:.2f} samples/s, {per_sample / 1e9:.2f} GFLOP/sample "
           f"-> {frac:.1%} of the matmul rate", flush=True)
     if kept:

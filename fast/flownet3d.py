@@ -53,10 +53,17 @@ __all__ = ["FlowNet3D", "FlowNet3DConfig", "SetAbstraction", "FlowEmbedding", "S
 
 
 def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """``x[b, idx[b, ...]]`` for every batch element: (B, N, C) and (B, *S) int64 -> (B, *S, C)."""
-    b, c = x.shape[0], x.shape[-1]
-    flat = idx.reshape(b, -1, 1).expand(-1, -1, c)                   # (B, prod(S), C)
-    return x.gather(1, flat).reshape(*idx.shape, c)
+    """``x[b, idx[b, ...]]`` for every batch element: (B, N, C) and (B, *S) int64 -> (B, *S, C).
+
+    Whole rows of the flattened ``(B N, C)`` table (`torch.index_select`; its backward `index_add_`):
+    on CPU about 8x faster than `torch.gather` with the index expanded over C, and 3x in backward."""
+    c = x.shape[-1]
+    return x.reshape(-1, c).index_select(0, _rows(idx, x.shape[1])).view(*idx.shape, c)
+
+
+def _rows(idx: torch.Tensor, n: int) -> torch.Tensor:
+    """Row numbers ``(B prod(S),)`` in the flattened ``(B N, C)`` table of the indices ``idx`` ``(B, *S)``."""
+    return (idx.reshape(idx.shape[0], -1) + torch.arange(idx.shape[0], device=idx.device).unsqueeze(1) * n).reshape(-1)
 
 
 class Conv1x1(nn.Linear):
@@ -275,32 +282,32 @@ class _GatherSum(torch.autograd.Function):
     into one tensor in place. ``P`` ``(B, N, C)`` per source point, ``idx`` ``(B, M, K)``, ``Q``
     ``(B, M, 1, C)`` per centre or None, ``X`` ``(B, M, K, C_x)`` with ``W`` ``(C, C_x)``. Written
     as one function so that autograd does not copy the in-place sums back (``CopySlices``);
-    the backward is the three terms' own: scatter-add over ``idx``, a sum over K, two products."""
+    the backward is the three terms' own: an `index_add_` over ``idx``, a sum over K, two products."""
 
     @staticmethod
     def forward(ctx, p, idx, q, x, w):
         x, w = x.to(p.dtype), w.to(p.dtype)                          # one dtype under torch.autocast
         q = None if q is None else q.to(p.dtype)
         b, m, k = idx.shape
-        flat = idx.reshape(b, -1, 1).expand(-1, -1, p.shape[-1])     # (B, M K, C)
-        y = p.gather(1, flat)                                        # (B, M K, C)
+        rows = _rows(idx, p.shape[1])                                # (B M K,) rows of the (B N, C) table
+        y = p.reshape(-1, p.shape[-1]).index_select(0, rows)         # (B M K, C)
         y4 = y.view(b, m, k, -1)
         if q is not None:
             y4.add_(q)
-        y.view(-1, y.shape[-1]).addmm_(x.reshape(-1, x.shape[-1]), w.T)
-        ctx.save_for_backward(flat, x, w)
+        y.addmm_(x.reshape(-1, x.shape[-1]), w.T)
+        ctx.save_for_backward(rows, x, w)
         ctx.n, ctx.has_q = p.shape[1], q is not None
         return y4
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad):
-        flat, x, w = ctx.saved_tensors
+        rows, x, w = ctx.saved_tensors
         b, m, k, c = grad.shape
         g2 = grad.reshape(-1, c)                                     # (B M K, C)
         d_p = d_q = d_x = d_w = None
         if ctx.needs_input_grad[0]:
-            d_p = grad.new_zeros(b, ctx.n, c).scatter_add_(1, flat, grad.reshape(b, -1, c))
+            d_p = grad.new_zeros(b * ctx.n, c).index_add_(0, rows, g2).view(b, ctx.n, c)
         if ctx.has_q and ctx.needs_input_grad[2]:
             d_q = grad.sum(2, keepdim=True)                          # (B, M, 1, C)
         if ctx.needs_input_grad[3]:

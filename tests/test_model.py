@@ -556,3 +556,23 @@ def test_zero_embedding_feature_weights_keeps_the_displacement_columns():
     pc1, pc2, _, _ = (torch.from_numpy(a).float() for a in clouds(0, batch=2))
     net(pc1, pc2).square().sum().backward()
     assert float(w.grad[:, :-3].abs().max()) > 0    # the feature weights learn from there
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("features", VARIANTS)
+def test_cuda_training_step_matches_cpu(features):
+    """One train-mode forward + backward of the small network on the GPU against the CPU, from the
+    same weights and clouds, in float64 (the neighbour searches select the same points on both)."""
+    torch.manual_seed(0)
+    cpu = random_model(features).train()
+    gpu = copy.deepcopy(cpu).cuda()
+    pc1, pc2, f1, f2 = (torch.from_numpy(a) for a in clouds(3, batch=2))
+    inputs = (pc1, pc2) + ((f1, f2) if features == "rgb" else ())
+    outs = []
+    for model, device in ((cpu, "cpu"), (gpu, "cuda")):
+        flow = model(*(x.to(device) for x in inputs))
+        flow.square().sum().backward()
+        outs.append((flow.cpu(), {k: p.grad.cpu() for k, p in model.named_parameters()}))
+    torch.testing.assert_close(outs[1][0], outs[0][0], rtol=1e-9, atol=1e-9)
+    for k, g in outs[0][1].items():
+        torch.testing.assert_close(outs[1][1][k], g, rtol=1e-7, atol=1e-8, msg=lambda s, k=k: f"{k}: {s}")
