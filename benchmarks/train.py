@@ -272,6 +272,39 @@ def profile_step(step_fn, device) -> dict:
     return {"total": total, "matmul": matmul, "batch_norm": bn, "neighbours": scopes, "others": others}
 
 
+def cpu_profile(step_fn) -> dict:
+    """CPU time (`time.process_time`, this process) of every aten operator over one step, by operator
+    and by operator and input shapes, taken inside a `TorchDispatchMode` (so after autograd: forward
+    and backward alike). Unlike the profiler's wall time it is not inflated by other jobs' use of the
+    cores; the timer itself adds some overhead per call, reported as the difference of the totals."""
+    import collections
+
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    by_op, by_shape = collections.Counter(), collections.Counter()
+
+    class Timer(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            t = time.process_time()
+            out = func(*args, **(kwargs or {}))
+            dt = time.process_time() - t
+            name = str(func.overloadpacket)
+            by_op[name] += dt
+            by_shape[(name, tuple(tuple(a.shape) for a in args if isinstance(a, torch.Tensor))[:3])] += dt
+            return out
+
+    t = time.process_time()
+    step_fn()
+    plain = time.process_time() - t
+    t = time.process_time()
+    with Timer():
+        step_fn()
+    timed = time.process_time() - t
+    matmul = sum(v for k, v in by_op.items() if k in {m.replace("::", ".") for m in MATMUL_OPS} | {"aten.addmm_"})
+    return {"plain": plain, "timed": timed, "ops": sum(by_op.values()), "matmul": matmul,
+            "top": by_op.most_common(12), "shapes": by_shape.most_common(10)}
+
+
 def machine() -> str:
     cpu = platform.processor() or "unknown CPU"
     try:
@@ -284,7 +317,31 @@ def machine() -> str:
     return f"{cpu}, {cores} usable cores{gpu}; Python {platform.python_version()}, torch {torch.__version__}"
 
 
-def comparison_lines(rev: str, cmp: dict, batch_size: int) -> list[str]:
+def cpu_profile_lines(cpu: dict) -> list[str]:
+    """The CPU-time breakdown section of the results file (`cpu_profile`)."""
+    share = lambda x: f"{100 * x / cpu['ops']:.1f} %"  # noqa: E731
+    return [
+        f"## Where one step's CPU time goes (every aten operator timed with `time.process_time`, "
+        f"{cpu['ops']:.3f} s in operators)",
+        "",
+        f"With freed memory kept (`keep_freed_memory`, as `python -m fast.train` runs on CPU) where glibc "
+        f"allows it. The same step takes {cpu['plain']:.3f} s of CPU time untimed and {cpu['timed']:.3f} s with the timer "
+        f"(its overhead); shares are of the time inside operators. **Matrix products (mm, addmm, bmm): "
+        f"{cpu['matmul']:.3f} s, {share(cpu['matmul'])}.**",
+        "",
+        "| operator | CPU time | share |",
+        "| --- | --- | --- |",
+        *(f"| `{name}` | {t:.3f} s | {share(t)} |" for name, t in cpu["top"]),
+        "",
+        "| operator, input shapes | CPU time | share |",
+        "| --- | --- | --- |",
+        *(f"| `{name}` {', '.join(map(str, shapes))} | {t:.3f} s | {share(t)} |"
+          for (name, shapes), t in cpu["shapes"]),
+        "",
+    ]
+
+
+def comparison_lines(rev: str, cmp: dict, batch_size: int, kept: bool) -> list[str]:
     """The old-against-new section of the results file: wall and CPU time (this process's, 1 thread:
     the measure that other jobs on the machine disturb least) per step and their ratios."""
     med = {f"{k}_{arm}": float(np.median(cmp[k][arm])) for k in ("times", "cpu") for arm in ("old", "new")}
@@ -293,8 +350,9 @@ def comparison_lines(rev: str, cmp: dict, batch_size: int) -> list[str]:
     return [
         f"## Old (commit {rev}) against new, one process, steps alternating",
         "",
-        f"Both models from the same initial weights, on the batch above, with `keep_freed_memory` on (as "
-        f"`python -m fast.train` runs on CPU), one warm-up step each, then {len(cmp['ratios'])} rounds of one "
+        "Both models from the same initial weights, on the batch above"
+        + (", with `keep_freed_memory` on (as `python -m fast.train` runs on CPU)" if kept else "")
+        + f", one warm-up step each, then {len(cmp['ratios'])} rounds of one "
         f"step of each, the order alternating. Before that, one forward + backward of each on the same "
         f"batch: largest difference of the flow {cmp['flow_diff']:.1e} and of any parameter's gradient "
         f"{cmp['grad_diff']:.1e}, relative to that tensor's largest entry (the conv biases that a BatchNorm "
@@ -364,6 +422,7 @@ def main(argv=None) -> int:
     if device.type == "cpu" and keep_freed_memory():
         kept_s, kept_rate = timed_steps(step, args.steps, device)
         kept = (kept_s, args.batch_size / kept_s, per_sample * args.batch_size / kept_s / (kept_rate * 1e9))
+    cpu = cpu_profile(step) if device.type == "cpu" else None          # with freed memory kept, as fast.train
     cmp = None
     if args.compare:
         cmp = compare_old_new(args.compare, cfg, batch, loss_fn, args.pairs, device)
@@ -425,7 +484,8 @@ def main(argv=None) -> int:
         "| --- | --- | --- |",
         *(f"| `{name}` | {t:.3f} s | {pct(t)} |" for t, name in prof["others"]),
         "",
-        *(comparison_lines(args.compare, cmp, args.batch_size) if cmp else []),
+        *(cpu_profile_lines(cpu) if cpu else []),
+        *(comparison_lines(args.compare, cmp, args.batch_size, kept is not None) if cmp else []),
     ]
     write_keeping_findings(args.out, lines)
     print(f"wrote {args.out}")
