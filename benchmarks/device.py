@@ -39,9 +39,11 @@ sys.path.insert(0, str(ROOT))
 CUDA_TEST_FILES = ("tests/test_fast_ops_smoke.py", "tests/test_model.py")
 MIXED_TOLERANCE = 0.02      # mixed precision: largest |flow - flow_fp32| / largest |flow_fp32|
 TRAIN_STEPS = 300           # the paper-size training stage: optimiser steps (batch 16)
-#: stage name -> seconds it may run (tiny: the same stages at a small size, seconds on a CPU)
+#: stage name -> seconds it may run
 LIMITS = {"tests": 60, "conformance": 150, "throughput": 100, "train": 140}
-TINY_LIMITS = {"tests": 240, "conformance": 240, "throughput": 240, "train": 300}
+#: the tiny run (a test of this script): 10-30 s of CPU time a stage, but the limits are wall time
+#: and a shared CI machine may give it a small share of a core
+TINY_LIMITS = {"tests": 900, "conformance": 900, "throughput": 900, "train": 900}
 STAGES = tuple(LIMITS)
 
 
@@ -271,7 +273,9 @@ def main(argv=None) -> int:
     if args.stage:
         result = throughput(args.device, args.tiny)
         args.json.write_text(json.dumps(result))
-        print(json.dumps(result, indent=1))
+        print("; ".join(f"{r['precision']}: deviation {r.get('deviation', float('nan')):.1e}"
+                        + (f", {r['samples_s']:.2f} samples/s" if r.get("timed") else ", not timed")
+                        for r in result["rows"]))
         return 0
 
     started = time.strftime("%Y-%m-%d %H:%M:%S %Z")

@@ -22,7 +22,7 @@ import device  # noqa: E402
 def tiny_report(tmp_path_factory) -> str:
     out = tmp_path_factory.mktemp("device") / "device.md"
     proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "device.py"), "--device", "cpu", "--tiny",
-                           "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=900)
+                           "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=4 * 900)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     return out.read_text()
 
