@@ -7,7 +7,7 @@ Four stages, each in its own process with its own time limit (a stage that fails
 out of time is reported as such and the others still run; the limits add up to under 8 minutes):
 
 1. ``tests``: the project's CUDA tests, ``python -m pytest -q -k cuda`` over `CUDA_TEST_FILES` (the
-   tests that need a GPU carry ``cuda`` in their names and skip without one);
+   tests that need a GPU carry ``cuda`` in their names or test ids and skip without one);
 2. ``conformance``: ``CONFORMANCE_DEVICE=<device> python -m pytest -q conformance/`` (the fast path's
    adapter computes on that device, `conformance/adapters/fast_numpy.py`);
 3. ``throughput``: training steps of the paper's network (FlowNet3D's defaults, 2048 points a
@@ -36,7 +36,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-CUDA_TEST_FILES = ("tests/test_fast_ops_smoke.py", "tests/test_model.py")
+CUDA_TEST_FILES = ("tests/test_fast_ops_smoke.py", "tests/test_model.py", "tests/test_mixed_precision.py")
 MIXED_TOLERANCE = 0.02      # mixed precision: largest |flow - flow_fp32| / largest |flow_fp32|
 TRAIN_STEPS = 300           # the paper-size training stage: optimiser steps (batch 16)
 #: stage name -> seconds it may run

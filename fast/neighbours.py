@@ -8,7 +8,9 @@ Exactness. Every decision (inside the radius, rank, tie) is taken on squared dis
 `((q_x - p_x)^2 + (q_y - p_y)^2) + (q_z - p_z)^2`, one rounded operation at a time (no fused
 multiply-add), the order NumPy sums the three squares in; in float64 they are the reference's own.
 The fast matrix-product form `|p|^2 - 2 q.p` only prefilters: it is widened by a bound on its
-rounding error (`_Prefilter`), so it never drops a point the exact rule would keep.
+rounding error (`_Prefilter`), so it never drops a point the exact rule would keep. The searches
+run with `torch.autocast` off (`_exact`): a mixed-precision caller never changes the dtype they
+compute in, which that bound is for.
 
 Two searches return the same indices and distances. The chunked search (`ball_query_chunked`,
 `knn_chunked`), the default and the one to read first: one matrix product per chunk of queries
@@ -34,7 +36,8 @@ _FPS_GROUP = 256  # FPS argmax in two levels: groups of this many points
 
 def _exact(fn):
     """Run ``fn`` with `torch.autocast` off (CPU and CUDA): its matrix-product prefilter is certified
-    for the inputs' own dtype, so a mixed-precision caller must not hand it a float16 product."""
+    for the inputs' own dtype. (Today its products write into ``out=`` buffers, which autocast leaves
+    alone; this keeps any product added later out of float16 too.)"""
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         if not (torch.is_autocast_enabled("cpu") or torch.is_autocast_enabled("cuda")):
