@@ -9,7 +9,8 @@ out of time is reported as such and the others still run; the limits add up to u
 1. ``tests``: the project's CUDA tests, ``python -m pytest -q -k cuda`` over `CUDA_TEST_FILES` (the
    tests that need a GPU carry ``cuda`` in their names or test ids and skip without one);
 2. ``conformance``: ``CONFORMANCE_DEVICE=<device> python -m pytest -q conformance/`` (the fast path's
-   adapter computes on that device, `conformance/adapters/fast_numpy.py`);
+   adapter computes on that device, `conformance/adapters/fast_numpy.py`), 4 live examples a
+   function as in CI (``CONFORMANCE_EXAMPLES=4``);
 3. ``throughput``: training steps of the paper's network (FlowNet3D's defaults, 2048 points a
    frame, batch 16, loss l2+pp+cos, Adam) in float32, then under ``torch.autocast`` in bfloat16 and
    float16: a mixed-precision step is timed only if its flow stays within `MIXED_TOLERANCE` of
@@ -40,7 +41,7 @@ CUDA_TEST_FILES = ("tests/test_fast_ops_smoke.py", "tests/test_model.py", "tests
 MIXED_TOLERANCE = 0.02      # mixed precision: largest |flow - flow_fp32| / largest |flow_fp32|
 TRAIN_STEPS = 300           # the paper-size training stage: optimiser steps (batch 16)
 #: stage name -> seconds it may run
-LIMITS = {"tests": 60, "conformance": 150, "throughput": 100, "train": 140}
+LIMITS = {"tests": 45, "conformance": 170, "throughput": 90, "train": 150}
 #: the tiny run (a test of this script): 10-30 s of CPU time a stage, but the limits are wall time
 #: and a shared CI machine may give it a small share of a core
 TINY_LIMITS = {"tests": 900, "conformance": 900, "throughput": 900, "train": 900}
@@ -67,7 +68,7 @@ def stage_commands(device: str, tiny: bool, work: Path) -> dict:
              "--runs-dir", str(work / "runs"), "--name", "device", "--threads", "0"]
     return {
         "tests": (tests, {}),
-        "conformance": (conformance, {"CONFORMANCE_DEVICE": device}),
+        "conformance": (conformance, {"CONFORMANCE_DEVICE": device, "CONFORMANCE_EXAMPLES": "4"}),
         "throughput": (me + ["--stage", "throughput", "--device", device, "--json", str(work / "throughput.json")]
                        + (["--tiny"] if tiny else []), {}),
         "train": (train, {}),

@@ -36,7 +36,7 @@ def test_the_tiny_run_writes_every_stage_with_its_command_and_status(tiny_report
         assert f"\n## {name}\n" in text, name
         row = next(line for line in text.splitlines() if line.startswith(f"| {name} |"))
         assert "| ok |" in row, row                                  # every stage passes at the tiny size
-    assert "CONFORMANCE_DEVICE=cpu python -m pytest" in text
+    assert "CONFORMANCE_DEVICE=cpu CONFORMANCE_EXAMPLES=4 python -m pytest" in text
     assert "python -m fast.train --preset quick" in text and "--device cpu" in text
 
 
