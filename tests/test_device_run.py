@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT))
 
-import device  # noqa: E402
+from benchmarks import device  # noqa: E402
 
 
 @pytest.fixture(scope="module")
