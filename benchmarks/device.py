@@ -246,7 +246,7 @@ def report(device: str, tiny: bool, stages: list, started: str, total_s: float, 
                 if row.get("timed"):
                     peak = "-" if row["peak_gib"] != row["peak_gib"] else f"{row['peak_gib']:.2f} GiB"   # nan: CPU
                     lines.append(f"| {row['precision']} | {row['deviation']:.1e} | {row['step_s']:.3f} s | "
-                                 f"{row['samples_s']:.1f} | {peak} |")
+                                 f"{row['samples_s']:.3g} | {peak} |")
                 elif "error" in row:
                     lines.append(f"| {row['precision']} | not run: {row['error']} | | | |")
                 else:
