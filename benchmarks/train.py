@@ -25,15 +25,23 @@ from its "## Findings" heading on (written by hand). The reached fraction is
 
     python benchmarks/train.py                        # the paper's configuration, batch 16, 2048 points
     python benchmarks/train.py --steps 2 --out /tmp/t.md --config quick
+    python benchmarks/train.py --steps 2 --threads 1 --compare 181e055   # + old (that commit) against new
 """
 from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import functools
+import importlib
+import io
 import os
 import platform
+import re
+import subprocess
 import sys
+import tarfile
+import tempfile
 import time
 from pathlib import Path
 
@@ -81,6 +89,69 @@ def timed_steps(step, steps: int, device) -> tuple[float, float]:
         _sync(device)
         times.append(time.perf_counter() - t)
     return float(np.median(times)), float(np.median(rates))
+
+
+def old_flownet3d(rev: str):
+    """`fast.flownet3d` as it was at commit ``rev``: that commit's `fast/` (``git archive``) imported
+    from a temporary folder as the package ``fast_<rev>``, beside today's `fast`."""
+    name = "fast_" + re.sub(r"\W", "_", rev)
+    if name not in sys.modules:
+        try:
+            tar = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "fast"], check=True,
+                                 capture_output=True).stdout
+        except (OSError, subprocess.CalledProcessError) as exc:
+            raise SystemExit(f"--compare {rev}: cannot read that commit's fast/ with git archive ({exc})") from None
+        folder = Path(tempfile.mkdtemp(prefix="fast_old_"))
+        with tarfile.open(fileobj=io.BytesIO(tar)) as t:
+            t.extractall(folder, filter="data")
+        (folder / "fast").rename(folder / name)
+        sys.path.insert(0, str(folder))
+    return importlib.import_module(name + ".flownet3d")
+
+
+def compare_old_new(rev: str, cfg, batch, loss_fn, pairs: int, device) -> dict:
+    """Old (``rev``'s `fast.flownet3d`) against new training steps in this process: the same initial
+    weights, batch, loss and thread count, each with its own Adam; first one forward + backward each,
+    compared (largest difference of the flow and of every gradient, relative to the largest entry),
+    then one warm-up step each and ``pairs`` rounds of one old and one new step, the order alternating."""
+    old_fm = old_flownet3d(rev)
+    torch.manual_seed(0)
+    new = FlowNet3D(cfg).to(device).train()
+    old = old_fm.FlowNet3D(cfg).to(device).train()
+    old.load_state_dict(copy.deepcopy(new.state_dict()))
+    arms = {"old": old, "new": new}
+    outs, grads = {}, {}
+    for name, model in arms.items():
+        pred = model(*batch["inputs"])
+        loss_fn(batch, pred).backward()
+        outs[name] = pred.detach()
+        grads[name] = {k: p.grad.detach().clone() for k, p in model.named_parameters()}
+        model.zero_grad(set_to_none=True)
+    rel = lambda a, b: float((a - b).abs().max() / b.abs().max().clamp_min(1e-30))  # noqa: E731
+    flow_diff = rel(outs["new"], outs["old"])
+    # every gradient but those of the conv biases a BatchNorm follows (exactly zero: rounding noise)
+    before_bn = {f"{name}.conv.bias" for name, m in new.named_modules() if isinstance(m, fm.ConvBNReLU)}
+    grad_diff = max(rel(grads["new"][k], grads["old"][k]) for k in grads["old"] if k not in before_bn)
+    opts = {name: torch.optim.Adam(model.parameters(), lr=1e-3) for name, model in arms.items()}
+
+    def step(name):
+        opts[name].zero_grad(set_to_none=True)
+        loss_fn(batch, arms[name](*batch["inputs"])).backward()
+        opts[name].step()
+        _sync(device)
+
+    times = {"old": [], "new": []}
+    cpu = {"old": [], "new": []}
+    for name in arms:
+        step(name)
+    for i in range(pairs):
+        for name in (("old", "new") if i % 2 == 0 else ("new", "old")):
+            t, c = time.perf_counter(), time.process_time()
+            step(name)
+            times[name].append(time.perf_counter() - t)
+            cpu[name].append(time.process_time() - c)
+    ratios = [o / n for o, n in zip(times["old"], times["new"])]
+    return {"times": times, "cpu": cpu, "ratios": ratios, "flow_diff": flow_diff, "grad_diff": grad_diff}
 
 
 def _sync(device) -> None:
@@ -200,6 +271,39 @@ def profile_step(step_fn, device) -> dict:
     return {"total": total, "matmul": matmul, "batch_norm": bn, "neighbours": scopes, "others": others}
 
 
+def cpu_profile(step_fn) -> dict:
+    """CPU time (`time.process_time`, this process) of every aten operator over one step, by operator
+    and by operator and input shapes, taken inside a `TorchDispatchMode` (so after autograd: forward
+    and backward alike). Unlike the profiler's wall time it is not inflated by other jobs' use of the
+    cores; the timer itself adds some overhead per call, reported as the difference of the totals."""
+    import collections
+
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    by_op, by_shape = collections.Counter(), collections.Counter()
+
+    class Timer(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            t = time.process_time()
+            out = func(*args, **(kwargs or {}))
+            dt = time.process_time() - t
+            name = str(func.overloadpacket)
+            by_op[name] += dt
+            by_shape[(name, tuple(tuple(a.shape) for a in args if isinstance(a, torch.Tensor))[:3])] += dt
+            return out
+
+    t = time.process_time()
+    step_fn()
+    plain = time.process_time() - t
+    t = time.process_time()
+    with Timer():
+        step_fn()
+    timed = time.process_time() - t
+    matmul = sum(v for k, v in by_op.items() if k in {m.replace("::", ".") for m in MATMUL_OPS} | {"aten.addmm_"})
+    return {"plain": plain, "timed": timed, "ops": sum(by_op.values()), "matmul": matmul,
+            "top": by_op.most_common(12), "shapes": by_shape.most_common(10)}
+
+
 def machine() -> str:
     cpu = platform.processor() or "unknown CPU"
     try:
@@ -210,6 +314,58 @@ def machine() -> str:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     gpu = f", {torch.cuda.get_device_name()}" if torch.cuda.is_available() else ""
     return f"{cpu}, {cores} usable cores{gpu}; Python {platform.python_version()}, torch {torch.__version__}"
+
+
+def cpu_profile_lines(cpu: dict) -> list[str]:
+    """The CPU-time breakdown section of the results file (`cpu_profile`)."""
+    share = lambda x: f"{100 * x / cpu['ops']:.1f} %"  # noqa: E731
+    return [
+        f"## Where one step's CPU time goes (every aten operator timed with `time.process_time`, "
+        f"{cpu['ops']:.3f} s in operators)",
+        "",
+        f"With freed memory kept (`keep_freed_memory`, as `python -m fast.train` runs on CPU) where glibc "
+        f"allows it. The same step takes {cpu['plain']:.3f} s of CPU time untimed and {cpu['timed']:.3f} s with the timer "
+        f"(its overhead); shares are of the time inside operators. **Matrix products (mm, addmm, bmm): "
+        f"{cpu['matmul']:.3f} s, {share(cpu['matmul'])}.**",
+        "",
+        "| operator | CPU time | share |",
+        "| --- | --- | --- |",
+        *(f"| `{name}` | {t:.3f} s | {share(t)} |" for name, t in cpu["top"]),
+        "",
+        "| operator, input shapes | CPU time | share |",
+        "| --- | --- | --- |",
+        *(f"| `{name}` {', '.join(map(str, shapes))} | {t:.3f} s | {share(t)} |"
+          for (name, shapes), t in cpu["shapes"]),
+        "",
+    ]
+
+
+def comparison_lines(rev: str, cmp: dict, batch_size: int, kept: bool) -> list[str]:
+    """The old-against-new section of the results file: wall and CPU time (this process's, 1 thread:
+    the measure that other jobs on the machine disturb least) per step and their ratios."""
+    med = {f"{k}_{arm}": float(np.median(cmp[k][arm])) for k in ("times", "cpu") for arm in ("old", "new")}
+    fmt = lambda ts: ", ".join(f"{t:.2f}" for t in ts)  # noqa: E731
+    cpu_ratios = [o / n for o, n in zip(cmp["cpu"]["old"], cmp["cpu"]["new"])]
+    return [
+        f"## Old (commit {rev}) against new, one process, steps alternating",
+        "",
+        "Both models from the same initial weights, on the batch above"
+        + (", with `keep_freed_memory` on (as `python -m fast.train` runs on CPU)" if kept else "")
+        + f", one warm-up step each, then {len(cmp['ratios'])} rounds of one "
+        f"step of each, the order alternating. Before that, one forward + backward of each on the same "
+        f"batch: largest difference of the flow {cmp['flow_diff']:.1e} and of any parameter's gradient "
+        f"{cmp['grad_diff']:.1e}, relative to that tensor's largest entry (the conv biases that a BatchNorm "
+        f"follows have a gradient of exactly zero, so rounding noise; they are left out).",
+        "",
+        "| code | wall time a step (s) | median | CPU time a step (s) | median | samples/s (wall) |",
+        "| --- | --- | --- | --- | --- | --- |",
+        *(f"| {label} | {fmt(cmp['times'][arm])} | {med['times_' + arm]:.3f} s | {fmt(cmp['cpu'][arm])} | "
+          f"{med['cpu_' + arm]:.3f} s | {batch_size / med['times_' + arm]:.2f} |"
+          for arm, label in (("old", f"old ({rev})"), ("new", "new (this commit)"))),
+        f"| **ratio old / new** | {fmt(cmp['ratios'])} | **{med['times_old'] / med['times_new']:.2f}x** | "
+        f"{fmt(cpu_ratios)} | **{med['cpu_old'] / med['cpu_new']:.2f}x** | |",
+        "",
+    ]
 
 
 def main(argv=None) -> int:
@@ -223,6 +379,10 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=3, help="timed optimiser steps (after one warm-up step)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = usable cores)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--compare", metavar="REV", default=None,
+                        help="also time this commit's fast.flownet3d against today's, steps alternating in "
+                             "this process (git archive REV fast), and write the ratio table")
+    parser.add_argument("--pairs", type=int, default=4, help="--compare: rounds of one old and one new step")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "train.md")
     args = parser.parse_args(argv)
 
@@ -261,6 +421,13 @@ def main(argv=None) -> int:
     if device.type == "cpu" and keep_freed_memory():
         kept_s, kept_rate = timed_steps(step, args.steps, device)
         kept = (kept_s, args.batch_size / kept_s, per_sample * args.batch_size / kept_s / (kept_rate * 1e9))
+    cpu = cpu_profile(step) if device.type == "cpu" else None          # with freed memory kept, as fast.train
+    cmp = None
+    if args.compare:
+        cmp = compare_old_new(args.compare, cfg, batch, loss_fn, args.pairs, device)
+        print(f"old {args.compare} against new: median step {np.median(cmp['times']['old']):.2f} s vs "
+              f"{np.median(cmp['times']['new']):.2f} s (CPU {np.median(cmp['cpu']['old']):.2f} s vs "
+              f"{np.median(cmp['cpu']['new']):.2f} s)", flush=True)
     print(f"step {step_s:.2f} s (median of {args.steps}): {sps:.2f} samples/s, {per_sample / 1e9:.2f} GFLOP/sample "
           f"-> {frac:.1%} of the matmul rate", flush=True)
     if kept:
@@ -316,6 +483,8 @@ def main(argv=None) -> int:
         "| --- | --- | --- |",
         *(f"| `{name}` | {t:.3f} s | {pct(t)} |" for t, name in prof["others"]),
         "",
+        *(cpu_profile_lines(cpu) if cpu else []),
+        *(comparison_lines(args.compare, cmp, args.batch_size, kept is not None) if cmp else []),
     ]
     write_keeping_findings(args.out, lines)
     print(f"wrote {args.out}")
