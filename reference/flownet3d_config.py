@@ -249,7 +249,7 @@ def read_weights_npz(path) -> tuple[dict, FlowNet3DConfig]:
     """
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:  # np.load(path) leaks its file on a bad zip
             arrays = {k: z[k] for k in z.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:  # BadZipFile: a truncated file
         raise ValueError(f"{path}: not a readable .npz file ({type(exc).__name__}: {exc})") from None

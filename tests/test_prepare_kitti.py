@@ -20,8 +20,9 @@ MOTION = np.array([0.3, -0.0537, -0.8])   # every point's motion, KITTI axes (y 
 def write_png16(path, array):
     array = np.asarray(array, dtype=np.uint16)
     planes = 1 if array.ndim == 2 else array.shape[2]
-    png.Writer(array.shape[1], array.shape[0], bitdepth=16, greyscale=planes == 1).write(
-        open(path, "wb"), array.reshape(array.shape[0], -1).tolist())
+    with open(path, "wb") as f:
+        png.Writer(array.shape[1], array.shape[0], bitdepth=16, greyscale=planes == 1).write(
+            f, array.reshape(array.shape[0], -1).tolist())
 
 
 def write_calib(path, f=F, cx=CX, cy=CY, baseline=BASE, drop=None):

@@ -44,7 +44,7 @@ def test_oracle_run_writes_mesh_csv_pictures_and_prints_the_error(oracle_run):
     assert "outside the volume" not in err
     for name in ("canonical.ply", "frames.csv", "render.png", "error.png", "summary.json"):
         assert (out / name).is_file(), name
-    rows = list(csv.DictReader(open(out / "frames.csv")))
+    rows = list(csv.DictReader((out / "frames.csv").read_text().splitlines()))
     assert [int(r["frame"]) for r in rows] == [1, 2]
     assert all(float(r["energy_after"]) < float(r["energy_before"]) for r in rows)
     summary = json.loads((out / "summary.json").read_text())
@@ -117,7 +117,7 @@ def test_a_volume_that_crops_the_object_is_reported(bar, tmp_path, capsys):
 def test_zero_flow_run_refines_without_moving_the_points(bar, tmp_path):
     out = tmp_path / "zero"
     assert reconstruct.main([str(bar), "--flow", "zero", "--out", str(out), *SMALL]) == 0
-    rows = list(csv.DictReader(open(out / "frames.csv")))
+    rows = list(csv.DictReader((out / "frames.csv").read_text().splitlines()))
     assert [float(r["flow_mean"]) for r in rows] == [0.0, 0.0]
     assert all(float(r["energy_after"]) < float(r["energy_before"]) for r in rows)
     assert all(int(r["refine_iterations"]) == 30 for r in rows)       # Eq. 6-8, not the baseline's solver
@@ -132,7 +132,7 @@ def test_model_run_reads_a_training_checkpoint(bar, tmp_path):
     out = tmp_path / "model"
     assert reconstruct.main([str(bar), "--flow", "model", "--checkpoint", str(ckpt), "--out", str(out),
                              "--frames", "0:1", *SMALL]) == 0
-    rows = list(csv.DictReader(open(out / "frames.csv")))
+    rows = list(csv.DictReader((out / "frames.csv").read_text().splitlines()))
     assert len(rows) == 1 and float(rows[0]["flow_mean"]) > 0
     # without --npoints the network sees clouds as dense as in its training run (the checkpoint's npoints)
     assert json.loads((out / "summary.json").read_text())["config"]["npoints"] == 384

@@ -977,6 +977,7 @@ def test_a_second_process_on_a_run_folder_is_refused(runs, tmp_path, capsys):
     finally:
         holder.kill()
         holder.wait()
+        holder.stdout.close()
     assert snapshot(run) == before
 
 

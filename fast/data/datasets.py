@@ -54,7 +54,8 @@ Decisions (where FlowNet3D's code is ambiguous or buggy):
   ``$XDG_CACHE_HOME/flownet3dpp/normals``, i.e. ``~/.cache/flownet3dpp/normals``): the key is the file
   *content*, so a changed file never reuses stale normals and copies of a file share one entry.
 * **Bad files** (`load_pair`): a missing key, a wrong shape or dtype, a truncated or otherwise
-  unreadable file, or fewer points than asked for raises ``ValueError`` naming the file. Non-finite
+  unreadable file, fewer points than asked for, or no usable point (``valid_mask1`` all False: no
+  ground truth to train or evaluate on) raises ``ValueError`` naming the file. Non-finite
   rows (FlowNet3D's FT3D data hold one sample with NaNs) are dropped with a `UserWarning` naming the
   file and how many rows went, if they are at most `max_bad_fraction` (default 1 %) of a frame;
   more than that is a ``ValueError`` (the file is broken, not noisy). ``check_files=True`` loads
@@ -98,7 +99,7 @@ def load_pair(path, npoints: int | None = None, max_bad_fraction: float = 0.01) 
     ``feat2`` (N2, 3), ``flow`` (N1, 3) as float64, ``mask`` (N1,) bool, and ``sha`` (the hex blake2b
     digest of the file's bytes, the normals cache key). KITTI's features are zeros and its mask all
     True. Raises ``ValueError`` naming the file for an unreadable file, a missing key, a wrong shape
-    or dtype, too many non-finite rows, or fewer than `npoints` points in a frame.
+    or dtype, too many non-finite rows, fewer than `npoints` points in a frame, or no valid point.
     """
     path = Path(path)
     if npoints is not None:
@@ -110,6 +111,8 @@ def load_pair(path, npoints: int | None = None, max_bad_fraction: float = 0.01) 
     for n, frame in ((pc1.shape[0], 1), (pc2.shape[0], 2)):
         if n == 0 or (npoints is not None and n < npoints):
             raise ValueError(f"{path}: frame {frame} has {n} valid points, fewer than npoints={npoints or 1}")
+    if not mask.any():  # no ground truth anywhere: every loss and metric of the pair is undefined
+        raise ValueError(f"{path}: no usable point: valid_mask1 marks none of frame 1's {mask.size} points valid")
     f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
     return {
         "format": fmt, "pc1": f64(pc1), "pc2": f64(pc2), "feat1": f64(feat1), "feat2": f64(feat2),

@@ -167,7 +167,8 @@ class DepthFrames:
         if self.flow_files is None:
             return None
         path = self._file(self.flow_files, i, "flow")
-        with reading(path, "flow file"), np.load(path, allow_pickle=False) as z:
+        # np.load(f) of a file opened here: np.load(path) leaves its file open when the zip is bad
+        with reading(path, "flow file"), open(path, "rb") as f, np.load(f, allow_pickle=False) as z:
             if "flow" not in z:
                 raise ValueError(f"flow file {path} has no array 'flow' (has {sorted(z.files)})")
             f = np.asarray(z["flow"], dtype=np.float64)

@@ -76,7 +76,8 @@ def load_hpl_pair(folder, variant: str, depth_threshold: float = DEPTH_THRESHOLD
     if variant == "kitti":
         keep &= ~((pc1[:, 1] < GROUND_Y) & (pc2[:, 1] < GROUND_Y))
     if not keep.any():
-        raise ValueError(f"{folder}: no point is nearer than {depth_threshold} m (and off the ground)")
+        raise ValueError(f"{folder}: no usable point: none of its {len(pc1)} is finite and nearer than "
+                         f"{depth_threshold} m in both frames" + (" and off the ground" if variant == "kitti" else ""))
     return pc1[keep], pc2[keep]
 
 

@@ -20,8 +20,8 @@ def read_png(path, what: str = "PNG file", bitdepth: int | None = None) -> np.nd
     """Every pixel of a PNG, all bits kept (pypng; Pillow cuts 16-bit RGB to 8 bits): `(H, W)` or
     `(H, W, planes)`, uint16 above 8 bits a channel, else uint8. A missing, truncated or foreign file
     is a `fast._files.FileError` naming it as `what`; so is one of another `bitdepth` when given."""
-    with reading(path, what):
-        width, height, rows, info = png.Reader(filename=str(path)).asDirect()
+    with reading(path, what), open(path, "rb") as f:   # pypng's Reader(filename=) never closes its file
+        width, height, rows, info = png.Reader(file=f).asDirect()
         planes = info["planes"]
         dtype = np.uint16 if info["bitdepth"] > 8 else np.uint8
         image = np.vstack([np.asarray(row, dtype=dtype) for row in rows]).reshape(height, width, planes)

@@ -84,5 +84,5 @@ def intersect(o: np.ndarray, d: np.ndarray, tris: Triangles, faces: np.ndarray |
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / det
         b1, b2, t = b1_num * inv, b2_num * inv, t_num * inv
-    ok = (np.abs(det) > det_eps) & (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1) & (t > t_min)
+        ok = (np.abs(det) > det_eps) & (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1) & (t > t_min)  # inf + -inf: NaN, False
     return np.where(ok, t, np.inf), b1, b2

@@ -455,10 +455,11 @@ def main(argv=None) -> int:
     parser.add_argument("--crop", type=float, default=1.0,
                         help="keep this fraction of each image side, centred: a narrower field of view, "
                              "denser points (default 1: FlyingThings3D's whole image)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     start = time.perf_counter()
     try:
-        generate(args.out, args.train, args.test, args.seed, args.npoints, progress=True, crop=args.crop,
+        generate(args.out, args.train, args.test, args.seed, args.npoints, progress=not args.no_progress, crop=args.crop,
                  overwrite=args.overwrite)
     except USER_ERRORS as exc:
         parser.error(str(exc))
