@@ -308,8 +308,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="also write the table (one row per model/protocol) as CSV")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures and the options as JSON")
     parser.add_argument("--figures", type=Path, default=None, metavar="DIR",
-                        help="write a PNG for each of the first --figures-pairs pairs: frame 1, frame 2, frame 1 + "
-                             "predicted flow, frame 1 + ground truth (top and front views), frame 1 by end-point error")
+                        help="write a PNG for each of the first --figures-pairs pairs (frames 1 and 2, predicted and "
+                             "ground-truth flow as arrows, frame 1 by end-point error; top and front views) and an "
+                             "HTML file to open in a browser, the same pair as a 3D scene to turn")
     parser.add_argument("--figures-pairs", type=int, default=4, metavar="N", help="pairs drawn by --figures")
     parser.add_argument("--save-flow", type=Path, default=None, metavar="DIR",
                         help="write pc1, pc2, flow_pred, flow_gt and mask of every pair as DIR/pair-NNNNN.npz "
@@ -358,6 +359,7 @@ class PairOutputs:
 
     def __call__(self, batch: dict, pred: torch.Tensor) -> None:
         from .figures import write_pair_figure
+        from .views import write_pair_view
 
         arrays = {k: batch[k].detach().cpu().numpy() for k in ("pc1", "pc2", "flow", "mask")}
         pred = pred.detach().cpu().double().numpy()
@@ -369,6 +371,8 @@ class PairOutputs:
             if self.figures is not None and self.drawn < self.figure_pairs:
                 write_pair_figure(self.figures / f"pair-{index:05d}.png", pc1, pc2, pred[b], gt, mask,
                                   title=f"pair {index}: {self._name(index)}")
+                write_pair_view(self.figures / f"pair-{index:05d}.html", pc1, pc2, pred[b], gt, mask,
+                                title=f"pair {index}: {self._name(index)}")
                 self.drawn += 1
 
 

@@ -9,6 +9,7 @@ and writes to DIR:
   where ``DATA/gt_mesh.ply`` exists its vertices carry ``error.png``'s colours (uchar red, green, blue);
 * ``frames.csv``     one row per live frame: ICP residual (point-to-plane RMSE, m) and inlier fraction,
   refinement energy (Eq. 6) before and after, iterations, and the seconds of each step;
+* ``canonical.html`` the same mesh and colours as a 3D scene to turn in a browser (`fast.views`);
 * ``render.png``     the fused model ray-cast and shaded from the first camera;
 * ``summary.json``   the command, configuration, mean frame rate and, where ``DATA/gt_mesh.ply``
   exists, the mesh error (mean, median, RMSE in mm, reconstruction to ground truth, and the symmetric
@@ -56,6 +57,7 @@ from .camera import depth_to_points
 from .data.frames import DepthFrames, open_frames
 from .pipeline import STEPS, PipelineConfig, Reconstruction, downsample, flownet_flow, oracle_flow
 from .tsdf import extract_mesh, mesh_error, raycast
+from .views import write_mesh_view
 
 ERROR_RANGE_MM = 5.0           # the colour scale's top, mm: 1.5 mm and 3 mm get clearly different colours
 ERROR_CMAP = "viridis_r"       # sequential: yellow = on the surface, green, blue, purple = ERROR_RANGE_MM
@@ -424,6 +426,8 @@ def _reconstruct(args, frames, rec, cfg, model, depth_of, gt, device, out: Path)
               f"parts of the ground truth were not reconstructed)")
     mesh = trimesh.Trimesh(verts, faces, vertex_colors=colours, process=False)    # colours: error.png's scale
     write_atomic(out / "canonical.ply", mesh.export(file_type="ply"))
+    write_mesh_view(out / "canonical.html", verts, faces, colours, f"{frames.root.name}, {label}: canonical.ply",
+                    scale=None if colours is None else (ERROR_CMAP, 0.0, ERROR_RANGE_MM, "error (mm),<br>red beyond"))
     write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 

@@ -97,8 +97,9 @@ def test_figures_and_saved_flow(folders, checkpoint, tmp_path):
     figures, flows = tmp_path / "figures", tmp_path / "flow"
     main([str(checkpoint), "--data", str(folders / "ft3d"), "--batch-size", "2", "--figures", str(figures),
           "--figures-pairs", "2", "--save-flow", str(flows)])
-    pngs = sorted(p.name for p in figures.iterdir())
+    pngs = sorted(p.name for p in figures.glob("*.png"))
     assert pngs == ["pair-00000.png", "pair-00001.png"]  # the first two pairs, across batches of 2
+    assert sorted(p.name for p in figures.glob("*.html")) == ["pair-00000.html", "pair-00001.html"]  # and 3D views
     assert all((figures / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
     saved = sorted(flows.iterdir())
     assert [p.name for p in saved] == ["pair-00000.npz", "pair-00001.npz", "pair-00002.npz"]  # every pair
