@@ -45,9 +45,11 @@ def _segments(start: np.ndarray, end: np.ndarray) -> np.ndarray:
 
 def _scene(up: tuple[float, float, float], eye: tuple[float, float, float]) -> dict:
     """Equal scale on the three axes (`aspectmode="data"`: a turned scene keeps its shape) and a first
-    camera with `up` pointing up the screen."""
-    return dict(aspectmode="data", xaxis_title="x (m)", yaxis_title="y (m)", zaxis_title="z (m)",
-                camera=dict(up=dict(zip("xyz", up)), eye=dict(zip("xyz", eye))))
+    camera behind the clouds' own (`eye` at -z) with `up` pointing up the screen. With y up and z
+    forward (FlowNet3D's and HPLFlowNet's clouds: x right, y up, z forward, a left-handed frame) the
+    x axis is drawn reversed, so that the scene is seen as the camera saw it, not mirrored."""
+    return dict(aspectmode="data", xaxis=dict(title="x (m)", autorange="reversed" if up[1] > 0 else True),
+                yaxis_title="y (m)", zaxis_title="z (m)", camera=dict(up=dict(zip("xyz", up)), eye=dict(zip("xyz", eye))))
 
 
 def _write(fig, path) -> Path:
