@@ -5,7 +5,7 @@ benchmarks/recon.py, run in a subprocess so that two versions of the code can be
 
 Imports `fast` from DIR (this checkout, or e.g. a `git worktree` of an older commit) and runs what
 `python -m fast.reconstruct` runs per frame (same depth, configuration and flow source), timing each
-`process_frame` call alone (no file input, no meshing). Writes a JSON with the per-frame wall times,
+`process_frame` call alone (no file input, no meshing). Writes a JSON with the per-frame wall and CPU times,
 the per-step times, the per-frame figures, a SHA-256 of the final TSDF, weight and pose bytes, and
 (with `--save`) the final volumes.
 """
@@ -31,6 +31,9 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--save", type=Path, default=None, help="also save the final (tsdf, weight) here (torch.save)")
+    p.add_argument("--cpu-steps", action="store_true",
+                   help="per-step times in CPU seconds of the process (the pipeline's clock read from "
+                        "time.process_time): the work of each step on a machine shared with other jobs")
     a = p.parse_args(argv)
     sys.path.insert(0, str(a.code.resolve()))
     import torch
@@ -47,6 +50,11 @@ def main(argv=None) -> int:
         raise SystemExit(f"imported {fast.__file__}, not the code under {a.code}")
     if a.threads is not None:
         torch.set_num_threads(a.threads)
+    if a.cpu_steps:
+        import types
+
+        import fast.pipeline
+        fast.pipeline.time = types.SimpleNamespace(perf_counter=time.process_time)
     frames = open_frames(a.data, a.frames)
     model, npoints = (reconstruct.load_model(a.checkpoint, torch.device("cpu"), torch.float32)
                       if a.flow == "model" else (None, None))
@@ -59,13 +67,14 @@ def main(argv=None) -> int:
     d0, K = depth_of(frames.ids[0])
     rec = Reconstruction(K.numpy(), d0.shape[0], d0.shape[1], cfg, dtype=torch.float32, device="cpu")
     rec.first_frame(d0)
-    walls, infos = [], []
+    walls, cpus, infos = [], [], []
     for n, i in enumerate(frames.ids[1:], start=1):
         depth = depth_of(i)[0].to(torch.float32)
         flow_fn = None if a.flow == "none" else flownet_flow(model, cfg, frame=n)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         info = rec.process_frame(depth, flow_fn)
         walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)   # every thread of the process: the work, whatever the load
         infos.append({k: (float(v) if isinstance(v, float) else v) for k, v in info.items()})
         print(f"frame {i}: {walls[-1]:.2f} s", flush=True)
     digest = hashlib.sha256()
@@ -74,7 +83,7 @@ def main(argv=None) -> int:
     if a.save is not None:
         torch.save((rec.tsdf, rec.weight), a.save)
     a.out.write_text(json.dumps({"code": str(a.code), "fast": fast.__file__, "flow": a.flow, "frames": frames.ids,
-                                 "threads": torch.get_num_threads(), "npoints": cfg.npoints, "walls": walls,
+                                 "threads": torch.get_num_threads(), "npoints": cfg.npoints, "walls": walls, "cpus": cpus,
                                  "infos": infos, "sha256": digest.hexdigest()}, indent=1) + "\n")
     return 0
 
