@@ -139,7 +139,7 @@ def mesh_view(verts, faces, colours=None, title: str = "", up=(0.0, -1.0, 0.0), 
             raise ValueError(f"colours must have shape ({len(verts)}, 3) or ({len(verts)}, 4), got {colours.shape}")
         rgb = colours[:, :3].astype(np.float64)
         rgb = rgb * 255.0 if rgb.max(initial=0.0) <= 1.0 and not np.issubdtype(colours.dtype, np.integer) else rgb
-        mesh["vertexcolor"] = [f"rgb({r:.0f},{g:.0f},{b:.0f})" for r, g, b in np.clip(rgb, 0, 255)]
+        mesh["vertexcolor"] = [f"#{r:02x}{g:02x}{b:02x}" for r, g, b in np.clip(np.round(rgb), 0, 255).astype(int).tolist()]
     fig = go.Figure(go.Mesh3d(**mesh))
     if scale is not None:   # the colours' key: a colour bar on an empty trace
         cmap_name, low, high, label = scale

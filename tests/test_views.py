@@ -84,13 +84,13 @@ def test_mesh_view_colours():
     colours[:, 0], colours[:, 3] = np.arange(len(verts)) * 20, 255
     fig = mesh_view(verts, faces, colours, "box", scale=("viridis_r", 0.0, 5.0, "error (mm)"))
     mesh = fig.data[0]
-    assert list(mesh.vertexcolor[:2]) == ["rgb(0,0,0)", "rgb(20,0,0)"]
+    assert list(mesh.vertexcolor[:2]) == ["#000000", "#140000"]
     np.testing.assert_array_equal(np.c_[mesh.i, mesh.j, mesh.k], faces)
     assert fig.data[1].marker.cmax == 5.0                                # the colour bar's scale
     grey = mesh_view(verts, faces).data[0]
     assert grey.vertexcolor is None and grey.color == "#b0b0b0"
     floats = mesh_view(verts, faces, np.full((len(verts), 3), 0.5)).data[0]
-    assert floats.vertexcolor[0] == "rgb(128,128,128)"                   # floats 0-1 scaled to 0-255
+    assert floats.vertexcolor[0] == "#808080"                            # floats 0-1 scaled to 0-255
 
 
 @pytest.mark.parametrize("faces, colours, match", [
