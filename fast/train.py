@@ -536,8 +536,8 @@ def train(cfg: TrainConfig, resume: str | os.PathLike | None = None, dry_run: bo
         seed_everything(cfg.seed)
         model, optimizer, scheduler = build_model(cfg, ctx.device)  # same initial weights in every process
         at = resume_run(run_dir / "last.pt", cfg, model, optimizer, scheduler, ctx) if resume is not None else Position()
-        net = DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None,
-                                      broadcast_buffers=True) if ctx.world > 1 else model
+        net = (DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None)
+               if ctx.world > 1 else model)  # buffers broadcast from rank 0: DDP's default (its flag warns, deprecated)
         batches = TrainBatches(train_set, cfg, ctx)
         log = RunLog(run_dir, cfg, ctx, at if resume is not None else None, dry_run=dry_run)
         log.say(f"run {run_dir}: {len(train_set)} training / {len(val_set)} held-out pairs from {root}, "
