@@ -52,7 +52,8 @@ def load() -> str:
 
 def run_child(cmd: list[str], log: Path, cwd: Path = ROOT) -> dict:
     """Run `cmd` on one thread; its wall and CPU seconds and peak RSS (MiB). A failure stops the script
-    with the command and its log's tail."""
+    with the command and its log's tail. The peak counts the pages the child starts with, the parent's
+    until it execs: keep the parent small (this script imports torch only at its very end)."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     with open(log, "w") as out:
         t = time.perf_counter()
@@ -146,20 +147,27 @@ def bench_reconstruct(work: Path, volumes: list[int], lines: list[str]) -> None:
 # ----------------------------------------------------------------------------------------------
 # 2. evaluation against points per frame and files
 
-def kitti_points(folder: Path) -> int:
-    """The fewest points a frame of the one pair in `folder` holds as `fast.evaluate` loads it."""
-    from fast.data import KITTI
-    from fast.data.hplflownet import HPLFlowNet, is_hpl_folder
-
-    if is_hpl_folder(folder):
-        from fast.data.hplflownet import load_hpl_pair
-
-        ds = HPLFlowNet(folder)
-        return len(load_hpl_pair(ds.folders[0], ds.variant)[0])
-    from fast.data.datasets import load_pair
-
+KITTI_POINTS = """
+import sys
+from fast.data import KITTI
+from fast.data.datasets import load_pair
+from fast.data.hplflownet import HPLFlowNet, is_hpl_folder, load_hpl_pair
+folder = sys.argv[1]
+if is_hpl_folder(folder):
+    ds = HPLFlowNet(folder)
+    print(len(load_hpl_pair(ds.folders[0], ds.variant)[0]))
+else:
     d = load_pair(KITTI(folder).files[0])
-    return min(len(d["pc1"]), len(d["pc2"]))
+    print(min(len(d["pc1"]), len(d["pc2"])))
+"""
+
+
+def kitti_points(folder: Path) -> int:
+    """The fewest points a frame of the one pair in `folder` holds as `fast.evaluate` loads it; read in a
+    child, so that this process never holds torch (a child's ru_maxrss counts the pages it starts with)."""
+    out = subprocess.run([PY, "-c", KITTI_POINTS, str(folder)], capture_output=True, text=True, check=True,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    return int(out.stdout.split()[-1])
 
 
 def bench_evaluate(work: Path, kitti_raw: Path, lines: list[str]) -> None:
