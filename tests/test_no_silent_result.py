@@ -50,7 +50,9 @@ def test_synthetic_no_progress_is_silent(tmp_path, capfd):
 @pytest.mark.parametrize("progress", [False, True])
 def test_train_passes_no_progress_to_the_built_in_data(tmp_path, monkeypatch, capfd, progress):
     """`fast.train --no-progress` (progress=False) reaches the generator of the built-in data set."""
-    from fast.train import Dist, TrainConfig, data_root
+    from fast.training.batches import data_root
+    from fast.training.config import TrainConfig
+    from fast.training.distributed import Dist
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     cfg = TrainConfig(synthetic_train=1, synthetic_test=1, synthetic_points=64, npoints=64, sa_npoints=(64, 32, 16, 8),
