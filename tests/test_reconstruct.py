@@ -144,8 +144,9 @@ def test_flow_model_takes_the_shipped_flownet3dpp_and_refuses_an_rgb_model(bar, 
     assert "flownet3dpp-xyz" in parser.format_help()
     rgb = tmp_path / "rgb.npz"
     save_weights(FlowNet3D(FlowNet3DConfig.small("rgb")), rgb)
-    assert reconstruct.main([str(bar), "--flow", "model", "--checkpoint", str(rgb), "--out", str(tmp_path / "x"),
-                             *SMALL]) == 2
+    with pytest.warns(UserWarning, match="does not say at what density"):   # saved without one
+        assert reconstruct.main([str(bar), "--flow", "model", "--checkpoint", str(rgb), "--out", str(tmp_path / "x"),
+                                 *SMALL]) == 2
     err = capsys.readouterr().err
     assert "rgb.npz" in err and "needs an 'xyz' model" in err and "flownet3dpp-xyz" in err
 
