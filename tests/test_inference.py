@@ -66,6 +66,7 @@ def test_load_model_reads_a_legacy_checkpoint_through_its_model_config(tmp_path)
 
 # --- load_model: shipped names, weights files, checkpoints ------------------------------------------
 
+@pytest.mark.filterwarnings("ignore:.*does not say at what density:UserWarning")  # stand-in weights carry none
 def test_load_model_resolves_shipped_names_and_lists_them_when_unknown(tmp_path):
     model = small(seed=3)
     save_weights(model, tmp_path / "flownet3dpp-xyz.npz")
@@ -202,6 +203,7 @@ def readme_block(title: str) -> str:
     return re.search(r"```python\n(.*?)```", section, re.S).group(1)
 
 
+@pytest.mark.filterwarnings("ignore:.*does not say at what density:UserWarning")  # stand-in weights carry none
 def test_readme_inference_example_runs(tmp_path, monkeypatch):
     for name in ("flownet3d-xyz", "flownet3dpp-xyz"):               # stand-ins for the shipped weights
         save_weights(small(), tmp_path / f"{name}.npz")

@@ -322,6 +322,7 @@ def test_bn_momentum_schedule_is_flownet3d_s():
 
 # --- weights files ------------------------------------------------------------------------------
 
+@pytest.mark.filterwarnings("ignore:.*does not say at what density:UserWarning")  # stand-in weights carry none
 def test_npz_round_trip_for_fast_and_reference(tmp_path):
     model = random_model("rgb", seed=18)
     path = save_weights(model, tmp_path / "flownet3d.npz")
