@@ -166,12 +166,12 @@ def train(cfg: TrainConfig, resume: str | os.PathLike | None = None, dry_run: bo
     threads = set_up_process(cfg, ctx)
     with open_run_folder(cfg, resume, dry_run, main=ctx.main) as run:  # locked until the run ends
         run_dir = run.path
-        root, train_set, val_set = build_datasets(cfg, ctx)
+        root, train_set, val_set = build_datasets(cfg, ctx, progress is not False)
         seed_everything(cfg.seed)
         model, optimizer, scheduler = build(cfg, ctx.device)  # same initial weights in every process
         at = resume_run(run_dir / "last.pt", cfg, model, optimizer, scheduler, ctx) if resume is not None else Position()
-        net = DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None,
-                                      broadcast_buffers=True) if ctx.world > 1 else model
+        net = (DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None)
+               if ctx.world > 1 else model)  # buffers broadcast from rank 0: DDP's default (its flag warns, deprecated)
         batches = TrainBatches(train_set, cfg, ctx)
         log = RunLog(run_dir, cfg, ctx, at if resume is not None else None, dry_run=dry_run)
         log.say(f"run {run_dir}: {len(train_set)} training / {len(val_set)} held-out pairs from {root}, "

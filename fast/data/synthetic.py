@@ -483,10 +483,11 @@ def main(argv=None) -> int:
                         help="objects: every object moves, the camera a little (default); ego: a driving camera "
                              "moving forward 0.1-1.5 m, half the objects static (KITTI's kind of flow); mixed: "
                              "either, with equal odds")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     start = time.perf_counter()
     try:
-        generate(args.out, args.train, args.test, args.seed, args.npoints, progress=True, crop=args.crop,
+        generate(args.out, args.train, args.test, args.seed, args.npoints, progress=not args.no_progress, crop=args.crop,
                  overwrite=args.overwrite, motion=args.motion)
     except USER_ERRORS as exc:
         parser.error(str(exc))
