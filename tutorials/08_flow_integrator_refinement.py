@@ -179,7 +179,7 @@ print(f"dE along -E': finite difference {slope_fd:.4f}, Eq. 8 {slope_eq8:.4f}")
 # Here the motion is not large: one frame, a bend of at most 24 mm, six voxels at full size and
 # three under `TUTORIAL_SMALL`, within reach of a descent whose band is four voxels deep on either
 # side. The argument is about larger motions and about errors that accumulate over a sequence; on
-# the 12-frame sequences of `benchmarks/results/reconstruction.md` the refinement without flow ends
+# the 12-frame sequences of `benchmarks/results/reconstruction_accuracy.md` the refinement without flow ends
 # behind both flow models (2.38 mm mean against 1.84 and 1.59 mm).
 
 # %%

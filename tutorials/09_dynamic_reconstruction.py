@@ -123,7 +123,7 @@ energy = {name: [(r["energy_before"], r["energy_after"]) for r in log] for name,
 # iteration cap it moves parts of the level set part of the way, and where it moves them wrongly
 # the fused model is worse than the blur of rigid averaging (the local minima the paper points
 # at). We did not take its failure apart further; on the 12-frame sequences of
-# `benchmarks/results/reconstruction.md` it is the worst row too.
+# `benchmarks/results/reconstruction_accuracy.md` it is the worst row too.
 #
 # The mean above is one-sided: from the reconstruction's vertices to the true surface. A surface the
 # reconstruction lacks costs nothing. The true arm is a closed capsule; every mesh below is only the
@@ -188,5 +188,5 @@ print({n: round(1000 * e["mean"], 3) for n, e in errors.items()})
 #    project's README).
 # 3. Run that command again with `--flow oracle` (the sequence's ground-truth flow). You should see
 #    the printed mean error fall to a fraction of the `--flow zero` run's, as in
-#    `benchmarks/results/reconstruction.md` (arm-bend, 12 frames at 128^3: 0.64 against 1.63 mm):
+#    `benchmarks/results/reconstruction_accuracy.md` (arm-bend, 12 frames at 128^3: 0.64 against 1.63 mm):
 #    the flow, not the refinement, is what brings a large deformation back.

@@ -218,11 +218,11 @@ if kitti is not None:
           f"zero flow {kitti['zero flow']['epe']:.4f}")
 
 # %% [markdown]
-# The reconstruction benchmark (`benchmarks/results/reconstruction.md`, three generated deforming
+# The reconstruction benchmark (`benchmarks/results/reconstruction_accuracy.md`, three generated deforming
 # sequences, made with the shipped models of its date) is the paper's Table 3. Its mean mesh errors:
 
 # %%
-recon = json.loads((HERE.parent / "benchmarks" / "results" / "reconstruction.json").read_text())
+recon = json.loads((HERE.parent / "benchmarks" / "results" / "reconstruction_accuracy.json").read_text())
 methods = list(dict.fromkeys(key.split("|")[1] for key in recon))
 recon_mean = {m: float(np.mean([v["mean"] for k, v in recon.items() if k.endswith("|" + m)])) for m in methods}
 print(table([(m, recon_mean[m]) for m in methods], ("method", "mean mesh error (mm)")))
