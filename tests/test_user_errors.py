@@ -1008,6 +1008,7 @@ def test_the_lock_goes_with_the_process(runs, tmp_path):
     finally:
         holder.kill()
         holder.wait()
+        holder.stdout.close()
     assert holder.returncode == -signal.SIGKILL
     assert (run / ".lock").read_text().strip() == str(holder.pid)     # the dead holder's pid is still there
     with open_run_folder(cfg, run, False) as folder:
